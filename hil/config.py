@@ -1,0 +1,90 @@
+"""Configuration: one TOML file read into frozen dataclasses, validated on construction.
+
+Every error names the offending field (``design.ts_s``, ``poles.zeta`` ...)
+and is raised as :class:`ConfigError`, which the command line turns into a
+one-line message and exit status 2.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from controller.design import PoleSpec
+from controller.poly import DesignError
+from plant_sim.glider import GliderParams, ModelError, SliderLimits
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the field."""
+
+
+@dataclass(frozen=True, slots=True)
+class DesignConfig:
+    """What ``hil design`` and the controllers are designed from."""
+
+    ts_s: float = 1.0
+    disturbance_hz: float = 0.05
+    theta_trim_deg: float = -17.0
+    delay_s: float = 0.0
+    notch_rate_rad_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.ts_s) and self.ts_s > 0):
+            raise ConfigError("design.ts_s must be a positive number of seconds")
+        if not (math.isfinite(self.disturbance_hz) and self.disturbance_hz > 0):
+            raise ConfigError("design.disturbance_hz must be > 0")
+        if not abs(self.theta_trim_deg) < 80:
+            raise ConfigError("design.theta_trim_deg must lie within (-80, 80)")
+        if not self.delay_s >= 0:
+            raise ConfigError("design.delay_s must be >= 0")
+        if self.notch_rate_rad_s is not None and not self.notch_rate_rad_s > 0:
+            raise ConfigError("design.notch_rate_rad_s must be > 0 (or absent for the FIR Q)")
+
+
+@dataclass(frozen=True, slots=True)
+class Config:
+    """The whole file."""
+
+    design: DesignConfig = field(default_factory=DesignConfig)
+    poles: PoleSpec = field(default_factory=PoleSpec)
+    glider: GliderParams = field(default_factory=GliderParams)
+
+
+def _build(cls: Any, table: dict[str, Any], section: str) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{section}] must be a table")
+    names = {f.name for f in fields(cls) if f.init}
+    for key in table:
+        if key not in names:
+            raise ConfigError(f"{section}.{key} is not a known setting")
+    try:
+        return cls(**table)
+    except (ConfigError, ModelError, DesignError, ValueError, TypeError) as exc:
+        msg = str(exc)
+        raise ConfigError(msg if section in msg else f"{section}: {msg}") from exc
+
+
+def load(path: str | Path | None) -> Config:
+    """Read and validate a configuration file (``None``: all defaults)."""
+    if path is None:
+        return Config()
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"configuration file not found: {path}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    known = {"design", "poles", "glider"}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"[{key}] is not a known section")
+    design = _build(DesignConfig, data.get("design", {}), "design")
+    poles = _build(PoleSpec, data.get("poles", {}), "poles")
+    gl = dict(data.get("glider", {}))
+    slider = _build(SliderLimits, gl.pop("slider", {}), "glider.slider")
+    glider = _build(GliderParams, {**gl, "slider": slider}, "glider")
+    return Config(design=design, poles=poles, glider=glider)
