@@ -190,7 +190,12 @@ def central_design(
     ``Hr = 1 + q^-1`` opens the loop at the Nyquist frequency (a robustness
     fixed part, Landau & Zito Sec. 3.6) and needs one more closed-loop pole.
     """
+    if np.any(np.abs(roots(p0)) >= 1.0):
+        raise DesignError("the requested closed-loop poles are not all inside the unit circle")
     s0, r0 = bezout(plant.a, plant.b, p0, d=plant.d, hs=integrator(), hr=hr)
+    scale = 1.0 + float(np.max(np.abs(p0)))
+    if residual(plant.a, plant.b, s0, r0, p0, plant.d) > 1e-8 * scale:
+        raise DesignError("the central design does not meet its poles (ill-conditioned Bezout)")
     b1 = float(np.sum(plant.b))
     if abs(b1) < 1e-15:
         raise DesignError("B(1) = 0: the plant has a zero at DC and cannot track a constant")
@@ -378,12 +383,13 @@ class SensitivityGrid:
 
     def syp(self, bq: ArrayLike, aq: ArrayLike = (1.0,)) -> np.ndarray:
         """Syp(e^{-jw}) = A (S0 - q^-d B Q) / P0 on the grid, Q = B_Q / A_Q (<= 8 taps each)."""
-        bqa, aqa = np.asarray(bq, dtype=float), np.asarray(aq, dtype=float)
+        bqa = np.asarray(bq, dtype=float)
         qv = bqa @ self._e[: bqa.size]
-        if aqa.size > 1:
+        if np.size(aq) > 1:
+            aqa = np.asarray(aq, dtype=float)
             qv = qv / (aqa @ self._e[: aqa.size])
         return self._g1 - self._g2 * qv
 
     def modulus_margin(self, bq: ArrayLike, aq: ArrayLike = (1.0,)) -> float:
         """1 / max |Syp| for the Youla parameter ``B_Q / A_Q``."""
-        return float(1.0 / np.max(np.abs(self.syp(bq, aq))))
+        return float(1.0 / np.abs(self.syp(bq, aq)).max())

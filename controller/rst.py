@@ -14,7 +14,9 @@ Sec. 8.4.
 
 from __future__ import annotations
 
+import itertools
 import math
+import operator
 from collections import deque
 
 import numpy as np
@@ -38,11 +40,7 @@ class _History:
 
     def dot(self, coeffs: tuple[float, ...], *, start: int = 0) -> float:
         """sum_i coeffs[i] * x(t - start - i) with x(t) the latest pushed value."""
-        buf = self._buf
-        total = 0.0
-        for i, c in enumerate(coeffs):
-            total += c * buf[start + i]
-        return total
+        return sum(map(operator.mul, coeffs, itertools.islice(self._buf, start, None)))
 
     @property
     def latest(self) -> float:
@@ -54,6 +52,8 @@ class _History:
 
 
 def _tup(x: ArrayLike) -> tuple[float, ...]:
+    if isinstance(x, tuple) and all(type(v) is float for v in x):
+        return x
     return tuple(float(v) for v in np.asarray(x, dtype=float).ravel())
 
 

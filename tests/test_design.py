@@ -142,3 +142,13 @@ def test_modulus_margin_of_the_default_design_is_reported(plant: Plant) -> None:
     d = design_rs(plant, p0, w_rad=None)
     mm = modulus_margin(plant, d.r, d.s, d.p)
     assert 0.3 < mm <= 1.0
+
+
+def test_unstable_requested_poles_are_refused() -> None:
+    plant = setup_at(1.0).plant()
+    from controller.design import central_design
+    from controller.poly import from_roots
+
+    n = plant.a.size - 1 + plant.b.size - 1 + plant.d
+    with pytest.raises(DesignError, match="unit circle"):
+        central_design(plant, from_roots([1.05] + [0.2] * (n - 1)))
