@@ -212,10 +212,28 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from hil.bench import bench_controller
+    from hil.bench import bench_can, bench_controller
 
-    if args.what != "controller":
-        raise ConfigError(f"unknown bench {args.what!r} (available: controller)")
+    if args.what == "can":
+        res = bench_can()
+        tab = Table(title="lockstep control cycles (RS at Ts = 0.1 s, board simulator)")
+        for col in ("bus", "cycles/s (median)", "frames/s"):
+            tab.add_column(col, justify="right")
+        fpc = res["frames_per_cycle"]
+        tab.add_row(
+            "virtual", f"{res['virtual_cycles_per_s']:.0f}", f"{res['virtual_frames_per_s']:.0f}"
+        )
+        udp = res["udp_multicast_cycles_per_s"]
+        if udp is None:
+            tab.add_row("udp_multicast", "skipped", res["udp_multicast_skipped"])
+        else:
+            tab.add_row("udp_multicast (netns)", f"{udp:.0f}", f"{udp * fpc:.0f}")
+        tab.add_row("classic CAN 1 Mbit/s ceiling", "", "7400-9000")
+        console.print(tab)
+        console.print(f"{fpc:.2f} frames per cycle; target >= 2000 cycles/s over virtual")
+        if args.json:
+            _write_json(args.json, res)
+        return 0
     res = bench_controller(samples=args.samples)
     tab = Table(title=f"adaptive RS step, {res['samples']} samples (every sample redesigns)")
     for col in ("", "median (us)", "p99 (us)"):
@@ -259,10 +277,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_design)
 
     b = sub.add_parser("bench", help="benchmarks that print numbers")
-    b.add_argument("what", choices=["controller"])
+    b.add_argument("what", choices=["controller", "can"])
     b.add_argument("--samples", type=int, default=20000)
     b.add_argument("--json", metavar="FILE")
     b.set_defaults(func=cmd_bench)
+
+    from hil import plantcmd
+
+    plantcmd.add_parsers(sub)
     return ap
 
 

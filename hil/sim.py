@@ -68,10 +68,12 @@ def simulate(
     disturbance: Callable[[FloatArray], FloatArray],
     x0: State,
     measure: Callable[[float], float] | None = None,
+    actuate: Callable[[float], float] | None = None,
 ) -> SimResult:
     """Run the sampled loop from ``x0`` for ``t_end_s`` seconds.
 
-    ``measure`` may transform each measurement (a codec round trip, noise).
+    ``measure`` may transform each measurement and ``actuate`` each command on
+    its way to the plant (a codec round trip: the CAN wire's quantisation).
     """
     n = round(t_end_s / ts_s)
     m = substeps_for(ts_s)
@@ -97,6 +99,8 @@ def simulate(
             y = measure(y)
         u = controller.step(ref_l[j], y)
         y_out[k], u_out[k] = y, u
+        if actuate is not None:
+            u = actuate(u)
         if est_of is not None and est_of.valid:
             est = est_of.estimate()
             f_est[k] = est.freq_hz

@@ -1,0 +1,386 @@
+"""The one CAN codec both sides use: frames of ``protocols/petrel.dbc`` to and from dataclasses.
+
+The DBC is the single source of ids, scaling, units and ranges. Every frame
+carries an AUTOSAR E2E profile 2 protection: CRC-8 (0x2F polynomial) in byte 0
+over bytes 1-7 and the message's ``E2EDataId`` DBC attribute, and a 4-bit
+rolling counter in the low nibble of byte 1.
+
+Encoding is strict: an out-of-range or non-finite value raises
+:class:`EncodeError`. Decoding never raises: a malformed frame returns
+``None`` and is counted in :attr:`Decoder.drops` under one of
+:data:`DROP_CATEGORIES`. Pure functions and small state, no sockets.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections import Counter
+from dataclasses import dataclass, fields
+from importlib import resources
+from typing import Any, ClassVar
+
+import cantools
+import cantools.autosar
+from cantools.database.can import Database, Message
+
+#: Why a frame was dropped. The same names are used in tests, logs and docs.
+DROP_CATEGORIES = (
+    "unknown_id",
+    "extended_id",
+    "remote_frame",
+    "error_frame",
+    "bad_dlc",
+    "bad_crc",
+    "repeated_counter",
+    "skipped_counter",
+    "out_of_range",
+    "not_finite",
+    "undecodable",
+)
+
+
+#: The simulator's injectable faults: name -> (effect, default parameter or None).
+#: FAULT_INJECT carries a fault's code, its position here counted from 1.
+FAULT_EFFECTS: dict[str, tuple[str, float | None]] = {
+    "pitch_off": ("the pitch sensor stops: no PITCH_STATE frames", None),
+    "pitch_stuck": ("the sensor repeats the value it had when the fault began", None),
+    "pitch_garbage": ("PITCH_STATE frames carry random bytes (they fail the CRC)", None),
+    "pitch_delayed": ("the measurement is `param` periods old", 3.0),
+    "pitch_intermittent": ("each PITCH_STATE is lost with probability `param`", 0.3),
+    "slider_stuck": ("the slider does not move", None),
+    "slider_slow": ("the slider's speed limit is multiplied by `param`", 0.2),
+    "can_error": ("the board's transceiver emits an error frame after each frame", None),
+    "bus_off": ("the board goes bus-off: it sends and hears nothing", None),
+}
+FAULTS = tuple(FAULT_EFFECTS)
+FAULT_CODES = {name: i + 1 for i, name in enumerate(FAULTS)}
+
+
+class EncodeError(ValueError):
+    """A value that the DBC does not admit (out of range, non-finite, unknown field)."""
+
+
+@functools.cache
+def database() -> Database:
+    """The Petrel DBC, loaded once (strict: overlapping signals are an error)."""
+    text = resources.files("protocols").joinpath("petrel.dbc").read_text()
+    db = cantools.database.load_string(text, database_format="dbc", strict=True)
+    assert isinstance(db, Database)
+    return db
+
+
+def _crc8_h2f_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC_TABLE = _crc8_h2f_table()
+
+
+def e2e_crc(payload: bytes | bytearray, did: int) -> int:
+    """AUTOSAR E2E profile 2 CRC: CRC-8H2F (poly 0x2F, init and xor-out 0xFF) over
+    bytes 1.. of the payload followed by the data id. Table-driven; the tests check
+    it against ``cantools.autosar.compute_profile2_crc``."""
+    crc = 0xFF
+    table = _CRC_TABLE
+    for b in payload[1:]:
+        crc = table[crc ^ b]
+    crc = table[crc ^ (did & 0xFF)]
+    return crc ^ 0xFF
+
+
+def data_id(msg: Message) -> int:
+    """The E2E data id of a message (DBC attribute ``E2EDataId``)."""
+    assert msg.dbc is not None
+    return int(msg.dbc.attributes["E2EDataId"].value)
+
+
+def cycle_time_ms(msg: Message) -> int:
+    """Nominal period from the DBC (``GenMsgCycleTime``; 0: event-driven)."""
+    assert msg.dbc is not None
+    attr = msg.dbc.attributes.get("GenMsgCycleTime")
+    return int(attr.value) if attr is not None else 0
+
+
+# --- the frames as data ---------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PitchState:
+    """Board -> controller, once per control period."""
+
+    NAME: ClassVar[str] = "PITCH_STATE"
+    SIGNALS: ClassVar[dict[str, str]] = {
+        "pitch_rad": "PitchAngle",
+        "rate_rad_s": "PitchRate",
+        "seq": "SeqNo",
+        "sample_time_ms": "SampleTime",
+    }
+    pitch_rad: float
+    rate_rad_s: float
+    seq: int
+    sample_time_ms: int
+
+
+@dataclass(frozen=True, slots=True)
+class SliderSetpoint:
+    """Controller -> board, in answer to a PitchState."""
+
+    NAME: ClassVar[str] = "SLIDER_SETPOINT"
+    SIGNALS: ClassVar[dict[str, str]] = {
+        "cmd_m": "SliderCmd",
+        "answers_seq": "AnswersSeq",
+        "mode": "Mode",
+        "latency_us": "ControlLatency",
+    }
+    cmd_m: float
+    answers_seq: int
+    mode: int
+    latency_us: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SliderStatus:
+    """Board -> controller: slider state and fault flags."""
+
+    NAME: ClassVar[str] = "SLIDER_STATUS"
+    SIGNALS: ClassVar[dict[str, str]] = {
+        "pos_m": "SliderPos",
+        "vel_m_s": "SliderVel",
+        "at_min": "AtMin",
+        "at_max": "AtMax",
+        "watchdog_fault": "WatchdogFault",
+        "sensor_fault": "SensorFault",
+        "slider_fault": "SliderFault",
+        "bus_fault": "BusFault",
+        "fault_code": "FaultCode",
+    }
+    pos_m: float
+    vel_m_s: float
+    at_min: bool = False
+    at_max: bool = False
+    watchdog_fault: bool = False
+    sensor_fault: bool = False
+    slider_fault: bool = False
+    bus_fault: bool = False
+    fault_code: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class BoardHeartbeat:
+    NAME: ClassVar[str] = "BOARD_HEARTBEAT"
+    SIGNALS: ClassVar[dict[str, str]] = {"state": "State", "uptime_s": "Uptime"}
+    state: int
+    uptime_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerHeartbeat:
+    NAME: ClassVar[str] = "CONTROLLER_HEARTBEAT"
+    SIGNALS: ClassVar[dict[str, str]] = {"state": "State", "uptime_s": "Uptime"}
+    state: int
+    uptime_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class FaultInject:
+    """Tool -> simulated board: switch a named fault on or off."""
+
+    NAME: ClassVar[str] = "FAULT_INJECT"
+    SIGNALS: ClassVar[dict[str, str]] = {"fault": "Fault", "enable": "Enable", "param": "Param"}
+    fault: int
+    enable: bool
+    param: float = 0.0
+
+
+Frame = (
+    PitchState | SliderSetpoint | SliderStatus | BoardHeartbeat | ControllerHeartbeat | FaultInject
+)
+FRAME_TYPES: tuple[type[Any], ...] = (
+    PitchState,
+    SliderSetpoint,
+    SliderStatus,
+    BoardHeartbeat,
+    ControllerHeartbeat,
+    FaultInject,
+)
+_BY_NAME = {t.NAME: t for t in FRAME_TYPES}
+
+
+def frame_id(kind: type[Any]) -> int:
+    """Arbitration id of a frame type, from the DBC."""
+    return int(database().get_message_by_name(kind.NAME).frame_id)
+
+
+# --- encoding -------------------------------------------------------------------------
+
+
+def encode(frame: Frame, counter: int) -> tuple[int, bytes]:
+    """(arbitration id, 8 data bytes) of ``frame`` with E2E counter and CRC applied.
+
+    Raises
+    ------
+    EncodeError
+        For a non-finite or out-of-range value, or a counter outside 0..15.
+    """
+    if not 0 <= counter <= 15:
+        raise EncodeError("the E2E counter is 4 bits (0..15)")
+    msg, did, limits = _layout(frame.NAME)
+    values: dict[str, float | int] = {"Crc": 0, "Counter": counter}
+    for fname, sig_name, lo, hi in limits:
+        v = getattr(frame, fname)
+        if isinstance(v, bool):
+            v = int(v)
+        if not math.isfinite(v):
+            raise EncodeError(f"{frame.NAME}.{fname} is not finite")
+        if not lo <= v <= hi:
+            raise EncodeError(f"{frame.NAME}.{fname} = {v} outside the DBC range [{lo}, {hi}]")
+        values[sig_name] = v
+    try:
+        payload = bytearray(msg.encode(values, scaling=True, padding=False, strict=False))
+    except (cantools.database.EncodeError, ValueError, KeyError) as exc:
+        raise EncodeError(f"{frame.NAME}: {exc}") from exc
+    payload[0] = e2e_crc(payload, did)
+    return int(msg.frame_id), bytes(payload)
+
+
+@functools.cache
+def _layout(name: str) -> tuple[Message, int, tuple[tuple[str, str, float, float], ...]]:
+    """Per frame type: the DBC message, its data id, and (field, signal, min, max)."""
+    msg = database().get_message_by_name(name)
+    kind = _BY_NAME[name]
+    limits = []
+    for fname, sig_name in kind.SIGNALS.items():
+        sig = msg.get_signal_by_name(sig_name)
+        lo = -math.inf if sig.minimum is None else float(sig.minimum)
+        hi = math.inf if sig.maximum is None else float(sig.maximum)
+        limits.append((fname, sig_name, lo, hi))
+    return msg, data_id(msg), tuple(limits)
+
+
+class Sender:
+    """Keeps one rolling E2E counter per frame type."""
+
+    def __init__(self) -> None:
+        self._counters: dict[str, int] = {}
+
+    def encode(self, frame: Frame) -> tuple[int, bytes]:
+        c = self._counters.get(frame.NAME, 0)
+        self._counters[frame.NAME] = (c + 1) % 16
+        return encode(frame, c)
+
+
+# --- decoding -------------------------------------------------------------------------
+
+
+class Decoder:
+    """Stateful, never-raising decoder with named drop counters.
+
+    ``max_counter_delta`` is how many counter steps between two accepted frames
+    of one id still count as in sequence (1: every lost frame makes the next
+    one a ``skipped_counter`` drop, after which the sequence resynchronises).
+    """
+
+    def __init__(self, *, max_counter_delta: int = 1) -> None:
+        if not 1 <= max_counter_delta <= 14:
+            raise ValueError("max_counter_delta must lie in 1..14")
+        self.max_counter_delta = max_counter_delta
+        self.drops: Counter[str] = Counter()
+        self.accepted: Counter[str] = Counter()
+        self._last_counter: dict[int, int] = {}
+        self._by_id = {m.frame_id: m for m in database().messages}
+
+    def _drop(self, why: str) -> None:
+        self.drops[why] += 1
+
+    def decode(
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        *,
+        is_extended_id: bool = False,
+        is_remote_frame: bool = False,
+        is_error_frame: bool = False,
+    ) -> Frame | None:
+        """The frame, or None (and a drop counted) if it is malformed in any way."""
+        if is_error_frame:
+            self._drop("error_frame")
+            return None
+        if is_remote_frame:
+            self._drop("remote_frame")
+            return None
+        if is_extended_id:
+            self._drop("extended_id")
+            return None
+        msg = self._by_id.get(arbitration_id)
+        if msg is None:
+            self._drop("unknown_id")
+            return None
+        if len(data) != msg.length:
+            self._drop("bad_dlc")
+            return None
+        payload = bytes(data)
+        if e2e_crc(payload, data_id(msg)) != payload[0]:
+            self._drop("bad_crc")
+            return None
+        counter = payload[1] & 0x0F
+        last = self._last_counter.get(arbitration_id)
+        self._last_counter[arbitration_id] = counter
+        if last is not None:
+            delta = (counter - last) % 16
+            if delta == 0:
+                self._drop("repeated_counter")
+                return None
+            if delta > self.max_counter_delta:
+                self._drop("skipped_counter")
+                return None
+        try:
+            values = msg.decode(payload, decode_choices=False, scaling=True)
+        except Exception:  # cantools raises several types; none may escape
+            self._drop("undecodable")
+            return None
+        kind = _BY_NAME[msg.name]
+        args: dict[str, Any] = {}
+        for field_name, sig_name in kind.SIGNALS.items():
+            v = float(values[sig_name])  # type: ignore[arg-type]
+            if not math.isfinite(v):
+                self._drop("not_finite")
+                return None
+            sig = msg.get_signal_by_name(sig_name)
+            half = 0.5 * float(sig.scale)
+            if (sig.minimum is not None and v < sig.minimum - half) or (
+                sig.maximum is not None and v > sig.maximum + half
+            ):
+                self._drop("out_of_range")
+                return None
+            args[field_name] = v
+        self.accepted[msg.name] += 1
+        return _build(kind, args)
+
+
+def _build(kind: type[Any], args: dict[str, Any]) -> Frame:
+    out: dict[str, Any] = {}
+    for f in fields(kind):
+        v = args[f.name]
+        if f.type in ("int", int):
+            out[f.name] = round(v)
+        elif f.type in ("bool", bool):
+            out[f.name] = bool(round(v))
+        else:
+            out[f.name] = v
+    frame: Frame = kind(**out)
+    return frame
+
+
+def round_trip(frame: Frame) -> Frame:
+    """What the other side decodes from ``frame``: the wire's quantisation, nothing else."""
+    arb, data = encode(frame, 0)
+    decoded = Decoder().decode(arb, data)
+    assert decoded is not None
+    return decoded

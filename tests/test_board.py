@@ -1,0 +1,198 @@
+"""The simulated board on simulated time: watchdog, every fault, transport delay, the bus."""
+
+from __future__ import annotations
+
+import math
+
+import can
+import numpy as np
+import pytest
+
+from hil.canlink import ControllerLink, unique_virtual_channel
+from plant_sim.board import FAULTS, BoardConfig, BoardCore, BoardError, BoardNode
+from plant_sim.glider import GliderParams
+from protocols.codec import FAULT_CODES, FaultInject, PitchState, Sender, SliderSetpoint
+
+
+def core(**kw: object) -> BoardCore:
+    return BoardCore(GliderParams(), BoardConfig(**kw))  # type: ignore[arg-type]
+
+
+def sp(cmd: float, seq: int = 0) -> SliderSetpoint:
+    return SliderSetpoint(cmd_m=cmd, answers_seq=seq, mode=3)
+
+
+def test_watchdog_parks_the_slider_and_clears_when_setpoints_return() -> None:
+    c = core(period_s=0.1, watchdog_s=0.5)
+    safe = c.params.slider.safe_position_m
+    for _ in range(10):  # 1 s of valid setpoints
+        c.on_setpoint(sp(0.02))
+        c.advance(0.1)
+    assert not c.watchdog_tripped and c.cmd_m == 0.02
+    c.advance(0.35)  # the last setpoint came at t = 0.9 s
+    assert not c.watchdog_tripped  # 0.45 s of silence: still within the watchdog
+    c.advance(0.1)
+    assert c.watchdog_tripped and c.cmd_m == safe
+    assert c.status().watchdog_fault and c.heartbeat().state == 2
+    c.advance(20.0)
+    assert c.x[2] == pytest.approx(safe, abs=1e-4)  # the slider went to its safe position
+    c.on_setpoint(sp(0.01))
+    assert not c.watchdog_tripped and c.cmd_m == 0.01 and not c.status().watchdog_fault
+
+
+def test_transport_delay_applies_the_setpoint_late() -> None:
+    c = core(period_s=0.1, transport_delay_s=0.25)
+    before = c.cmd_m
+    c.on_setpoint(sp(0.03))
+    c.advance(0.2)
+    assert c.cmd_m == before
+    c.advance(0.1)
+    assert c.cmd_m == 0.03
+
+
+def test_pitch_off_stuck_delayed_intermittent() -> None:
+    c = core(noise_deg=0.0)
+    c.disturbance = lambda t: 0.01 * math.sin(t)
+    readings = []
+    for _ in range(5):
+        c.advance(0.1)
+        readings.append(c.sample())
+    assert all(isinstance(r, PitchState) for r in readings)
+    c.set_fault("pitch_off", True)
+    assert c.sample() is None and c.status().sensor_fault
+    c.set_fault("pitch_off", False)
+    c.set_fault("pitch_stuck", True)
+    first = c.sample()
+    c.advance(1.0)
+    second = c.sample()
+    assert first is not None and second is not None and first.pitch_rad == second.pitch_rad
+    c.set_fault("pitch_stuck", False)
+    c.set_fault("pitch_delayed", True, 3)
+    truth = []
+    got = []
+    for _ in range(8):
+        c.advance(0.1)
+        s = c.sample()
+        assert s is not None
+        truth.append(c.history[-1])
+        got.append(s.pitch_rad)
+    assert got[3:] == truth[:-3]
+    c.set_fault("pitch_delayed", False)
+    c.set_fault("pitch_intermittent", True, 0.3)
+    lost = sum(c.sample() is None for _ in range(2000))
+    assert 0.25 < lost / 2000 < 0.35
+
+
+def test_slider_stuck_and_slow() -> None:
+    c = core()
+    s0 = c.x[2]
+    c.set_fault("slider_stuck", True)
+    for _ in range(20):
+        c.on_setpoint(sp(0.05))
+        c.advance(0.1)
+    assert abs(c.x[2] - s0) < 1e-9 and c.status().slider_fault
+    c.set_fault("slider_stuck", False)
+    c.set_fault("slider_slow", True, 0.2)
+    top = 0.0
+    for _ in range(30):
+        c.on_setpoint(sp(0.05))
+        c.advance(0.1)
+        top = max(top, abs(c.x[3]))
+    assert top <= 0.2 * c.params.slider.speed_max_m_s + 1e-12
+
+
+def test_unknown_fault_and_bad_config_are_refused() -> None:
+    with pytest.raises(BoardError, match="unknown fault"):
+        core().set_fault("pitch_upside_down", True)
+    with pytest.raises(BoardError, match="watchdog_s"):
+        BoardConfig(period_s=1.0, watchdog_s=0.5)
+    assert set(FAULT_CODES) == set(FAULTS)
+
+
+class _Pair:
+    """A board node and a controller link on one private virtual channel."""
+
+    def __init__(self, c: BoardCore) -> None:
+        ch = unique_virtual_channel("test")
+        self.bb = can.Bus(interface="virtual", channel=ch)
+        self.cb = can.Bus(interface="virtual", channel=ch)
+        self.node = BoardNode(self.bb, c, lockstep_timeout_s=0.05)
+        self.link = ControllerLink(self.cb)
+
+    def close(self) -> None:
+        self.bb.shutdown()
+        self.cb.shutdown()
+
+    def cycle(self, cmd: float | None = 0.02) -> PitchState | None:
+        got = self.link.receive_sample(timeout_s=0.01)
+        if got is not None and cmd is not None:
+            self.link.send_setpoint(cmd, got[0].seq, got[1])
+        self.node.poll(timeout_s=0.2)
+        return got[0] if got else None
+
+
+def test_garbage_and_error_frames_are_counted_by_the_receiver() -> None:
+    pair = _Pair(core())
+    try:
+        pair.node.start()
+        pair.cycle()
+        pair.node.core.set_fault("pitch_garbage", True)
+        pair.cycle()  # the sample published before the fault began
+        for _ in range(5):
+            assert pair.cycle() is None
+        assert pair.link.decoder.drops["bad_crc"] >= 4
+        pair.node.core.set_fault("pitch_garbage", False)
+        pair.node.core.set_fault("can_error", True)
+        pair.cycle()
+        pair.cycle()
+        assert pair.link.decoder.drops["error_frame"] >= 1
+    finally:
+        pair.close()
+
+
+def test_bus_off_board_is_silent_and_deaf_and_its_watchdog_trips() -> None:
+    pair = _Pair(core(period_s=0.1, watchdog_s=0.5))
+    try:
+        pair.node.start()
+        assert pair.cycle() is not None
+        pair.node.core.set_fault("bus_off", True)
+        pair.cycle()  # the sample published before the fault began
+        for _ in range(8):
+            assert pair.cycle() is None
+        assert pair.node.core.watchdog_tripped  # no setpoint can reach it
+    finally:
+        pair.close()
+
+
+def test_fault_injection_frame_switches_faults_while_running() -> None:
+    pair = _Pair(core())
+    tool = Sender()
+    try:
+        pair.node.start()
+        pair.cycle()
+        arb, data = tool.encode(FaultInject(fault=FAULT_CODES["pitch_off"], enable=True))
+        pair.cb.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        pair.cycle(cmd=None)
+        assert "pitch_off" in pair.node.core.faults
+        arb, data = tool.encode(FaultInject(fault=FAULT_CODES["pitch_off"], enable=False))
+        pair.cb.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        pair.cycle(cmd=None)
+        assert "pitch_off" not in pair.node.core.faults
+    finally:
+        pair.close()
+
+
+def test_a_silent_controller_trips_the_lockstep_watchdog() -> None:
+    """In lockstep a dead controller still lets simulated time pass (per timeout)."""
+    pair = _Pair(core(period_s=0.1, watchdog_s=0.5))
+    try:
+        pair.node.start()
+        for _ in range(3):
+            pair.cycle()
+        for _ in range(7):
+            pair.cycle(cmd=None)
+        assert pair.node.core.watchdog_tripped
+        assert pair.node.stats.lockstep_timeouts >= 6
+        assert np.isfinite(pair.node.core.x).all()
+    finally:
+        pair.close()
