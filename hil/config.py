@@ -52,6 +52,7 @@ class Config:
     design: DesignConfig = field(default_factory=DesignConfig)
     poles: PoleSpec = field(default_factory=PoleSpec)
     glider: GliderParams = field(default_factory=GliderParams)
+    can: dict[str, Any] = field(default_factory=dict)
 
 
 def _build(cls: Any, table: dict[str, Any], section: str) -> Any:
@@ -78,7 +79,7 @@ def load(path: str | Path | None) -> Config:
         raise ConfigError(f"configuration file not found: {path}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    known = {"design", "poles", "glider"}
+    known = {"design", "poles", "glider", "can"}
     for key in data:
         if key not in known:
             raise ConfigError(f"[{key}] is not a known section")
@@ -87,4 +88,7 @@ def load(path: str | Path | None) -> Config:
     gl = dict(data.get("glider", {}))
     slider = _build(SliderLimits, gl.pop("slider", {}), "glider.slider")
     glider = _build(GliderParams, {**gl, "slider": slider}, "glider")
-    return Config(design=design, poles=poles, glider=glider)
+    can_table = data.get("can", {})
+    if not isinstance(can_table, dict) or (can_table and "interface" not in can_table):
+        raise ConfigError("[can] must be a table with at least can.interface")
+    return Config(design=design, poles=poles, glider=glider, can=dict(can_table))

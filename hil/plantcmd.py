@@ -28,19 +28,36 @@ from plant_sim.board import FAULTS, BoardConfig, BoardCore, BoardError, BoardNod
 
 
 def add_bus_arguments(p: argparse.ArgumentParser, *, default_channel: str = "petrel") -> None:
-    p.add_argument("--interface", default="virtual", help="python-can interface (default virtual)")
+    p.add_argument(
+        "--interface", default=None, help="python-can interface (default: [can] table, or virtual)"
+    )
     p.add_argument("--channel", default=None, help=f"bus channel (default {default_channel!r})")
 
 
-def open_bus(args: argparse.Namespace, *, default_channel: str = "petrel") -> can.BusABC:
-    """A python-can bus from the flags; errors become ConfigError naming the flag."""
-    channel = args.channel
-    if channel is None:
-        channel = GROUP_V4 if args.interface == "udp_multicast" else default_channel
+def open_bus(
+    args: argparse.Namespace,
+    table: dict[str, Any] | None = None,
+    *,
+    default_channel: str = "petrel",
+) -> can.BusABC:
+    """A python-can bus from the flags, else the configuration's ``[can]`` table.
+
+    Errors become ConfigError naming the flag or field.
+    """
+    kwargs: dict[str, Any] = dict(table or {})
+    if args.interface is not None:
+        kwargs = {"interface": args.interface}
+    kwargs.setdefault("interface", "virtual")
+    if args.channel is not None:
+        kwargs["channel"] = args.channel
+    if "channel" not in kwargs:
+        kwargs["channel"] = GROUP_V4 if kwargs["interface"] == "udp_multicast" else default_channel
+    kwargs.setdefault("receive_own_messages", False)
     try:
-        return can.Bus(interface=args.interface, channel=channel, receive_own_messages=False)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise ConfigError(f"--interface {args.interface} --channel {channel}: {exc}") from exc
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+        where = "--interface/--channel" if args.interface is not None else "[can]"
+        raise ConfigError(f"{where} {kwargs}: {exc}") from exc
 
 
 def scenario_disturbance(case: str, freq_hz: float) -> Disturbance:
@@ -81,7 +98,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     core = BoardCore(cfg_file.glider, bcfg, disturbance=lambda t: float(dist.at(np.array([t]))[0]))
     for name, param in faults.items():
         core.set_fault(name, True, param)
-    bus = open_bus(args)
+    bus = open_bus(args, cfg_file.can)
     listeners: list[can.Listener] = []
     if args.log:
         Path(args.log).parent.mkdir(parents=True, exist_ok=True)
@@ -135,7 +152,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
         ctrl: Any = make_pid(setup)
     else:
         ctrl = make_rs(setup, freq_hz=args.freq_hz, adaptive=args.controller == "adaptive")
-    bus = open_bus(args)
+    bus = open_bus(args, cfg.can)
     link = ControllerLink(bus, mode=1 if args.controller == "pid" else 3)
     timeouts = 0
     samples = 0

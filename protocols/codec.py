@@ -35,8 +35,6 @@ DROP_CATEGORIES = (
     "repeated_counter",
     "skipped_counter",
     "out_of_range",
-    "not_finite",
-    "undecodable",
 )
 
 
@@ -342,20 +340,20 @@ class Decoder:
                 return None
         try:
             values = msg.decode(payload, decode_choices=False, scaling=True)
-        except Exception:  # cantools raises several types; none may escape
-            self._drop("undecodable")
+        except Exception:  # cantools fails only on a short payload; none may escape
+            self._drop("bad_dlc")
             return None
         kind = _BY_NAME[msg.name]
         args: dict[str, Any] = {}
         for field_name, sig_name in kind.SIGNALS.items():
             v = float(values[sig_name])  # type: ignore[arg-type]
-            if not math.isfinite(v):
-                self._drop("not_finite")
-                return None
             sig = msg.get_signal_by_name(sig_name)
             half = 0.5 * float(sig.scale)
-            if (sig.minimum is not None and v < sig.minimum - half) or (
-                sig.maximum is not None and v > sig.maximum + half
+            # integer-coded signals cannot carry NaN; a non-finite value is out of range
+            if (
+                not math.isfinite(v)
+                or (sig.minimum is not None and v < sig.minimum - half)
+                or (sig.maximum is not None and v > sig.maximum + half)
             ):
                 self._drop("out_of_range")
                 return None

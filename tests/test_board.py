@@ -196,3 +196,41 @@ def test_a_silent_controller_trips_the_lockstep_watchdog() -> None:
         assert np.isfinite(pair.node.core.x).all()
     finally:
         pair.close()
+
+
+def test_realtime_clock_follows_wall_time_times_the_speed() -> None:
+    """The real-time clock: 2 s of simulated time at speed 20 take about 0.1 s of wall time."""
+    import time
+
+    ch = unique_virtual_channel("rt")
+    bus = can.Bus(interface="virtual", channel=ch)
+    listener_bus = can.Bus(interface="virtual", channel=ch)
+    try:
+        c = core(period_s=0.1, watchdog_s=0.5)
+        node = BoardNode(bus, c, clock="realtime", speed=20.0)
+        t0 = time.monotonic()
+        node.run(duration_s=2.0)
+        wall = time.monotonic() - t0
+        assert c.t_s == pytest.approx(2.0, abs=0.11)
+        assert 0.09 < wall < 2.0
+        samples = 0
+        while (m := listener_bus.recv(timeout=0)) is not None:
+            samples += m.arbitration_id == 0x100
+        assert 15 <= samples <= 22  # one per 0.1 s of simulated time, none burst
+        assert c.watchdog_tripped  # nobody answered
+    finally:
+        bus.shutdown()
+        listener_bus.shutdown()
+
+
+def test_config_can_table_opens_the_bus(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from hil.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[can]\ninterface = "virtual"\nchannel = "cfg-test"\n')
+    assert (
+        main(["plant", "--config", str(cfg), "--duration-s", "0.2", "--lockstep-timeout-s", "0.01"])
+        == 0
+    )
+    cfg.write_text('[can]\nchannel = "x"\n')
+    assert main(["plant", "--config", str(cfg), "--duration-s", "0.2"]) == 2

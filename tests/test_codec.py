@@ -212,7 +212,7 @@ def test_each_malformed_category_is_dropped_and_counted() -> None:
     for name, dec in cases.items():
         assert dec.drops[name] == 1, (name, dec.drops)
         assert sum(dec.drops.values()) == 1
-    assert set(cases) <= set(DROP_CATEGORIES)
+    assert set(cases) == set(DROP_CATEGORIES)  # every category has its test
 
 
 @settings(max_examples=300, deadline=None)
