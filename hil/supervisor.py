@@ -1,0 +1,233 @@
+"""The onboard supervisor: controller modes, bumpless switches, refusals, the latched failsafe.
+
+Pure logic on the times it is given (no clock, no I/O), so every behaviour is
+tested on simulated time; :mod:`hil.loop` drives it in real time.
+
+Modes are MAVLink ``custom_mode`` numbers: FAILSAFE 0, PID 1, RS 2 (fixed
+internal model), ADAPTIVE_RS 3. A requested switch is *prepared* when asked
+(it may be refused, with a reason) and *performed* at the next tick, from the
+present measurement and the last applied command, so the command at the
+switch moves no more than one normal control step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+from controller.adaptive import AdaptiveRS
+from controller.design import tone_w
+from controller.pid import PID
+from controller.poly import DesignError
+from hil.sim import LoopSetup, ScheduledRS, make_pid, make_rs
+from protocols.codec import PitchState, SliderStatus
+
+
+class Mode(IntEnum):
+    FAILSAFE = 0
+    PID = 1
+    RS = 2
+    ADAPTIVE_RS = 3
+
+
+MODE_BY_NAME = {m.name: m for m in Mode}
+
+
+class SupervisorError(ValueError):
+    """Invalid supervisor configuration."""
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorConfig:
+    """Failsafe and mode policy.
+
+    Parameters
+    ----------
+    stale_periods : pitch older than this many periods is stale (failsafe).
+    rs_disturbance_hz : the fixed internal model of mode RS.
+    failsafe_on_board_fault : a sensor, slider or bus fault flag from the board
+        triggers the failsafe.
+    """
+
+    stale_periods: float = 3.0
+    rs_disturbance_hz: float = 0.05
+    failsafe_on_board_fault: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.stale_periods >= 1.0:
+            raise SupervisorError("supervisor.stale_periods must be >= 1")
+        if not self.rs_disturbance_hz > 0:
+            raise SupervisorError("supervisor.rs_disturbance_hz must be > 0")
+
+
+@dataclass(slots=True)
+class Event:
+    """Something the operator should hear about (becomes a STATUSTEXT)."""
+
+    t_s: float
+    severity: str  # "info", "warning", "critical"
+    text: str
+
+
+@dataclass(slots=True)
+class TickResult:
+    """What one tick decided."""
+
+    command_m: float
+    mode: Mode
+    failsafe_reason: str = ""
+    switched: bool = False
+
+
+@dataclass(slots=True)
+class Supervisor:
+    """Owns the controllers and the mode; one :meth:`tick` per control period."""
+
+    setup: LoopSetup
+    cfg: SupervisorConfig = field(default_factory=SupervisorConfig)
+    mode: Mode = Mode.FAILSAFE
+    reference_rad: float = math.radians(-17.0)
+    events: list[Event] = field(default_factory=list)
+    failsafe_reason: str = "start-up"
+    last_command_m: float = 0.0
+    last_sample_t_s: float = -math.inf
+    last_pitch_rad: float = math.nan
+    last_status: SliderStatus | None = None
+    pending: Mode | None = None
+    on_event: Callable[[Event], None] | None = None
+    _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        x0 = self.setup.x0()
+        self.last_command_m = x0[2]
+        self._build()
+
+    def _build(self) -> None:
+        self._controllers = {
+            Mode.PID: make_pid(self.setup),
+            Mode.RS: make_rs(self.setup, freq_hz=self.cfg.rs_disturbance_hz, adaptive=False),
+            Mode.ADAPTIVE_RS: make_rs(self.setup, freq_hz=None, adaptive=True),
+        }
+
+    # --- the operator's side
+    def _emit(self, t_s: float, severity: str, text: str) -> None:
+        ev = Event(t_s, severity, text[:50])
+        self.events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def sensor_fresh(self, t_s: float) -> bool:
+        return t_s - self.last_sample_t_s <= self.cfg.stale_periods * self.setup.ts_s + 1e-9
+
+    def request_mode(self, mode: int, t_s: float) -> tuple[bool, str]:
+        """Prepare a switch to ``mode``; (accepted, reason). Performed at the next tick."""
+        try:
+            m = Mode(mode)
+        except ValueError:
+            return False, f"unknown mode {mode}"
+        if m == Mode.FAILSAFE:
+            self.pending = m
+            return True, "FAILSAFE requested"
+        if not self.sensor_fresh(t_s):
+            why = "refused: pitch sensor stale"
+            self._emit(t_s, "warning", f"{m.name} {why}")
+            return False, why
+        if self.cfg.failsafe_on_board_fault and self._board_fault():
+            why = f"refused: board fault ({self._board_fault()})"
+            self._emit(t_s, "warning", f"{m.name} {why}")
+            return False, why
+        ctrl = self._controllers[m]
+        if isinstance(ctrl, ScheduledRS) and not self._design_valid(ctrl.ctrl):
+            why = "refused: no valid RS design"
+            self._emit(t_s, "warning", f"{m.name} {why}")
+            return False, why
+        self.pending = m
+        return True, f"{m.name} at next tick"
+
+    def set_reference(self, theta_rad: float) -> None:
+        self.reference_rad = theta_rad
+
+    @staticmethod
+    def _design_valid(ctrl: AdaptiveRS) -> bool:
+        return not ctrl.status.fault
+
+    def _board_fault(self) -> str:
+        st = self.last_status
+        if st is None:
+            return ""
+        for name in ("sensor_fault", "slider_fault", "bus_fault"):
+            if getattr(st, name):
+                return name
+        return ""
+
+    # --- the loop's side
+    def on_status(self, status: SliderStatus) -> None:
+        self.last_status = status
+
+    def _enter_failsafe(self, t_s: float, reason: str) -> None:
+        if self.mode != Mode.FAILSAFE:
+            self._emit(t_s, "critical", f"FAILSAFE: {reason}")
+        self.mode = Mode.FAILSAFE
+        self.failsafe_reason = reason
+        self.pending = None
+
+    def _perform_switch(self, t_s: float, target: Mode, y: float) -> None:
+        ctrl = self._controllers.get(target)
+        u = self.last_command_m
+        if isinstance(ctrl, PID):
+            ctrl.reset(u0=u, y0=y)
+        elif isinstance(ctrl, ScheduledRS):
+            ctrl.ctrl.reset(y0=y, u0=u)
+        self._emit(t_s, "info", f"mode {self.mode.name} -> {target.name}")
+        self.mode = target
+        if target != Mode.FAILSAFE:
+            self.failsafe_reason = ""
+
+    def tick(self, t_s: float, sample: PitchState | None) -> TickResult:
+        """One control period at time ``t_s`` with the newest sample (None: none arrived)."""
+        if sample is not None and math.isfinite(sample.pitch_rad):
+            self.last_sample_t_s = t_s
+            self.last_pitch_rad = sample.pitch_rad
+        switched = False
+        # failsafe triggers, checked before any control
+        if self.mode != Mode.FAILSAFE:
+            if not self.sensor_fresh(t_s):
+                self._enter_failsafe(t_s, "pitch sensor stale")
+            elif self.cfg.failsafe_on_board_fault and self._board_fault():
+                self._enter_failsafe(t_s, f"board {self._board_fault()}")
+        if self.pending is not None and (self.pending == Mode.FAILSAFE or self.sensor_fresh(t_s)):
+            self._perform_switch(t_s, self.pending, self.last_pitch_rad)
+            self.pending = None
+            switched = True
+        safe = self.setup.params.slider.safe_position_m
+        if self.mode == Mode.FAILSAFE:
+            u = safe
+        else:
+            ctrl = self._controllers[self.mode]
+            try:
+                u = ctrl.step(self.reference_rad, self.last_pitch_rad)
+            except (ValueError, DesignError) as exc:
+                self._enter_failsafe(t_s, f"controller: {exc}")
+                u = safe
+            if isinstance(ctrl, ScheduledRS) and ctrl.status.fault:
+                self._enter_failsafe(t_s, f"redesign failed: {ctrl.status.fault}")
+                u = safe
+        self.last_command_m = u
+        return TickResult(
+            command_m=u, mode=self.mode, failsafe_reason=self.failsafe_reason, switched=switched
+        )
+
+    def estimate(self) -> tuple[float, float] | None:
+        """(frequency Hz, amplitude rad) of the adaptive estimator, if it has one."""
+        ctrl = self._controllers[Mode.ADAPTIVE_RS]
+        assert isinstance(ctrl, ScheduledRS)
+        est = ctrl.ctrl.estimator
+        if not est.valid:
+            return None
+        e = est.estimate()
+        return e.freq_hz, e.amplitude
+
+    def designed_tone_w(self) -> float:
+        return tone_w(self.cfg.rs_disturbance_hz, self.setup.ts_s)

@@ -1,0 +1,114 @@
+"""Modes, bumpless switches, refusals and the latched failsafe, on simulated time."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hil.sim import LoopSetup
+from hil.supervisor import Mode, Supervisor
+from plant_sim.board import BoardConfig, BoardCore
+from plant_sim.glider import GliderParams
+from protocols.codec import SliderSetpoint
+
+TS = 1.0
+
+
+class Rig:
+    """Board core + supervisor, stepped together on simulated time (no bus)."""
+
+    def __init__(self) -> None:
+        params = GliderParams()
+        self.core = BoardCore(params, BoardConfig(period_s=TS, watchdog_s=2.5 * TS))
+        self.core.disturbance = lambda t: math.radians(0.5) * math.cos(2 * math.pi * 0.05 * t)
+        self.sup = Supervisor(LoopSetup(params, TS, math.radians(-17.0)))
+        self.t = 0.0
+        self.u: list[float] = []
+        self.modes: list[Mode] = []
+        self.link_down = False  # frames from the board lost (no flags, nothing)
+
+    def run(self, n: int) -> None:
+        for _ in range(n):
+            sample = self.core.sample()
+            if self.link_down:
+                sample = None
+            else:
+                self.sup.on_status(self.core.status())
+            res = self.sup.tick(self.t, sample)
+            self.u.append(res.command_m)
+            self.modes.append(res.mode)
+            self.core.on_setpoint(SliderSetpoint(res.command_m, self.core.seq, int(res.mode)))
+            self.core.advance(TS)
+            self.t += TS
+
+
+def test_starts_in_failsafe_and_switches_at_a_tick_boundary() -> None:
+    rig = Rig()
+    rig.run(5)
+    assert set(rig.modes) == {Mode.FAILSAFE}
+    assert rig.u[-1] == rig.sup.setup.params.slider.safe_position_m
+    ok, why = rig.sup.request_mode(int(Mode.PID), rig.t)
+    assert ok, why
+    assert rig.sup.mode == Mode.FAILSAFE  # not before the tick
+    rig.run(1)
+    assert rig.modes[-1] == Mode.PID
+
+
+def _max_normal_step(u: list[float]) -> float:
+    return float(np.max(np.abs(np.diff(u)))) if len(u) > 1 else 0.0
+
+
+def test_pid_to_adaptive_switch_is_bumpless() -> None:
+    rig = Rig()
+    rig.run(2)
+    assert rig.sup.request_mode(int(Mode.PID), rig.t)[0]
+    rig.run(300)
+    steady = rig.u[-100:]
+    rig.sup.request_mode(int(Mode.ADAPTIVE_RS), rig.t)
+    rig.run(1)
+    jump = abs(rig.u[-1] - rig.u[-2])
+    assert rig.modes[-1] == Mode.ADAPTIVE_RS
+    # the command at the switch moves no more than a normal control step would
+    assert jump <= max(_max_normal_step(steady), 1e-6) * 1.5
+    rig.run(400)
+    # and the adaptive loop then rejects the tone the PID could not
+    pitch_err = [abs(h - math.radians(-17.0)) for h in list(rig.core.history)[-30:]]
+    assert max(pitch_err) < math.radians(0.05)
+
+
+def test_stale_sensor_refuses_a_switch_and_triggers_a_latched_failsafe() -> None:
+    rig = Rig()
+    assert not rig.sup.request_mode(int(Mode.RS), rig.t)[0]  # no sample yet: stale
+    rig.run(2)
+    assert rig.sup.request_mode(int(Mode.RS), rig.t)[0]
+    rig.run(20)
+    assert rig.modes[-1] == Mode.RS
+    rig.link_down = True
+    rig.run(5)
+    assert rig.modes[-1] == Mode.FAILSAFE
+    assert "stale" in rig.sup.failsafe_reason
+    ok, why = rig.sup.request_mode(int(Mode.PID), rig.t)
+    assert not ok and "stale" in why
+    rig.link_down = False
+    rig.run(10)
+    assert rig.modes[-1] == Mode.FAILSAFE  # latched: the sensor is back, the mode is not
+    ok, _ = rig.sup.request_mode(int(Mode.PID), rig.t)
+    rig.run(1)
+    assert ok and rig.modes[-1] == Mode.PID
+    texts = [e.text for e in rig.sup.events]
+    assert any(t.startswith("FAILSAFE") for t in texts)
+
+
+def test_board_fault_triggers_failsafe_and_unknown_mode_is_refused() -> None:
+    rig = Rig()
+    rig.run(2)
+    assert rig.sup.request_mode(int(Mode.ADAPTIVE_RS), rig.t)[0]
+    rig.run(10)
+    rig.core.set_fault("slider_stuck", True)
+    rig.run(2)
+    assert rig.modes[-1] == Mode.FAILSAFE and "slider_fault" in rig.sup.failsafe_reason
+    ok, why = rig.sup.request_mode(int(Mode.PID), rig.t)
+    assert not ok and "board fault" in why
+    ok, why = rig.sup.request_mode(7, rig.t)
+    assert not ok and "unknown mode" in why
