@@ -282,9 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE")
     b.set_defaults(func=cmd_bench)
 
-    from hil import plantcmd
+    from hil import gcs, plantcmd, runcmd
 
     plantcmd.add_parsers(sub)
+    runcmd.add_parsers(sub)
+    gcs.add_parser(sub)
     return ap
 
 

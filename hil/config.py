@@ -15,6 +15,7 @@ from typing import Any
 
 from controller.design import PoleSpec
 from controller.poly import DesignError
+from hil.supervisor import SupervisorConfig, SupervisorError
 from plant_sim.glider import GliderParams, ModelError, SliderLimits
 
 
@@ -46,6 +47,62 @@ class DesignConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class LoopConfig:
+    """The onboard loop (``hil run``)."""
+
+    period_s: float = 0.1
+    clock: str = "realtime"
+    realtime_priority: int | None = None
+    initial_mode: str = "FAILSAFE"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period_s) and self.period_s > 0):
+            raise ConfigError("loop.period_s must be a positive number of seconds")
+        if self.clock not in ("realtime", "lockstep"):
+            raise ConfigError("loop.clock must be 'realtime' or 'lockstep'")
+        if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
+            raise ConfigError("loop.realtime_priority must lie in 1..99")
+        if self.initial_mode not in ("FAILSAFE", "PID", "RS", "ADAPTIVE_RS"):
+            raise ConfigError("loop.initial_mode must be FAILSAFE, PID, RS or ADAPTIVE_RS")
+
+
+@dataclass(frozen=True, slots=True)
+class MavlinkConfig:
+    """The ground-station link."""
+
+    url: str = "udpout:127.0.0.1:14550"
+    system_id: int = 1
+    component_id: int = 1
+    key_file: str | None = None
+    tlog: str | None = None
+    attitude_rate_hz: float = 10.0
+
+    def __post_init__(self) -> None:
+        from hil.mav import MavError, parse_url
+
+        try:
+            parse_url(self.url)
+        except MavError as exc:
+            raise ConfigError(f"mavlink.url: {exc}") from exc
+        if not 1 <= self.system_id <= 255 or not 0 <= self.component_id <= 255:
+            raise ConfigError("mavlink.system_id must be 1..255 and mavlink.component_id 0..255")
+        if not 0 < self.attitude_rate_hz <= 50:
+            raise ConfigError("mavlink.attitude_rate_hz must lie in (0, 50]")
+
+
+@dataclass(frozen=True, slots=True)
+class RecordConfig:
+    """Rerun recording: ``rrd`` (save to ``path``), ``spawn``, ``serve`` or ``none``."""
+
+    sink: str = "none"
+    path: str = "runs/recording.rrd"
+
+    def __post_init__(self) -> None:
+        if self.sink not in ("none", "rrd", "spawn", "serve"):
+            raise ConfigError("record.sink must be none, rrd, spawn or serve")
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     """The whole file."""
 
@@ -53,6 +110,10 @@ class Config:
     poles: PoleSpec = field(default_factory=PoleSpec)
     glider: GliderParams = field(default_factory=GliderParams)
     can: dict[str, Any] = field(default_factory=dict)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
 
 
 def _build(cls: Any, table: dict[str, Any], section: str) -> Any:
@@ -64,7 +125,7 @@ def _build(cls: Any, table: dict[str, Any], section: str) -> Any:
             raise ConfigError(f"{section}.{key} is not a known setting")
     try:
         return cls(**table)
-    except (ConfigError, ModelError, DesignError, ValueError, TypeError) as exc:
+    except (ConfigError, ModelError, DesignError, SupervisorError, ValueError, TypeError) as exc:
         msg = str(exc)
         raise ConfigError(msg if section in msg else f"{section}: {msg}") from exc
 
@@ -79,7 +140,7 @@ def load(path: str | Path | None) -> Config:
         raise ConfigError(f"configuration file not found: {path}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    known = {"design", "poles", "glider", "can"}
+    known = {"design", "poles", "glider", "can", "loop", "mavlink", "supervisor", "record"}
     for key in data:
         if key not in known:
             raise ConfigError(f"[{key}] is not a known section")
@@ -91,4 +152,13 @@ def load(path: str | Path | None) -> Config:
     can_table = data.get("can", {})
     if not isinstance(can_table, dict) or (can_table and "interface" not in can_table):
         raise ConfigError("[can] must be a table with at least can.interface")
-    return Config(design=design, poles=poles, glider=glider, can=dict(can_table))
+    return Config(
+        design=design,
+        poles=poles,
+        glider=glider,
+        can=dict(can_table),
+        loop=_build(LoopConfig, data.get("loop", {}), "loop"),
+        mavlink=_build(MavlinkConfig, data.get("mavlink", {}), "mavlink"),
+        supervisor=_build(SupervisorConfig, data.get("supervisor", {}), "supervisor"),
+        record=_build(RecordConfig, data.get("record", {}), "record"),
+    )

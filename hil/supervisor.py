@@ -12,6 +12,7 @@ switch moves no more than one normal control step.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -96,6 +97,7 @@ class Supervisor:
     last_pitch_rad: float = math.nan
     last_status: SliderStatus | None = None
     pending: Mode | None = None
+    auto_mode: Mode | None = None  # entered by itself at the first fresh sample after start-up
     on_event: Callable[[Event], None] | None = None
     _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
 
@@ -191,6 +193,9 @@ class Supervisor:
             self.last_sample_t_s = t_s
             self.last_pitch_rad = sample.pitch_rad
         switched = False
+        if self.auto_mode is not None and sample is not None:
+            self.request_mode(int(self.auto_mode), t_s)
+            self.auto_mode = None
         # failsafe triggers, checked before any control
         if self.mode != Mode.FAILSAFE:
             if not self.sensor_fresh(t_s):
@@ -231,3 +236,34 @@ class Supervisor:
 
     def designed_tone_w(self) -> float:
         return tone_w(self.cfg.rs_disturbance_hz, self.setup.ts_s)
+
+    # --- tunables (the ground station's parameters); all bumpless
+    def set_stale_periods(self, n: float) -> None:
+        self.cfg = dataclasses.replace(self.cfg, stale_periods=n)
+
+    def _pid(self) -> PID:
+        pid = self._controllers[Mode.PID]
+        assert isinstance(pid, PID)
+        return pid
+
+    def pid_gain(self, name: str) -> float:
+        return float(getattr(self._pid().gains, _PID_FIELDS[name]))
+
+    def set_pid_gain(self, name: str, value: float) -> None:
+        pid = self._pid()
+        pid.gains = dataclasses.replace(pid.gains, **{_PID_FIELDS[name]: value})
+
+    def _adaptive(self) -> AdaptiveRS:
+        ctrl = self._controllers[Mode.ADAPTIVE_RS]
+        assert isinstance(ctrl, ScheduledRS)
+        return ctrl.ctrl
+
+    def rls_lambda(self) -> float:
+        return self._adaptive().estimator.cfg.lam
+
+    def set_rls_lambda(self, lam: float) -> None:
+        est = self._adaptive().estimator
+        est.cfg = dataclasses.replace(est.cfg, lam=lam)
+
+
+_PID_FIELDS = {"PID_KP": "kp", "PID_KI": "ki", "PID_KD": "kd"}

@@ -1,0 +1,257 @@
+"""The onboard real-time loop: CAN in, supervisor, CAN out, against absolute deadlines.
+
+Each PITCH_STATE is answered as soon as it arrives (the setpoint echoes its
+sequence number and the measured latency). Ticks are scheduled on an absolute
+grid ``t0 + k * period`` from ``time.monotonic_ns()``; a sample that does not
+come by its tick's deadline makes a tick without a sample (staleness counts
+toward the failsafe); a wake-up later than a whole period counts the missed
+ticks and skips them instead of bursting. The MAVLink link and the recorder
+run off this path (the link in its own thread, the recorder from a queue).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import dataclasses
+import gc
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from hil.canlink import ControllerLink
+from hil.groundlink import GroundLink, Param, ParamStore, Telemetry
+from hil.supervisor import Event, Mode, Supervisor
+from protocols.codec import FAULTS, FaultInject, Sender
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def _setter(fn: Callable[[str, float], None], name: str) -> Callable[[float], None]:
+    return lambda v: fn(name, v)
+
+
+@dataclass(slots=True)
+class LoopStats:
+    ticks: int = 0
+    samples: int = 0
+    missed_ticks: int = 0
+    overruns: int = 0
+    lateness_us: list[float] = field(default_factory=list)
+    latency_us: list[float] = field(default_factory=list)
+    realtime: str = "not requested"
+
+
+def try_realtime(priority: int) -> str:
+    """SCHED_FIFO, locked memory, frozen GC where permitted; says what it got."""
+    got = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        got.append(f"SCHED_FIFO {priority}")
+    except (PermissionError, OSError, AttributeError) as exc:
+        got.append(f"no SCHED_FIFO ({exc.__class__.__name__})")
+    libc_name = ctypes.util.find_library("c")
+    if libc_name:
+        libc = ctypes.CDLL(libc_name, use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            got.append("memory locked")
+        else:
+            got.append(f"no mlockall (errno {ctypes.get_errno()})")
+    gc.collect()
+    gc.freeze()
+    got.append("gc frozen")
+    return ", ".join(got)
+
+
+class ControlLoop:
+    """Composes the CAN link, the supervisor, and (optionally) the ground link."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        supervisor: Supervisor,
+        *,
+        clock: str = "realtime",
+        ground: Callable[[ControlLoop], GroundLink] | None = None,
+        on_tick: Callable[[float, object, object], None] | None = None,
+    ) -> None:
+        if clock not in ("realtime", "lockstep"):
+            raise ValueError("loop.clock must be 'realtime' or 'lockstep'")
+        self.bus = bus
+        self.sup = supervisor
+        self.clock = clock
+        self.link = ControllerLink(bus)
+        self.stats = LoopStats()
+        self.lock = threading.Lock()
+        self.stop_requested = False
+        self.t_s = 0.0
+        self._t0_ns = time.monotonic_ns()
+        self.telemetry = Telemetry()
+        self.on_tick = on_tick
+        self.tool = Sender()
+        self.params = self._params()
+        self.ground = ground(self) if ground is not None else None
+        self._ground_thread: threading.Thread | None = None
+        supervisor.on_event = self._event
+
+    # --- shared with the ground link (under the lock)
+    def request_mode(self, mode: int) -> tuple[bool, str]:
+        with self.lock:
+            return self.sup.request_mode(mode, self.t_s)
+
+    def _event(self, ev: Event) -> None:
+        if self.ground is not None:
+            self.ground.statustext(ev.severity, ev.text)
+
+    def snapshot(self) -> Telemetry:
+        with self.lock:
+            return dataclasses.replace(self.telemetry)
+
+    def inject_fault(self, code: float) -> None:
+        """SIM_FAULT: ask the simulated board for fault ``code`` (0 clears every fault)."""
+        c = int(code)
+        targets = range(1, len(FAULTS) + 1) if c == 0 else [c]
+        for f in targets:
+            arb, data = self.tool.encode(FaultInject(fault=f, enable=c != 0))
+            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+
+    def _params(self) -> ParamStore:
+        sup = self.sup
+        store = ParamStore()
+        store.add(
+            Param(
+                "PITCH_REF_DEG",
+                math.degrees(sup.reference_rad),
+                -45.0,
+                45.0,
+                lambda v: sup.set_reference(math.radians(v)),
+                "pitch reference",
+            )
+        )
+        store.add(
+            Param(
+                "STALE_PERIODS",
+                sup.cfg.stale_periods,
+                1.0,
+                100.0,
+                lambda v: sup.set_stale_periods(v),
+                "pitch older than this many periods is stale",
+            )
+        )
+        store.add(
+            Param("SIM_FAULT", 0.0, 0.0, float(len(FAULTS)), self.inject_fault, "simulator fault")
+        )
+        for name in ("PID_KP", "PID_KI", "PID_KD"):
+            store.add(Param(name, sup.pid_gain(name), -1.0, 0.0, _setter(sup.set_pid_gain, name)))
+        store.add(
+            Param(
+                "RLS_LAMBDA",
+                sup.rls_lambda(),
+                0.9,
+                1.0,
+                lambda v: sup.set_rls_lambda(v),
+                "forgetting",
+            )
+        )
+        return store
+
+    # --- the loop
+    def _tick(self, sample: object | None, arrival_ns: int) -> None:
+        from protocols.codec import PitchState
+
+        ps = sample if isinstance(sample, PitchState) else None
+        with self.lock:
+            if self.link.last_status is not None:
+                self.sup.on_status(self.link.last_status)
+            res = self.sup.tick(self.t_s, ps)
+            tm = self.telemetry
+            tm.mode = int(res.mode)
+            tm.failsafe = res.mode == Mode.FAILSAFE
+            tm.boot_ms = int((time.monotonic_ns() - self._t0_ns) / 1e6)
+            if ps is not None:
+                tm.pitch_rad, tm.pitch_rate_rad_s = ps.pitch_rad, ps.rate_rad_s
+            tm.reference_rad = self.sup.reference_rad
+            tm.command_m = res.command_m
+            est = self.sup.estimate()
+            tm.f_est_hz, tm.a_est_deg = (
+                (est[0], math.degrees(est[1])) if est else (math.nan, math.nan)
+            )
+        seq = ps.seq if ps is not None else 0
+        self.link.mode = int(res.mode)
+        self.link.send_setpoint(min(max(res.command_m, -0.065), 0.065), seq, arrival_ns)
+        self.stats.latency_us.append(self.link.stats.latencies_us[-1])
+        self.stats.ticks += 1
+        if ps is not None:
+            self.stats.samples += 1
+        if self.on_tick is not None:
+            self.on_tick(self.t_s, ps, res)
+
+    def _ground_loop(self) -> None:
+        assert self.ground is not None
+        while not self.stop_requested:
+            self.ground.service(time.monotonic())
+            self.ground.link.readable(0.02)
+
+    def start_ground(self) -> None:
+        if self.ground is not None and self._ground_thread is None:
+            self._ground_thread = threading.Thread(
+                target=self._ground_loop, daemon=True, name="mavlink"
+            )
+            self._ground_thread.start()
+
+    def run(self, *, ticks: int | None = None, duration_s: float | None = None) -> LoopStats:
+        """Run until ``ticks`` ticks, ``duration_s`` of loop time, or :attr:`stop_requested`."""
+        self.start_ground()
+        period = self.sup.setup.ts_s
+        period_ns = int(period * 1e9)
+        next_due = time.monotonic_ns() + period_ns
+        start_ticks = self.stats.ticks
+        try:
+            while not self.stop_requested:
+                if ticks is not None and self.stats.ticks - start_ticks >= ticks:
+                    break
+                if duration_s is not None and self.t_s >= duration_s - 1e-9:
+                    break
+                if self.clock == "lockstep":
+                    got = self.link.receive_sample(timeout_s=max(0.5, 3 * period))
+                    if got is None:
+                        self._tick(None, time.monotonic_ns())
+                    else:
+                        self._tick(got[0], got[1])
+                    self.t_s += period
+                    continue
+                # real time: wait for the sample of this tick until its deadline
+                deadline = next_due + period_ns // 2
+                got = self.link.receive_sample(
+                    timeout_s=max(0.0, (deadline - time.monotonic_ns()) / 1e9)
+                )
+                woke = time.monotonic_ns()
+                if got is None:
+                    self.stats.lateness_us.append(max(0.0, (woke - deadline) / 1e3))
+                    self._tick(None, woke)
+                else:
+                    self._tick(got[0], got[1])
+                done = time.monotonic_ns()
+                if done - woke > period_ns:
+                    self.stats.overruns += 1
+                next_due += period_ns
+                if done > next_due + period_ns:  # woke a whole period late: skip, do not burst
+                    missed = (done - next_due) // period_ns
+                    self.stats.missed_ticks += int(missed)
+                    next_due += missed * period_ns
+                self.t_s = (next_due - period_ns - self._t0_ns) / 1e9
+        except KeyboardInterrupt:
+            self.stop_requested = True
+        return self.stats
+
+    def shutdown(self) -> None:
+        """Stop the loop and the ground link's thread."""
+        self.stop_requested = True
+        if self._ground_thread is not None:
+            self._ground_thread.join(timeout=2.0)
+            self._ground_thread = None

@@ -1,0 +1,166 @@
+"""``hil run --config FILE`` (the onboard process) and ``hil demo`` (everything in one command)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.config import Config, ConfigError, load
+from hil.groundlink import GroundLink
+from hil.loop import ControlLoop, try_realtime
+from hil.mav import MavError, MavLink, load_key
+from hil.plantcmd import add_bus_arguments, open_bus
+from hil.record import Recorder
+from hil.sim import LoopSetup
+from hil.supervisor import MODE_BY_NAME, Mode, Supervisor
+
+
+def build_loop(
+    cfg: Config,
+    bus: can.BusABC,
+    *,
+    recorder: Recorder | None = None,
+    mav_url: str | None = None,
+    tlog: str | None = None,
+    on_tick: Callable[[float, Any, Any], None] | None = None,
+) -> ControlLoop:
+    """The onboard composition: supervisor, CAN link, ground link, recorder."""
+    theta0 = math.radians(cfg.design.theta_trim_deg)
+    setup = LoopSetup(cfg.glider, cfg.loop.period_s, theta0, poles=cfg.poles)
+    sup = Supervisor(setup, cfg.supervisor)
+    try:
+        key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
+    except (OSError, MavError) as exc:
+        raise ConfigError(f"mavlink.key_file: {exc}") from exc
+    url = mav_url or cfg.mavlink.url
+
+    def ground(loop: ControlLoop) -> GroundLink:
+        link = MavLink(
+            url,
+            system_id=cfg.mavlink.system_id,
+            component_id=cfg.mavlink.component_id,
+            key=key,
+            tlog=tlog or cfg.mavlink.tlog,
+        )
+        return GroundLink(
+            link,
+            request_mode=loop.request_mode,
+            params=loop.params,
+            telemetry=loop.snapshot,
+            attitude_rate_hz=cfg.mavlink.attitude_rate_hz,
+        )
+
+    def tick_hook(t_s: float, ps: Any, res: Any) -> None:
+        if recorder is not None:
+            tm = loop.telemetry
+            recorder.tick(
+                t_s,
+                tm.pitch_rad,
+                tm.reference_rad,
+                res.command_m,
+                int(res.mode),
+                tm.f_est_hz,
+                tm.a_est_deg,
+            )
+        if on_tick is not None:
+            on_tick(t_s, ps, res)
+
+    loop = ControlLoop(bus, sup, clock=cfg.loop.clock, ground=ground, on_tick=tick_hook)
+    if recorder is not None:
+        prev = sup.on_event
+
+        def _event(ev: Any) -> None:
+            recorder.event(ev.t_s, ev.text, "WARN" if ev.severity != "info" else "INFO")
+            if prev is not None:
+                prev(ev)
+
+        sup.on_event = _event
+    initial = MODE_BY_NAME[cfg.loop.initial_mode]
+    if initial != Mode.FAILSAFE:
+        sup.auto_mode = initial
+    return loop
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = load(args.config)
+    bus = open_bus(args, cfg.can)
+    recorder = None
+    if cfg.record.sink != "none":
+        recorder = Recorder(cfg.record.sink, cfg.record.path)
+    loop = build_loop(cfg, bus, recorder=recorder)
+    if cfg.loop.realtime_priority is not None:
+        loop.stats.realtime = try_realtime(cfg.loop.realtime_priority)
+    print(
+        f"hil run: {cfg.loop.clock} loop at {1 / cfg.loop.period_s:g} Hz;"
+        f" real time: {loop.stats.realtime}"
+    )
+
+    def _stop(*_: Any) -> None:
+        loop.stop_requested = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    try:
+        stats = loop.run(duration_s=args.duration_s)
+    finally:
+        loop.shutdown()
+        bus.shutdown()
+        if loop.ground is not None:
+            loop.ground.link.close()
+        if recorder is not None:
+            recorder.close()
+    lat = np.asarray(stats.latency_us or [0.0])
+    summary = {
+        "ticks": stats.ticks,
+        "samples": stats.samples,
+        "missed_ticks": stats.missed_ticks,
+        "overruns": stats.overruns,
+        "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+        "mode": loop.sup.mode.name,
+        "can_drops": dict(loop.link.decoder.drops),
+        "mavlink_drops": dict(loop.ground.link.drops) if loop.ground else {},
+        "realtime": stats.realtime,
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+def add_parsers(sub: Any) -> None:
+    r = sub.add_parser("run", help="the onboard controller process")
+    r.add_argument("--config", metavar="FILE")
+    add_bus_arguments(r)
+    r.add_argument(
+        "--duration-s", type=float, default=None, help="stop after this long (default: never)"
+    )
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser(
+        "demo", help="board + controller + ground station: the paper's Case 2, switched live"
+    )
+    d.add_argument(
+        "--out", metavar="DIR", default=None, help="run folder (default runs/demo-<time>)"
+    )
+    d.add_argument("--duration-s", type=float, default=4000.0)
+    d.add_argument(
+        "--switch-at-s", type=float, default=2000.0, help="PID -> ADAPTIVE_RS at this time"
+    )
+    d.add_argument("--config", metavar="FILE")
+    d.set_defaults(func=cmd_demo_entry)
+
+
+def cmd_demo_entry(args: argparse.Namespace) -> int:
+    from hil.demo import run_demo
+
+    out = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    return run_demo(
+        out, duration_s=args.duration_s, switch_at_s=args.switch_at_s, config=args.config
+    )
