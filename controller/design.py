@@ -43,6 +43,7 @@ from controller.poly import (
     evaluate,
     from_roots,
     integrator,
+    is_schur_stable,
     mul,
     residual,
     roots,
@@ -190,7 +191,7 @@ def central_design(
     ``Hr = 1 + q^-1`` opens the loop at the Nyquist frequency (a robustness
     fixed part, Landau & Zito Sec. 3.6) and needs one more closed-loop pole.
     """
-    if np.any(np.abs(roots(p0)) >= 1.0):
+    if not is_schur_stable(p0):
         raise DesignError("the requested closed-loop poles are not all inside the unit circle")
     s0, r0 = bezout(plant.a, plant.b, p0, d=plant.d, hs=integrator(), hr=hr)
     scale = 1.0 + float(np.max(np.abs(p0)))

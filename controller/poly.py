@@ -209,6 +209,25 @@ def bezout(
     return mul(hs, s_prime), mul(hr, r_prime)
 
 
+def is_schur_stable(p: ArrayLike) -> bool:
+    """True when every root in z of P(q^-1) lies strictly inside the unit circle.
+
+    The Schur-Cohn recursion on the coefficients (reflection coefficients all
+    below 1 in magnitude): it decides stability without finding roots, which a
+    cluster of repeated poles makes inaccurate.
+    """
+    a = trim_zeros(p)
+    if a[0] == 0:
+        return False
+    a = a / a[0]
+    while a.size > 1:
+        k = a[-1]
+        if not abs(k) < 1.0:
+            return False
+        a = (a - k * a[::-1])[:-1] / (1.0 - k * k)
+    return True
+
+
 def residual(a: ArrayLike, b: ArrayLike, s: ArrayLike, r: ArrayLike, p: ArrayLike, d: int) -> float:
     """max |coeffs(A S + q^-d B R - P)|: how exactly a design meets its poles."""
     return float(np.max(np.abs(sub(add(mul(a, s), mul(delay(d), b, r)), p))))

@@ -196,3 +196,72 @@ def bench_can(*, runs: int = 5, cycles: int = 2000, udp_runs: int = 3) -> dict[s
     out["udp_multicast_cycles_per_s"] = float(np.median([u.get("cycles_per_s", 0.0) for u in udp]))
     out["udp_multicast_runs"] = udp
     return out
+
+
+def _loop_run(rate_hz: float, seconds: float) -> dict[str, Any]:
+    """The onboard loop in real time against the board simulator (a thread, virtual bus)."""
+    import dataclasses
+    import threading
+
+    import can
+
+    from hil.canlink import unique_virtual_channel
+    from hil.config import load
+    from hil.loop import try_realtime
+    from hil.runcmd import build_loop
+    from hil.supervisor import Mode
+    from plant_sim.board import BoardCore, BoardNode
+
+    period = 1.0 / rate_hz
+    cfg = load(None)
+    cfg = dataclasses.replace(
+        cfg, loop=dataclasses.replace(cfg.loop, clock="realtime", period_s=period)
+    )
+    ch = unique_virtual_channel("bench-loop")
+    bb = can.Bus(interface="virtual", channel=ch)
+    cb = can.Bus(interface="virtual", channel=ch)
+    core = BoardCore(cfg.glider, BoardConfig(period_s=period, watchdog_s=max(0.5, 3 * period)))
+    node = BoardNode(bb, core, clock="realtime")
+    stop = threading.Event()
+    board = threading.Thread(target=lambda: node.run(duration_s=1e9, stop=stop.is_set), daemon=True)
+    loop = build_loop(cfg, cb, mav_url="udpout:127.0.0.1:9")  # discard port on loopback
+    loop.sup.auto_mode = Mode.ADAPTIVE_RS
+    rt = try_realtime(10)
+    board.start()
+    try:
+        stats = loop.run(duration_s=seconds)
+    finally:
+        stop.set()
+        board.join(timeout=5)
+        loop.shutdown()
+        if loop.ground is not None:
+            loop.ground.link.close()
+        bb.shutdown()
+        cb.shutdown()
+    transit = np.asarray(loop.link.stats.transit_us or [0.0])
+    lat = np.asarray(stats.latency_us or [0.0])
+    return {
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "ticks": stats.ticks,
+        "samples": stats.samples,
+        "lateness_us": {
+            "median": float(np.median(transit)),
+            "p99": float(np.percentile(transit, 99)),
+            "max": float(np.max(transit)),
+        },
+        "missed_deadlines": stats.missed_ticks + (stats.ticks - stats.samples),
+        "overruns": stats.overruns,
+        "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+        "realtime": rt,
+    }
+
+
+def bench_loop(
+    *, seconds: float = 60.0, rates: tuple[float, ...] = (10.0, 100.0)
+) -> list[dict[str, Any]]:
+    """Wake-up lateness (sample sent -> loop awake), missed deadlines and the latency from a
+    pitch frame's arrival to the answering setpoint's transmission, per loop rate."""
+    if seconds < 1.0:
+        raise ValueError("the loop bench needs at least 1 s a rate")
+    return [_loop_run(r, seconds) for r in rates]

@@ -36,6 +36,7 @@ class LinkStats:
     samples: int = 0
     setpoints: int = 0
     missed_samples: int = 0  # gaps in the PITCH_STATE sequence numbers
+    transit_us: list[float] = field(default_factory=list)  # sender's timestamp to our wake-up
     latencies_us: list[float] = field(default_factory=list)
 
 
@@ -62,6 +63,8 @@ class ControllerLink:
             if msg is None:
                 return None
             t_ns = time.monotonic_ns()
+            if msg.timestamp:
+                self.stats.transit_us.append((time.time() - msg.timestamp) * 1e6)
             frame = self.decoder.decode(
                 msg.arbitration_id,
                 msg.data,

@@ -212,7 +212,28 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from hil.bench import bench_can, bench_controller
+    from hil.bench import bench_can, bench_controller, bench_loop
+
+    if args.what == "loop":
+        rows = bench_loop(seconds=args.seconds)
+        tab = Table(title=f"onboard loop in real time, {args.seconds:g} s a rate")
+        for col in ("rate", "lateness med/p99/max (us)", "missed", "latency med/p99 (us)"):
+            tab.add_column(col, justify="right")
+        for r in rows:
+            la, lt = r["lateness_us"], r["latency_us"]
+            tab.add_row(
+                f"{r['rate_hz']:g} Hz",
+                f"{la['median']:.0f} / {la['p99']:.0f} / {la['max']:.0f}",
+                str(r["missed_deadlines"]),
+                f"{lt['median']:.0f} / {lt['p99']:.0f}",
+            )
+        console.print(tab)
+        console.print(
+            f"real-time: {rows[0]['realtime']}; target at 100 Hz: p99 latency < 1000 us, 0 missed"
+        )
+        if args.json:
+            _write_json(args.json, rows)
+        return 0
 
     if args.what == "can":
         res = bench_can()
@@ -277,7 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_design)
 
     b = sub.add_parser("bench", help="benchmarks that print numbers")
-    b.add_argument("what", choices=["controller", "can"])
+    b.add_argument("what", choices=["controller", "can", "loop"])
+    b.add_argument("--seconds", type=float, default=60.0, help="loop bench: seconds a rate")
     b.add_argument("--samples", type=int, default=20000)
     b.add_argument("--json", metavar="FILE")
     b.set_defaults(func=cmd_bench)

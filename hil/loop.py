@@ -207,6 +207,8 @@ class ControlLoop:
     def run(self, *, ticks: int | None = None, duration_s: float | None = None) -> LoopStats:
         """Run until ``ticks`` ticks, ``duration_s`` of loop time, or :attr:`stop_requested`."""
         self.start_ground()
+        if self.stats.ticks == 0:
+            self._t0_ns = time.monotonic_ns()
         period = self.sup.setup.ts_s
         period_ns = int(period * 1e9)
         next_due = time.monotonic_ns() + period_ns

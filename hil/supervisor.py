@@ -100,6 +100,7 @@ class Supervisor:
     auto_mode: Mode | None = None  # entered by itself at the first fresh sample after start-up
     on_event: Callable[[Event], None] | None = None
     _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
+    design_errors: dict[Mode, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         x0 = self.setup.x0()
@@ -107,11 +108,22 @@ class Supervisor:
         self._build()
 
     def _build(self) -> None:
-        self._controllers = {
-            Mode.PID: make_pid(self.setup),
-            Mode.RS: make_rs(self.setup, freq_hz=self.cfg.rs_disturbance_hz, adaptive=False),
-            Mode.ADAPTIVE_RS: make_rs(self.setup, freq_hz=None, adaptive=True),
+        """Every controller that can be designed at this period; a mode whose design
+        fails is left out, and a request for it is refused with the reason."""
+        makers: dict[Mode, Callable[[], ScheduledRS | PID]] = {
+            Mode.PID: lambda: make_pid(self.setup),
+            Mode.RS: lambda: make_rs(
+                self.setup, freq_hz=self.cfg.rs_disturbance_hz, adaptive=False
+            ),
+            Mode.ADAPTIVE_RS: lambda: make_rs(self.setup, freq_hz=None, adaptive=True),
         }
+        self._controllers = {}
+        self.design_errors: dict[Mode, str] = {}
+        for mode, make in makers.items():
+            try:
+                self._controllers[mode] = make()
+            except DesignError as exc:
+                self.design_errors[mode] = str(exc)
 
     # --- the operator's side
     def _emit(self, t_s: float, severity: str, text: str) -> None:
@@ -140,7 +152,11 @@ class Supervisor:
             why = f"refused: board fault ({self._board_fault()})"
             self._emit(t_s, "warning", f"{m.name} {why}")
             return False, why
-        ctrl = self._controllers[m]
+        ctrl = self._controllers.get(m)
+        if ctrl is None:
+            why = f"refused: no valid design ({self.design_errors.get(m, 'unavailable')})"
+            self._emit(t_s, "warning", f"{m.name} {why}")
+            return False, why
         if isinstance(ctrl, ScheduledRS) and not self._design_valid(ctrl.ctrl):
             why = "refused: no valid RS design"
             self._emit(t_s, "warning", f"{m.name} {why}")
@@ -226,8 +242,9 @@ class Supervisor:
 
     def estimate(self) -> tuple[float, float] | None:
         """(frequency Hz, amplitude rad) of the adaptive estimator, if it has one."""
-        ctrl = self._controllers[Mode.ADAPTIVE_RS]
-        assert isinstance(ctrl, ScheduledRS)
+        ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
+        if not isinstance(ctrl, ScheduledRS):
+            return None
         est = ctrl.ctrl.estimator
         if not est.valid:
             return None
@@ -259,9 +276,12 @@ class Supervisor:
         return ctrl.ctrl
 
     def rls_lambda(self) -> float:
-        return self._adaptive().estimator.cfg.lam
+        ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
+        return ctrl.ctrl.estimator.cfg.lam if isinstance(ctrl, ScheduledRS) else 0.98
 
     def set_rls_lambda(self, lam: float) -> None:
+        if Mode.ADAPTIVE_RS not in self._controllers:
+            raise ValueError("no adaptive design at this period")
         est = self._adaptive().estimator
         est.cfg = dataclasses.replace(est.cfg, lam=lam)
 

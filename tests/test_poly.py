@@ -95,3 +95,13 @@ def test_bezout_refuses_common_factor() -> None:
 
 def test_sub_and_residual_are_consistent() -> None:
     assert residual([1, -0.5], [0, 1], [1], [0.2], sub([1, -0.5], [0, -0.2]), 0) < 1e-15
+
+
+def test_schur_stability_without_roots_even_for_clusters() -> None:
+    from controller.poly import is_schur_stable
+
+    assert is_schur_stable(from_roots([0.98] * 4 + [0.5 + 0.3j, 0.5 - 0.3j]))
+    assert is_schur_stable(from_roots([0.9995] * 3))
+    assert not is_schur_stable(from_roots([1.0001, 0.2]))
+    assert not is_schur_stable(from_roots([-1.01, 0.3]))
+    assert not is_schur_stable(from_roots([0.5, 0.99 + 0.2j, 0.99 - 0.2j]))  # |z| > 1

@@ -1,0 +1,171 @@
+"""The onboard loop with the board and a ground station, in-process, and hil demo end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import threading
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+from pymavlink import mavutil
+
+from hil.canlink import unique_virtual_channel
+from hil.cli import main
+from hil.config import load
+from hil.gcs import GroundStation
+from hil.mav import MavLink
+from hil.runcmd import build_loop
+from hil.supervisor import Mode
+from plant_sim.board import BoardConfig, BoardCore, BoardNode
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Rig:
+    """Board thread (lockstep or real time) + onboard loop + ground station on loopback."""
+
+    def __init__(self, *, clock: str = "lockstep", period_s: float = 0.1) -> None:
+        import dataclasses
+
+        cfg = load(None)
+        self.cfg = dataclasses.replace(
+            cfg, loop=dataclasses.replace(cfg.loop, clock=clock, period_s=period_s)
+        )
+        ch = unique_virtual_channel("loop")
+        self.bb = can.Bus(interface="virtual", channel=ch)
+        self.cb = can.Bus(interface="virtual", channel=ch)
+        self.core = BoardCore(self.cfg.glider, BoardConfig(period_s=period_s))
+        self.node = BoardNode(self.bb, self.core, clock=clock, lockstep_timeout_s=2.0)
+        self.gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
+        self.loop = build_loop(
+            self.cfg, self.cb, mav_url=f"udpout:127.0.0.1:{self.gcs.link.local_port}"
+        )
+        self.done = threading.Event()
+        target = self._lockstep if clock == "lockstep" else self._realtime
+        self.thread = threading.Thread(target=target, daemon=True)
+        self.thread.start()
+
+    def _lockstep(self) -> None:
+        while not self.done.is_set():
+            self.node.step_lockstep()
+
+    def _realtime(self) -> None:
+        self.node.run(duration_s=1e9, stop=self.done.is_set)
+
+    def close(self) -> None:
+        self.done.set()
+        self.node.stop_requested = True
+        self.thread.join(timeout=5)
+        self.loop.shutdown()
+        if self.loop.ground is not None:
+            self.loop.ground.link.close()
+        self.gcs.close()
+        self.bb.shutdown()
+        self.cb.shutdown()
+
+
+def test_operator_switches_mode_and_tunes_over_mavlink_while_the_loop_runs() -> None:
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=20)
+        st = rig.gcs.status(timeout_s=5.0)
+        assert st["mode"] == "FAILSAFE" and st["failsafe"]
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["mode"] = rig.gcs.set_mode(int(Mode.PID))
+            result["ref"] = rig.gcs.param_set("PITCH_REF_DEG", -10.0)
+            result["bad"] = rig.gcs.param_set("PITCH_REF_DEG", 90.0)
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=5)
+        assert result["mode"] == (True, "ACCEPTED")
+        ok, got, _ = result["ref"]  # type: ignore[misc]
+        assert ok and got == -10.0
+        ok, got, why = result["bad"]  # type: ignore[misc]
+        assert not ok and got == -10.0 and "outside" in why
+        rig.loop.run(ticks=300)
+        assert rig.loop.sup.mode == Mode.PID
+        assert abs(rig.core.x[0] - math.radians(-10.0)) < math.radians(1.0)  # the new reference
+        assert rig.loop.stats.samples >= 300
+    finally:
+        rig.close()
+
+
+def test_failsafe_on_board_fault_is_reported_and_latched() -> None:
+    rig = Rig()
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        rig.core.set_fault("slider_stuck", True)
+        rig.loop.run(ticks=5)
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        rig.core.set_fault("slider_stuck", False)
+        rig.loop.run(ticks=5)
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        texts = [e.text for e in rig.loop.sup.events]
+        assert any("FAILSAFE" in t for t in texts)
+    finally:
+        rig.close()
+
+
+def test_malformed_mavlink_flood_does_not_cost_the_realtime_loop_its_deadlines() -> None:
+    rig = Rig(clock="realtime", period_s=0.1)
+    stop = threading.Event()
+    port = rig.loop.ground.link.local_port if rig.loop.ground else 0
+
+    def flood() -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        n = 0
+        while not stop.is_set() and n < 20000:
+            s.sendto(os.urandom(200) + b"\xfd\x09" + os.urandom(30), ("127.0.0.1", port))
+            n += 1
+            if n % 50 == 0:
+                stop.wait(0.001)
+        s.close()
+
+    try:
+        rig.loop.start_ground()
+        t = threading.Thread(target=flood, daemon=True)
+        t.start()
+        stats = rig.loop.run(duration_s=3.0)
+        stop.set()
+        t.join(timeout=5)
+        assert stats.ticks >= 25
+        assert stats.missed_ticks == 0
+        assert sum(rig.loop.ground.link.drops.values()) > 100  # type: ignore[union-attr]
+    finally:
+        stop.set()
+        rig.close()
+
+
+def test_demo_writes_its_run_folder(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert main(["demo", "--out", str(out), "--duration-s", "800", "--switch-at-s", "400"]) == 0
+    for name in ("recording.rrd", "can.log", "telemetry.tlog", "summary.json", "demo.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["switch"]["accepted"]
+    assert [p["controller"] for p in summary["phases"]] == ["PID", "ADAPTIVE_RS"]
+    assert set(summary["modes_seen"]) >= {"PID", "ADAPTIVE_RS"}
+    # the raw CAN log decodes with the project's DBC, frame by frame
+    db = cantools.database.load_file(str(ROOT / "protocols" / "petrel.dbc"))
+    frames = list(can.LogReader(str(out / "can.log")))
+    assert len(frames) > 800
+    for f in frames[:500]:
+        db.decode_message(f.arbitration_id, f.data)
+    # the tlog holds the vehicle's heartbeats
+    tlog = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
+    kinds = set()
+    while (m := tlog.recv_match()) is not None:
+        kinds.add(m.get_type())
+    assert "HEARTBEAT" in kinds and "COMMAND_ACK" in kinds
+    assert np.isfinite(summary["phases"][1]["segments"][0]["es_deg"])
