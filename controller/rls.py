@@ -132,6 +132,8 @@ class ToneEstimator:
     warmup : samples before an estimate may be called valid.
     min_energy : mean-square of the differenced ``w`` below which there is
         nothing to identify (estimate invalid).
+    min_amplitude : a tone smaller than this (output units; 1e-4 rad = 0.006 deg)
+        is sensor noise or quantisation, not a disturbance (estimate invalid).
     """
 
     def __init__(
@@ -142,12 +144,14 @@ class ToneEstimator:
         *,
         warmup: int = 20,
         min_energy: float = 1e-14,
+        min_amplitude: float = 1e-4,
     ) -> None:
         self.cfg = cfg or RLSConfig()
         self.set_model(a)
         self.ts_s = ts_s
         self.warmup = warmup
         self.min_energy = min_energy
+        self.min_amplitude = min_amplitude
         self.alpha = 2.0 * math.cos(0.5)  # any start inside (-2, 2)
         self.p = self.cfg.p0
         self._w1: float | None = None
@@ -165,7 +169,10 @@ class ToneEstimator:
 
     @property
     def valid(self) -> bool:
-        return self._n >= self.warmup and self._energy > self.min_energy
+        """Warmed up, excited, and the tone is large enough to be a tone (not noise)."""
+        if self._n < self.warmup or self._energy <= self.min_energy:
+            return False
+        return self.amplitude() >= self.min_amplitude
 
     @property
     def w_rad(self) -> float:

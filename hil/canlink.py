@@ -51,6 +51,7 @@ class ControllerLink:
         self.stats = LinkStats()
         self.last_status: SliderStatus | None = None
         self._last_seq: int | None = None
+        self.on_frame: Callable[[object], None] | None = None  # every decoded frame
 
     def receive_sample(self, timeout_s: float) -> tuple[PitchState, int] | None:
         """The next PITCH_STATE and its arrival time (ns), or None on timeout."""
@@ -72,6 +73,8 @@ class ControllerLink:
                 is_remote_frame=msg.is_remote_frame,
                 is_error_frame=msg.is_error_frame,
             )
+            if frame is not None and self.on_frame is not None:
+                self.on_frame(frame)
             if isinstance(frame, SliderStatus):
                 self.last_status = frame
             if isinstance(frame, PitchState):
@@ -88,6 +91,8 @@ class ControllerLink:
         )
         arb, data = self.sender.encode(sp)
         self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        if self.on_frame is not None:
+            self.on_frame(sp)
         self.stats.setpoints += 1
         self.stats.latencies_us.append(float(latency_us))
 

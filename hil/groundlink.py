@@ -12,6 +12,7 @@ PARAM_VALUE and a STATUSTEXT.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -109,6 +110,7 @@ class GroundLink:
         self._next_att = 0.0
         self._next_nv = 0.0
         self.handled: list[str] = []
+        self.last_rx = time.monotonic()
 
     def statustext(self, severity: str, text: str) -> None:
         self.link.send(
@@ -187,6 +189,19 @@ class GroundLink:
             else:
                 self._ack(msg.command, mavlink.MAV_RESULT_UNSUPPORTED)
                 self.statustext("info", f"command {int(msg.command)} unsupported")
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            # no MAVLink FTP here: NAK (opcode 129) with "unknown command" (9), so a
+            # ground station falls back to the parameter protocol at once
+            req = bytes(msg.payload)
+            nak = bytearray(251)
+            nak[0:2] = req[0:2] if len(req) >= 2 else b"\x00\x00"
+            nak[2] = req[2] if len(req) > 2 else 0
+            nak[3], nak[4], nak[5], nak[12] = 129, 1, req[3] if len(req) > 3 else 0, 9
+            self.link.send(
+                mavlink.MAVLink_file_transfer_protocol_message(
+                    0, msg.get_srcSystem(), msg.get_srcComponent(), list(nak)
+                )
+            )
         elif kind == "PARAM_REQUEST_LIST":
             for i in range(len(self.params.params)):
                 self._param_value(i)
@@ -212,5 +227,6 @@ class GroundLink:
     def service(self, now: float) -> None:
         """Handle everything that arrived, then send what is due."""
         for msg in self.link.poll():
+            self.last_rx = time.monotonic()
             self.handle(msg)
         self._periodic(now)

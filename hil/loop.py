@@ -36,6 +36,10 @@ def _setter(fn: Callable[[str, float], None], name: str) -> Callable[[float], No
     return lambda v: fn(name, v)
 
 
+def _pole_setter(sup: Supervisor, field_name: str) -> Callable[[float], None]:
+    return lambda v: sup.set_poles(**{field_name: v})
+
+
 @dataclass(slots=True)
 class LoopStats:
     ticks: int = 0
@@ -148,6 +152,13 @@ class ControlLoop:
         )
         for name in ("PID_KP", "PID_KI", "PID_KD"):
             store.add(Param(name, sup.pid_gain(name), -1.0, 0.0, _setter(sup.set_pid_gain, name)))
+        poles = sup.setup.poles
+        for name, field_name, value, lo, hi in (
+            ("POLE_WN", "wn_rad_s", poles.wn_rad_s, 0.05, 5.0),
+            ("POLE_ZETA", "zeta", poles.zeta, 0.1, 2.0),
+            ("POLE_AUX_RATE", "aux_rate_rad_s", poles.aux_rate_rad_s, 0.1, 10.0),
+        ):
+            store.add(Param(name, value, lo, hi, _pole_setter(sup, field_name), "central poles"))
         store.add(
             Param(
                 "RLS_LAMBDA",
@@ -168,6 +179,8 @@ class ControlLoop:
         with self.lock:
             if self.link.last_status is not None:
                 self.sup.on_status(self.link.last_status)
+            if self.ground is not None:
+                self.sup.ground_station_lost(self.t_s, time.monotonic() - self.ground.last_rx)
             res = self.sup.tick(self.t_s, ps)
             tm = self.telemetry
             tm.mode = int(res.mode)

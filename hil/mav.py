@@ -165,6 +165,7 @@ class MavLink:
         self.drops: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
+        self.on_message: Any = None  # called with ("in"|"out", message) off the control path
         self._tlog: BinaryIO | None = None
         if tlog is not None:
             Path(tlog).parent.mkdir(parents=True, exist_ok=True)
@@ -189,6 +190,8 @@ class MavLink:
         """Pack (and sign) ``msg`` and send it."""
         self.tx.send(msg)
         self.sent[msg.get_type()] += 1
+        if self.on_message is not None:
+            self.on_message("out", msg)
 
     def _log(self, buf: bytes) -> None:
         if self._tlog is not None:
@@ -259,6 +262,8 @@ class MavLink:
                     self.remote = addr  # reply to whoever spoke last
                 self._log(pkt)
                 self.received[msg.get_type()] += 1
+                if self.on_message is not None:
+                    self.on_message("in", msg)
                 out.append(msg)
         return out
 

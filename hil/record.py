@@ -29,7 +29,10 @@ def blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="/estimate", name="disturbance estimate"),
                 rrb.TimeSeriesView(origin="/mode", name="mode"),
             ),
-            rrb.TextLogView(origin="/events", name="events"),
+            rrb.Horizontal(
+                rrb.Spatial2DView(origin="/design", name="closed-loop poles (z-plane)"),
+                rrb.TextLogView(origin="/events", name="events"),
+            ),
         ),
         collapse_panels=True,
     )
@@ -71,6 +74,8 @@ class Recorder:
         log("pitch/measured", rr.SeriesLines(names="measured"), static=True)
         log("pitch/reference", rr.SeriesLines(names="reference"), static=True)
         log("command/slider_mm", rr.SeriesLines(names="slider command"), static=True)
+        circle = [(math.cos(i * math.pi / 64), math.sin(i * math.pi / 64)) for i in range(129)]
+        log("design/unit_circle", rr.LineStrips2D([circle]), static=True)
 
     # --- producer side (never blocks)
     def put(self, *item: Any) -> None:
@@ -100,6 +105,9 @@ class Recorder:
     def mavlink(self, t_s: float, direction: str, text: str) -> None:
         self.put("mavlink", t_s, time.time(), direction, text)
 
+    def poles(self, t_s: float, poles: list[complex]) -> None:
+        self.put("poles", t_s, time.time(), [(z.real, z.imag) for z in poles])
+
     # --- consumer side
     def _log_one(self, item: tuple[Any, ...]) -> None:
         kind, t_s, wall = item[0], item[1], item[2]
@@ -123,6 +131,8 @@ class Recorder:
             rec.log("events", rr.TextLog(item[3], level=item[4]))
         elif kind == "mavlink":
             rec.log(f"mavlink/{item[3]}", rr.TextLog(item[4]))
+        elif kind == "poles":
+            rec.log("design/poles", rr.Points2D(item[3], radii=0.01))
         self.stats.logged += 1
 
     def _consume(self) -> None:

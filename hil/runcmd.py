@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import signal
@@ -51,13 +52,17 @@ def build_loop(
             key=key,
             tlog=tlog or cfg.mavlink.tlog,
         )
+        if recorder is not None:
+            link.on_message = lambda d, m: recorder.mavlink(loop.t_s, d, str(m))
         return GroundLink(
             link,
             request_mode=loop.request_mode,
             params=loop.params,
             telemetry=loop.snapshot,
-            attitude_rate_hz=cfg.mavlink.attitude_rate_hz,
+            attitude_rate_hz=min(cfg.mavlink.attitude_rate_hz, 1.0 / cfg.loop.period_s),
         )
+
+    next_poles = [0.0]
 
     def tick_hook(t_s: float, ps: Any, res: Any) -> None:
         if recorder is not None:
@@ -71,10 +76,20 @@ def build_loop(
                 tm.f_est_hz,
                 tm.a_est_deg,
             )
+            if t_s >= next_poles[0]:  # the designed poles, once a second
+                recorder.poles(t_s, sup.poles_z())
+                next_poles[0] = t_s + 1.0
         if on_tick is not None:
             on_tick(t_s, ps, res)
 
     loop = ControlLoop(bus, sup, clock=cfg.loop.clock, ground=ground, on_tick=tick_hook)
+    if recorder is not None:
+
+        def on_frame(f: Any) -> None:
+            signals = {k: float(v) for k, v in dataclasses.asdict(f).items()}
+            recorder.frame(loop.t_s, f.NAME, signals)
+
+        loop.link.on_frame = on_frame
     if recorder is not None:
         prev = sup.on_event
 

@@ -50,17 +50,23 @@ class SupervisorConfig:
     rs_disturbance_hz : the fixed internal model of mode RS.
     failsafe_on_board_fault : a sensor, slider or bus fault flag from the board
         triggers the failsafe.
+    gcs_loss_failsafe_s : losing the ground station for this long triggers the
+        failsafe. None (default): a glider is out of contact for hours at a time,
+        and that is normal.
     """
 
     stale_periods: float = 3.0
     rs_disturbance_hz: float = 0.05
     failsafe_on_board_fault: bool = True
+    gcs_loss_failsafe_s: float | None = None
 
     def __post_init__(self) -> None:
         if not self.stale_periods >= 1.0:
             raise SupervisorError("supervisor.stale_periods must be >= 1")
         if not self.rs_disturbance_hz > 0:
             raise SupervisorError("supervisor.rs_disturbance_hz must be > 0")
+        if self.gcs_loss_failsafe_s is not None and not self.gcs_loss_failsafe_s > 0:
+            raise SupervisorError("supervisor.gcs_loss_failsafe_s must be > 0 (or absent)")
 
 
 @dataclass(slots=True)
@@ -183,6 +189,45 @@ class Supervisor:
     # --- the loop's side
     def on_status(self, status: SliderStatus) -> None:
         self.last_status = status
+
+    def ground_station_lost(self, t_s: float, silent_s: float) -> None:
+        """The loop reports how long the ground station has been silent."""
+        limit = self.cfg.gcs_loss_failsafe_s
+        if limit is not None and silent_s > limit and self.mode != Mode.FAILSAFE:
+            self._enter_failsafe(t_s, f"ground station silent {silent_s:.0f} s")
+
+    def set_poles(self, **changes: float) -> None:
+        """New central poles (continuous-time wn, zeta, aux rate): the RS modes are
+        redesigned; the active one restarts bumplessly. Refused (ValueError) if the
+        new design cannot be made."""
+        old_setup = self.setup
+        try:
+            poles = dataclasses.replace(self.setup.poles, **changes)  # type: ignore[arg-type]
+            self.setup = dataclasses.replace(self.setup, poles=poles)
+            fresh = {
+                Mode.RS: make_rs(self.setup, freq_hz=self.cfg.rs_disturbance_hz, adaptive=False),
+                Mode.ADAPTIVE_RS: make_rs(self.setup, freq_hz=None, adaptive=True),
+            }
+        except (DesignError, ValueError) as exc:
+            self.setup = old_setup
+            raise ValueError(f"no valid design with those poles: {exc}") from exc
+        for mode, ctrl in fresh.items():
+            ctrl.ctrl.reset(
+                y0=self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0,
+                u0=self.last_command_m,
+            )
+            self._controllers[mode] = ctrl
+            self.design_errors.pop(mode, None)
+
+    def poles_z(self) -> list[complex]:
+        """The central closed-loop poles of the adaptive design now (z-plane)."""
+        from controller.poly import roots
+
+        ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
+        if not isinstance(ctrl, ScheduledRS):
+            return []
+        _, _, p = ctrl.ctrl.current_rs()
+        return [complex(z) for z in roots(p)]
 
     def _enter_failsafe(self, t_s: float, reason: str) -> None:
         if self.mode != Mode.FAILSAFE:

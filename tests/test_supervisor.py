@@ -112,3 +112,38 @@ def test_board_fault_triggers_failsafe_and_unknown_mode_is_refused() -> None:
     assert not ok and "board fault" in why
     ok, why = rig.sup.request_mode(7, rig.t)
     assert not ok and "unknown mode" in why
+
+
+def test_ground_station_loss_is_normal_unless_configured() -> None:
+    import dataclasses
+
+    rig = Rig()
+    rig.run(2)
+    rig.sup.request_mode(int(Mode.PID), rig.t)
+    rig.run(2)
+    rig.sup.ground_station_lost(rig.t, silent_s=3600.0)
+    assert rig.sup.mode == Mode.PID  # a glider out of contact for an hour is normal
+    rig.sup.cfg = dataclasses.replace(rig.sup.cfg, gcs_loss_failsafe_s=600.0)
+    rig.sup.ground_station_lost(rig.t, silent_s=599.0)
+    assert rig.sup.mode == Mode.PID
+    rig.sup.ground_station_lost(rig.t, silent_s=601.0)
+    assert rig.sup.mode == Mode.FAILSAFE and "ground station" in rig.sup.failsafe_reason
+
+
+def test_new_poles_redesign_the_rs_modes_bumplessly_or_are_refused() -> None:
+    import pytest
+
+    rig = Rig()
+    rig.run(2)
+    rig.sup.request_mode(int(Mode.ADAPTIVE_RS), rig.t)
+    rig.run(200)
+    before = [abs(z) for z in rig.sup.poles_z()]
+    rig.sup.set_poles(aux_rate_rad_s=1.0)
+    after = [abs(z) for z in rig.sup.poles_z()]
+    assert max(after) > max(before) - 1e-9 and sorted(after) != sorted(before)
+    u_prev = rig.u[-1]
+    rig.run(1)
+    assert abs(rig.u[-1] - u_prev) <= rig.sup.setup.params.slider.speed_max_m_s * TS + 1e-12
+    with pytest.raises(ValueError, match="no valid design"):
+        rig.sup.set_poles(wn_rad_s=-1.0)
+    assert rig.sup.setup.poles.aux_rate_rad_s == 1.0  # the refused change left nothing behind
