@@ -21,7 +21,16 @@ import numpy as np
 from hil.sim import Controller
 from plant_sim.board import BoardConfig, BoardCore, BoardNode
 from plant_sim.glider import GliderParams
-from protocols.codec import Decoder, PitchState, Sender, SliderSetpoint, SliderStatus, round_trip
+from protocols.canerr import BusHealth
+from protocols.codec import (
+    BoardHeartbeat,
+    Decoder,
+    PitchState,
+    Sender,
+    SliderSetpoint,
+    SliderStatus,
+    round_trip,
+)
 
 _channel_ids = itertools.count()
 
@@ -38,6 +47,7 @@ class LinkStats:
     missed_samples: int = 0  # gaps in the PITCH_STATE sequence numbers
     transit_us: list[float] = field(default_factory=list)  # sender's timestamp to our wake-up
     latencies_us: list[float] = field(default_factory=list)
+    send_errors: int = 0
 
 
 class ControllerLink:
@@ -52,6 +62,7 @@ class ControllerLink:
         self.last_status: SliderStatus | None = None
         self._last_seq: int | None = None
         self.on_frame: Callable[[object], None] | None = None  # every decoded frame
+        self.health = BusHealth()  # from the kernel's error frames (SocketCAN)
 
     def receive_sample(self, timeout_s: float) -> tuple[PitchState, int] | None:
         """The next PITCH_STATE and its arrival time (ns), or None on timeout."""
@@ -64,6 +75,9 @@ class ControllerLink:
             if msg is None:
                 return None
             t_ns = time.monotonic_ns()
+            if msg.is_error_frame:
+                self.health.on_error_frame(msg.arbitration_id, bytes(msg.data))
+                continue
             if msg.timestamp:
                 self.stats.transit_us.append((time.time() - msg.timestamp) * 1e6)
             frame = self.decoder.decode(
@@ -75,6 +89,8 @@ class ControllerLink:
             )
             if frame is not None and self.on_frame is not None:
                 self.on_frame(frame)
+            if isinstance(frame, PitchState | SliderStatus | BoardHeartbeat):
+                self.health.on_valid_frame()
             if isinstance(frame, SliderStatus):
                 self.last_status = frame
             if isinstance(frame, PitchState):
@@ -84,17 +100,23 @@ class ControllerLink:
                 self.stats.samples += 1
                 return frame, t_ns
 
-    def send_setpoint(self, cmd_m: float, answers_seq: int, arrival_ns: int) -> None:
+    def send_setpoint(self, cmd_m: float, answers_seq: int, arrival_ns: int) -> bool:
+        """Send the setpoint answering a sample; False (counted) if the bus refused it."""
         latency_us = min(65535, max(0, (time.monotonic_ns() - arrival_ns) // 1000))
         sp = SliderSetpoint(
             cmd_m=cmd_m, answers_seq=answers_seq, mode=self.mode, latency_us=latency_us
         )
         arb, data = self.sender.encode(sp)
-        self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        try:
+            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        except can.CanError:  # bus-off, queue full, interface down: counted, never raised
+            self.stats.send_errors += 1
+            return False
         if self.on_frame is not None:
             self.on_frame(sp)
         self.stats.setpoints += 1
         self.stats.latencies_us.append(float(latency_us))
+        return True
 
 
 def wire_command(u_m: float) -> float:

@@ -103,6 +103,25 @@ class RecordConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class PersistConfig:
+    """Operator changes that survive a restart (see hil/persist.py).
+
+    ``path``: the JSON file of tuned parameters and the last mode (none: nothing
+    persists). ``restart_policy``: ``failsafe`` (default) starts in loop.initial_mode
+    whatever the file says; ``resume`` starts in the mode the file records.
+    """
+
+    path: str | None = None
+    restart_policy: str = "failsafe"
+
+    def __post_init__(self) -> None:
+        if self.restart_policy not in ("failsafe", "resume"):
+            raise ConfigError("persist.restart_policy must be 'failsafe' or 'resume'")
+        if self.path is not None and (not isinstance(self.path, str) or not self.path):
+            raise ConfigError("persist.path must be a file path")
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     """The whole file."""
 
@@ -114,6 +133,7 @@ class Config:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    persist: PersistConfig = field(default_factory=PersistConfig)
 
 
 def _build(cls: Any, table: dict[str, Any], section: str) -> Any:
@@ -140,7 +160,17 @@ def load(path: str | Path | None) -> Config:
         raise ConfigError(f"configuration file not found: {path}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    known = {"design", "poles", "glider", "can", "loop", "mavlink", "supervisor", "record"}
+    known = {
+        "design",
+        "poles",
+        "glider",
+        "can",
+        "loop",
+        "mavlink",
+        "supervisor",
+        "record",
+        "persist",
+    }
     for key in data:
         if key not in known:
             raise ConfigError(f"[{key}] is not a known section")
@@ -161,4 +191,5 @@ def load(path: str | Path | None) -> Config:
         mavlink=_build(MavlinkConfig, data.get("mavlink", {}), "mavlink"),
         supervisor=_build(SupervisorConfig, data.get("supervisor", {}), "supervisor"),
         record=_build(RecordConfig, data.get("record", {}), "record"),
+        persist=_build(PersistConfig, data.get("persist", {}), "persist"),
     )

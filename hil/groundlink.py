@@ -11,6 +11,7 @@ PARAM_VALUE and a STATUSTEXT.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -24,6 +25,7 @@ from hil.mav import MavLink
 SEVERITY = {
     "critical": mavlink.MAV_SEVERITY_CRITICAL,
     "warning": mavlink.MAV_SEVERITY_WARNING,
+    "notice": mavlink.MAV_SEVERITY_NOTICE,
     "info": mavlink.MAV_SEVERITY_INFO,
 }
 
@@ -49,6 +51,8 @@ class ParamStore:
     """Named parameters in a fixed order (PARAM_VALUE's index)."""
 
     params: list[Param] = field(default_factory=list)
+    lock: Any = None  # held while a value is applied (the control loop's lock)
+    on_change: Callable[[str, float], None] | None = None  # after a value is accepted
 
     def add(self, p: Param) -> None:
         self.params.append(p)
@@ -63,11 +67,14 @@ class ParamStore:
             return False, f"no parameter {name}"
         if not math.isfinite(value) or not p.lo <= value <= p.hi:
             return False, f"{name} {value:g} outside [{p.lo:g}, {p.hi:g}]"
-        try:
-            p.apply(value)
-        except ValueError as exc:
-            return False, f"{name}: {exc}"
-        p.value = value
+        with self.lock if self.lock is not None else contextlib.nullcontext():
+            try:
+                p.apply(value)
+            except ValueError as exc:
+                return False, f"{name}: {exc}"
+            p.value = value
+        if self.on_change is not None:
+            self.on_change(name, value)
         return True, ""
 
     def values(self) -> dict[str, float]:
@@ -87,6 +94,8 @@ class Telemetry:
     command_m: float = 0.0
     f_est_hz: float = math.nan
     a_est_deg: float = math.nan
+    can_state: int = 0  # protocols.canerr.STATES index: active, warning, passive, bus_off
+    can_errors: int = 0
 
 
 class GroundLink:
@@ -150,6 +159,8 @@ class GroundLink:
                 ("dist_a_deg", tm.a_est_deg),
                 ("slider_mm", tm.command_m * 1e3),
                 ("pitch_ref", math.degrees(tm.reference_rad)),
+                ("can_state", float(tm.can_state)),
+                ("can_errs", float(tm.can_errors)),
             ):
                 self.link.send(
                     mavlink.MAVLink_named_value_float_message(tm.boot_ms % 2**32, name.encode(), v)

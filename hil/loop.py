@@ -26,8 +26,10 @@ import can
 
 from hil.canlink import ControllerLink
 from hil.groundlink import GroundLink, Param, ParamStore, Telemetry
+from hil.persist import Persister, Saved
+from hil.sdnotify import Notifier
 from hil.supervisor import Event, Mode, Supervisor
-from protocols.codec import FAULTS, FaultInject, Sender
+from protocols.codec import FAULTS, ControllerHeartbeat, FaultInject, Sender
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
@@ -49,6 +51,7 @@ class LoopStats:
     lateness_us: list[float] = field(default_factory=list)
     latency_us: list[float] = field(default_factory=list)
     realtime: str = "not requested"
+    send_errors: int = 0
 
 
 def try_realtime(priority: int) -> str:
@@ -83,6 +86,8 @@ class ControlLoop:
         clock: str = "realtime",
         ground: Callable[[ControlLoop], GroundLink] | None = None,
         on_tick: Callable[[float, object, object], None] | None = None,
+        notifier: Notifier | None = None,
+        persister: Persister | None = None,
     ) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ValueError("loop.clock must be 'realtime' or 'lockstep'")
@@ -97,8 +102,14 @@ class ControlLoop:
         self._t0_ns = time.monotonic_ns()
         self.telemetry = Telemetry()
         self.on_tick = on_tick
+        self.notifier = notifier if notifier is not None else Notifier()
         self.tool = Sender()
         self.params = self._params()
+        self.persister = persister
+        self._persisted_mode: int | None = None
+        self.startup_notes: list[str] = []  # reported once the loop runs
+        self._next_can_heartbeat = 0.0
+        self.params.on_change = lambda name, _v: self.persist() if name != "SIM_FAULT" else None
         self.ground = ground(self) if ground is not None else None
         self._ground_thread: threading.Thread | None = None
         supervisor.on_event = self._event
@@ -108,7 +119,26 @@ class ControlLoop:
         with self.lock:
             return self.sup.request_mode(mode, self.t_s)
 
+    # --- persistence (the write itself happens on the persister's thread)
+    NOT_PERSISTED = ("SIM_FAULT",)  # a simulator action, not a setting
+
+    def _mode_to_persist(self) -> int:
+        """The mode it is in, or the one it enters at the first fresh sample."""
+        pending = self.sup.auto_mode
+        return int(pending) if pending is not None else int(self.sup.mode)
+
+    def saved_state(self) -> Saved:
+        values = {p.name: p.value for p in self.params.params if p.name not in self.NOT_PERSISTED}
+        return Saved(mode=self._mode_to_persist(), params=values)
+
+    def persist(self) -> None:
+        if self.persister is not None:
+            state = self.saved_state()
+            self._persisted_mode = state.mode
+            self.persister.save(state)
+
     def _event(self, ev: Event) -> None:
+        self.notifier.status(f"mode {self.sup.mode.name}: {ev.text}")
         if self.ground is not None:
             self.ground.statustext(ev.severity, ev.text)
 
@@ -122,11 +152,14 @@ class ControlLoop:
         targets = range(1, len(FAULTS) + 1) if c == 0 else [c]
         for f in targets:
             arb, data = self.tool.encode(FaultInject(fault=f, enable=c != 0))
-            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+            try:
+                self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+            except can.CanError as exc:
+                raise ValueError(f"the bus refused the frame: {exc}") from exc
 
     def _params(self) -> ParamStore:
         sup = self.sup
-        store = ParamStore()
+        store = ParamStore(lock=self.lock)
         store.add(
             Param(
                 "PITCH_REF_DEG",
@@ -179,6 +212,8 @@ class ControlLoop:
         with self.lock:
             if self.link.last_status is not None:
                 self.sup.on_status(self.link.last_status)
+            health = self.link.health
+            self.sup.on_bus_state(self.t_s, health.state)
             if self.ground is not None:
                 self.sup.ground_station_lost(self.t_s, time.monotonic() - self.ground.last_rx)
             res = self.sup.tick(self.t_s, ps)
@@ -190,19 +225,37 @@ class ControlLoop:
                 tm.pitch_rad, tm.pitch_rate_rad_s = ps.pitch_rad, ps.rate_rad_s
             tm.reference_rad = self.sup.reference_rad
             tm.command_m = res.command_m
+            tm.can_state, tm.can_errors = health.severity, health.error_frames
             est = self.sup.estimate()
             tm.f_est_hz, tm.a_est_deg = (
                 (est[0], math.degrees(est[1])) if est else (math.nan, math.nan)
             )
+        if self.persister is not None and self._mode_to_persist() != self._persisted_mode:
+            self.persist()
         seq = ps.seq if ps is not None else 0
         self.link.mode = int(res.mode)
-        self.link.send_setpoint(min(max(res.command_m, -0.065), 0.065), seq, arrival_ns)
-        self.stats.latency_us.append(self.link.stats.latencies_us[-1])
+        if self.link.send_setpoint(min(max(res.command_m, -0.065), 0.065), seq, arrival_ns):
+            self.stats.latency_us.append(self.link.stats.latencies_us[-1])
+        if self.t_s >= self._next_can_heartbeat:  # CONTROLLER_HEARTBEAT, 1 Hz of loop time
+            self._can_heartbeat(int(res.mode))
+            self._next_can_heartbeat = self.t_s + 1.0 - 1e-9
         self.stats.ticks += 1
         if ps is not None:
             self.stats.samples += 1
         if self.on_tick is not None:
             self.on_tick(self.t_s, ps, res)
+        # systemd: ready after the first whole tick; the watchdog fed from here only
+        if not self.notifier.ready_sent:
+            self.notifier.ready(f"{self.clock} loop, mode {res.mode.name}")
+        self.notifier.watchdog()
+
+    def _can_heartbeat(self, mode: int) -> None:
+        uptime = min((time.monotonic_ns() - self._t0_ns) / 1e9, 4294967.0)
+        arb, data = self.tool.encode(ControllerHeartbeat(state=mode, uptime_s=uptime))
+        try:
+            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        except can.CanError:
+            self.stats.send_errors += 1
 
     def _ground_loop(self) -> None:
         assert self.ground is not None
@@ -222,6 +275,8 @@ class ControlLoop:
         self.start_ground()
         if self.stats.ticks == 0:
             self._t0_ns = time.monotonic_ns()
+            for note in self.startup_notes:
+                self.sup.report(self.t_s, "notice", note)
         period = self.sup.setup.ts_s
         period_ns = int(period * 1e9)
         next_due = time.monotonic_ns() + period_ns

@@ -1,4 +1,4 @@
-"""The MAVLink link: UDP transport, MAVLink 2 framing, signing gate, telemetry log.
+"""The MAVLink link: UDP or serial transport, MAVLink 2 framing, signing gate, telemetry log.
 
 pymavlink is kept behind this module (dialect chosen explicitly: ``common``).
 Incoming datagrams are split into packets here, and when signing is on each
@@ -14,6 +14,7 @@ caller.
 from __future__ import annotations
 
 import hashlib
+import os
 import select
 import socket
 import struct
@@ -46,19 +47,52 @@ class MavError(ValueError):
     """Invalid link configuration (URL, key file)."""
 
 
+BAUD_RATES = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+URL_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD"
+
+
 def parse_url(url: str) -> tuple[str, str, int]:
-    """``udpout:HOST:PORT`` (send to a ground station) or ``udpin:HOST:PORT`` (listen;
-    port 0 picks a free one)."""
+    """``udpout:HOST:PORT`` (send to a ground station), ``udpin:HOST:PORT`` (listen;
+    port 0 picks a free one), or ``serial:DEVICE:BAUD`` (a radio on a serial port,
+    e.g. ``serial:/dev/ttyUSB0:57600``)."""
+    if url.startswith("serial:"):
+        device, _, baud_s = url[len("serial:") :].rpartition(":")
+        if not device or not baud_s.isdigit() or int(baud_s) not in BAUD_RATES:
+            raise MavError(
+                f"mavlink url {url!r}: expected serial:DEVICE:BAUD with BAUD one of "
+                + ", ".join(map(str, BAUD_RATES))
+            )
+        return "serial", device, int(baud_s)
     try:
         kind, host, port_s = url.split(":")
         port = int(port_s)
     except ValueError as exc:
-        raise MavError(
-            f"mavlink url {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT"
-        ) from exc
+        raise MavError(f"mavlink url {url!r}: expected {URL_FORMS}") from exc
     if kind not in ("udpin", "udpout") or not 0 <= port < 65536 or (kind == "udpout" and port == 0):
-        raise MavError(f"mavlink url {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+        raise MavError(f"mavlink url {url!r}: expected {URL_FORMS}")
     return kind, host, port
+
+
+def open_serial(device: str, baud: int) -> int:
+    """A serial port in raw 8N1 mode at ``baud``, non-blocking (termios; Linux)."""
+    import termios
+    import tty
+
+    try:
+        fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise MavError(f"mavlink serial {device}: {exc.strerror}") from exc
+    try:
+        tty.setraw(fd)
+        attrs = termios.tcgetattr(fd)
+        speed = getattr(termios, f"B{baud}")
+        attrs[4] = attrs[5] = speed  # ispeed, ospeed
+        attrs[2] |= termios.CLOCAL | termios.CREAD
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except (termios.error, OSError) as exc:
+        os.close(fd)
+        raise MavError(f"mavlink serial {device}: not a serial port ({exc})") from exc
+    return fd
 
 
 def load_key(path: str | Path) -> bytes:
@@ -81,7 +115,16 @@ def signing_timestamp(now_s: float | None = None) -> int:
 
 
 def split_packets(buf: bytes) -> tuple[list[bytes], Counter[str]]:
-    """The MAVLink packets in ``buf`` (v1 or v2), and what was skipped."""
+    """The MAVLink packets in ``buf`` (v1 or v2, one datagram), and what was skipped."""
+    out, bad, rest = split_stream(buf)
+    if rest:
+        bad["truncated"] += 1
+    return out, bad
+
+
+def split_stream(buf: bytes) -> tuple[list[bytes], Counter[str], bytes]:
+    """Like :func:`split_packets` for a byte stream: an incomplete packet at the end
+    is returned as the rest (to be completed by the next read), not counted."""
     out: list[bytes] = []
     bad: Counter[str] = Counter()
     i, n = 0, len(buf)
@@ -89,14 +132,12 @@ def split_packets(buf: bytes) -> tuple[list[bytes], Counter[str]]:
         b = buf[i]
         if b == STX_V2:
             if i + 10 > n:
-                bad["truncated"] += 1
-                break
+                return out, bad, bytes(buf[i:])
             plen, incompat = buf[i + 1], buf[i + 2]
             total = 10 + plen + 2 + (SIGNATURE_LEN if incompat & SIGNED_FLAG else 0)
         elif b == STX_V1:
             if i + 6 > n:
-                bad["truncated"] += 1
-                break
+                return out, bad, bytes(buf[i:])
             total = 6 + buf[i + 1] + 2
         else:
             j = i + 1
@@ -106,11 +147,10 @@ def split_packets(buf: bytes) -> tuple[list[bytes], Counter[str]]:
             i = j
             continue
         if i + total > n:
-            bad["truncated"] += 1
-            break
+            return out, bad, bytes(buf[i:])
         out.append(bytes(buf[i : i + total]))
         i += total
-    return out, bad
+    return out, bad, b""
 
 
 @dataclass(slots=True)
@@ -144,14 +184,21 @@ class MavLink:
     ) -> None:
         kind, host, port = parse_url(url)
         self.kind = kind
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setblocking(False)
-        if kind == "udpout":
-            self.remote: tuple[str, int] | None = (host, port)
-            self.sock.bind((host if host.startswith("127.") else "0.0.0.0", 0))
+        self.serial_fd: int | None = None
+        self._stream = b""  # a serial stream's incomplete last packet
+        self.remote: tuple[str, int] | None = None
+        if kind == "serial":
+            self.serial_fd = open_serial(host, port)
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # unused, closed
+            self.sock.close()
         else:
-            self.remote = None
-            self.sock.bind((host, port))
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.setblocking(False)
+            if kind == "udpout":
+                self.remote = (host, port)
+                self.sock.bind((host if host.startswith("127.") else "0.0.0.0", 0))
+            else:
+                self.sock.bind((host, port))
         self.tx = mavlink.MAVLink(_Writer(self), srcSystem=system_id, srcComponent=component_id)
         self.rx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.rx.robust_parsing = True
@@ -177,6 +224,17 @@ class MavLink:
 
     # --- out
     def _transmit(self, buf: bytes) -> None:
+        if self.serial_fd is not None:
+            try:
+                os.write(self.serial_fd, buf)
+            except BlockingIOError:
+                self.drops["send_overflow"] += 1  # the radio is slower than we talk
+                return
+            except OSError:
+                self.drops["send_error"] += 1
+                return
+            self._log(buf)
+            return
         if self.remote is None:
             return
         try:
@@ -239,9 +297,28 @@ class MavLink:
             return None
         return msg
 
-    def poll(self) -> list[Any]:
-        """Every message that arrived since the last poll (never raises on bad input)."""
-        out: list[Any] = []
+    def _read_serial(self) -> list[tuple[list[bytes], Any]]:
+        assert self.serial_fd is not None
+        chunks = []
+        while True:
+            try:
+                data = os.read(self.serial_fd, 4096)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. EIO when the other end of a pty is gone
+                self.drops["receive_error"] += 1
+                break
+            if not data:
+                break
+            chunks.append(data)
+        if not chunks:
+            return []
+        packets, bad, self._stream = split_stream(self._stream + b"".join(chunks))
+        self.drops.update(bad)
+        return [(packets, None)]
+
+    def _read_udp(self) -> list[tuple[list[bytes], Any]]:
+        got = []
         while True:
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -252,6 +329,14 @@ class MavLink:
                 break
             packets, bad = split_packets(data)
             self.drops.update(bad)
+            got.append((packets, addr))
+        return got
+
+    def poll(self) -> list[Any]:
+        """Every message that arrived since the last poll (never raises on bad input)."""
+        out: list[Any] = []
+        reads = self._read_serial() if self.serial_fd is not None else self._read_udp()
+        for packets, addr in reads:
             for pkt in packets:
                 if not self._verify(pkt):
                     continue
@@ -275,14 +360,20 @@ class MavLink:
             remaining = end - time.monotonic()
             if msgs or remaining <= 0:
                 return msgs
-            select.select([self.sock], [], [], remaining)
+            self.readable(remaining)
+
+    def _waitable(self) -> Any:
+        return self.serial_fd if self.serial_fd is not None else self.sock
 
     def readable(self, timeout_s: float) -> bool:
-        """Block until a datagram is waiting (without reading it) or ``timeout_s`` passes."""
-        r, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
+        """Block until input is waiting (without reading it) or ``timeout_s`` passes."""
+        r, _, _ = select.select([self._waitable()], [], [], max(0.0, timeout_s))
         return bool(r)
 
     def close(self) -> None:
+        if self.serial_fd is not None:
+            os.close(self.serial_fd)
+            self.serial_fd = None
         self.sock.close()
         if self._tlog is not None:
             self._tlog.close()

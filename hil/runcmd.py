@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -15,12 +16,15 @@ from typing import Any
 import can
 import numpy as np
 
+from hil import persist
 from hil.config import Config, ConfigError, load
 from hil.groundlink import GroundLink
 from hil.loop import ControlLoop, try_realtime
 from hil.mav import MavError, MavLink, load_key
+from hil.persist import Persister
 from hil.plantcmd import add_bus_arguments, open_bus
 from hil.record import Recorder
+from hil.sdnotify import Notifier
 from hil.sim import LoopSetup
 from hil.supervisor import MODE_BY_NAME, Mode, Supervisor
 
@@ -33,8 +37,10 @@ def build_loop(
     mav_url: str | None = None,
     tlog: str | None = None,
     on_tick: Callable[[float, Any, Any], None] | None = None,
+    notifier: Notifier | None = None,
 ) -> ControlLoop:
-    """The onboard composition: supervisor, CAN link, ground link, recorder."""
+    """The onboard composition: supervisor, CAN link, ground link, recorder, and the
+    persisted operator state (restored here, before the first tick)."""
     theta0 = math.radians(cfg.design.theta_trim_deg)
     setup = LoopSetup(cfg.glider, cfg.loop.period_s, theta0, poles=cfg.poles)
     sup = Supervisor(setup, cfg.supervisor)
@@ -82,7 +88,16 @@ def build_loop(
         if on_tick is not None:
             on_tick(t_s, ps, res)
 
-    loop = ControlLoop(bus, sup, clock=cfg.loop.clock, ground=ground, on_tick=tick_hook)
+    persister = Persister(cfg.persist.path) if cfg.persist.path else None
+    loop = ControlLoop(
+        bus,
+        sup,
+        clock=cfg.loop.clock,
+        ground=ground,
+        on_tick=tick_hook,
+        notifier=notifier,
+        persister=persister,
+    )
     if recorder is not None:
 
         def on_frame(f: Any) -> None:
@@ -100,9 +115,57 @@ def build_loop(
 
         sup.on_event = _event
     initial = MODE_BY_NAME[cfg.loop.initial_mode]
+    if cfg.persist.path:
+        resumed = restore(loop, cfg.persist.path, cfg.persist.restart_policy)
+        if resumed is not None:
+            initial = resumed
     if initial != Mode.FAILSAFE:
         sup.auto_mode = initial
     return loop
+
+
+def restore(loop: ControlLoop, path: str, policy: str) -> Mode | None:
+    """Apply the persisted parameters (each range-checked as a PARAM_SET would be);
+    return the mode to start in under ``policy`` (None: the configured initial mode).
+
+    A file that cannot be used is set aside (renamed ``*.unusable``) and reported;
+    the process starts from its configuration, in FAILSAFE unless configured
+    otherwise, rather than not at all: it is the vehicle's only controller."""
+    notes: list[str] = []
+    try:
+        saved = persist.load(path)
+    except persist.PersistError as exc:
+        aside = Path(path).with_name(Path(path).name + ".unusable")
+        with contextlib.suppress(OSError):
+            Path(path).replace(aside)
+        loop.startup_notes.append(f"saved state unusable, set aside: {exc}")
+        return None
+    if saved is None:
+        return None
+    applied = 0
+    on_change, loop.params.on_change = loop.params.on_change, None  # no rewrite while restoring
+    try:
+        for name, value in saved.params.items():
+            if name in ControlLoop.NOT_PERSISTED:
+                continue
+            ok, why = loop.params.set(name, value)
+            if ok:
+                applied += 1
+            else:
+                notes.append(f"saved {name} not applied: {why}")
+    finally:
+        loop.params.on_change = on_change
+    loop.startup_notes.extend(notes)
+    loop.startup_notes.append(f"restored {applied} parameters from {path}")
+    if policy == "resume":
+        try:
+            mode = Mode(saved.mode)
+        except ValueError:
+            loop.startup_notes.append(f"saved mode {saved.mode} unknown: not resumed")
+            return None
+        loop.startup_notes.append(f"restart policy resume: {mode.name}")
+        return mode
+    return None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -111,13 +174,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     recorder = None
     if cfg.record.sink != "none":
         recorder = Recorder(cfg.record.sink, cfg.record.path)
-    loop = build_loop(cfg, bus, recorder=recorder)
+    notifier = Notifier()
+    loop = build_loop(cfg, bus, recorder=recorder, notifier=notifier)
     if cfg.loop.realtime_priority is not None:
         loop.stats.realtime = try_realtime(cfg.loop.realtime_priority)
     print(
         f"hil run: {cfg.loop.clock} loop at {1 / cfg.loop.period_s:g} Hz;"
-        f" real time: {loop.stats.realtime}"
+        f" real time: {loop.stats.realtime};"
+        f" systemd notify: {'on' if notifier.enabled else 'off'}"
+        + (f", watchdog {notifier.watchdog_s:g} s" if notifier.watchdog_s else ""),
+        flush=True,
     )
+    for note in loop.startup_notes:
+        print(f"hil run: {note}", flush=True)
 
     def _stop(*_: Any) -> None:
         loop.stop_requested = True
@@ -127,7 +196,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         stats = loop.run(duration_s=args.duration_s)
     finally:
+        notifier.stopping()
         loop.shutdown()
+        if loop.persister is not None:
+            loop.persister.close()
         bus.shutdown()
         if loop.ground is not None:
             loop.ground.link.close()
@@ -144,6 +216,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         "can_drops": dict(loop.link.decoder.drops),
         "mavlink_drops": dict(loop.ground.link.drops) if loop.ground else {},
         "realtime": stats.realtime,
+        "can_bus": {
+            "state": loop.link.health.state,
+            "error_frames": loop.link.health.error_frames,
+            "bus_off_count": loop.link.health.bus_off_count,
+        },
+        "watchdog_pings": notifier.sent,
     }
     print(json.dumps(summary))
     return 0

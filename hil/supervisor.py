@@ -50,6 +50,9 @@ class SupervisorConfig:
     rs_disturbance_hz : the fixed internal model of mode RS.
     failsafe_on_board_fault : a sensor, slider or bus fault flag from the board
         triggers the failsafe.
+    resume_after_bus_recovery : when the CAN bus comes back from bus-off, go back
+        to the mode that was active before it (default False: the failsafe latches
+        until an operator selects a mode, as for every other failsafe).
     gcs_loss_failsafe_s : losing the ground station for this long triggers the
         failsafe. None (default): a glider is out of contact for hours at a time,
         and that is normal.
@@ -59,6 +62,7 @@ class SupervisorConfig:
     rs_disturbance_hz: float = 0.05
     failsafe_on_board_fault: bool = True
     gcs_loss_failsafe_s: float | None = None
+    resume_after_bus_recovery: bool = False
 
     def __post_init__(self) -> None:
         if not self.stale_periods >= 1.0:
@@ -104,6 +108,8 @@ class Supervisor:
     last_status: SliderStatus | None = None
     pending: Mode | None = None
     auto_mode: Mode | None = None  # entered by itself at the first fresh sample after start-up
+    bus_state: str = "active"
+    _mode_before_bus_off: Mode | None = None
     on_event: Callable[[Event], None] | None = None
     _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
     design_errors: dict[Mode, str] = field(default_factory=dict)
@@ -132,6 +138,10 @@ class Supervisor:
                 self.design_errors[mode] = str(exc)
 
     # --- the operator's side
+    def report(self, t_s: float, severity: str, text: str) -> None:
+        """An event from outside the supervisor (start-up notes), sent like its own."""
+        self._emit(t_s, severity, text)
+
     def _emit(self, t_s: float, severity: str, text: str) -> None:
         ev = Event(t_s, severity, text[:50])
         self.events.append(ev)
@@ -150,6 +160,10 @@ class Supervisor:
         if m == Mode.FAILSAFE:
             self.pending = m
             return True, "FAILSAFE requested"
+        if self.bus_state == "bus_off":
+            why = "refused: CAN bus-off, the board is unreachable"
+            self._emit(t_s, "warning", f"{m.name} {why}")
+            return False, why
         if not self.sensor_fresh(t_s):
             why = "refused: pitch sensor stale"
             self._emit(t_s, "warning", f"{m.name} {why}")
@@ -189,6 +203,28 @@ class Supervisor:
     # --- the loop's side
     def on_status(self, status: SliderStatus) -> None:
         self.last_status = status
+
+    def on_bus_state(self, t_s: float, state: str) -> None:
+        """The CAN link's state (protocols.canerr.STATES): bus-off is a failsafe."""
+        old, self.bus_state = self.bus_state, state
+        if state == old:
+            return
+        if state == "bus_off":
+            self._mode_before_bus_off = self.mode if self.mode != Mode.FAILSAFE else None
+            self._enter_failsafe(t_s, "CAN bus-off, board unreachable")
+        elif old == "bus_off":
+            back = self._mode_before_bus_off if self.cfg.resume_after_bus_recovery else None
+            self._emit(
+                t_s,
+                "notice",
+                f"CAN bus recovered ({state})"
+                + (f": resuming {back.name}" if back is not None else "; FAILSAFE latched"),
+            )
+            if back is not None:
+                self.auto_mode = back
+            self._mode_before_bus_off = None
+        else:
+            self._emit(t_s, "warning" if state != "active" else "info", f"CAN bus {state}")
 
     def ground_station_lost(self, t_s: float, silent_s: float) -> None:
         """The loop reports how long the ground station has been silent."""

@@ -23,6 +23,7 @@ import can
 import numpy as np
 
 from plant_sim.glider import GliderParams, State, rk4_step, trim
+from protocols.canerr import error_frame
 from protocols.codec import (
     FAULT_CODES,
     FAULT_EFFECTS,
@@ -274,6 +275,8 @@ class BoardNode:
         self._next_status = 0.0
         self._next_heartbeat = 0.0
         self._awaiting: int | None = None
+        self._bus_off_announced = False
+        self._passive_announced = False
         self._deadline = math.inf
         self.stop_requested = False
 
@@ -304,8 +307,8 @@ class BoardNode:
         if frame.NAME == "PITCH_STATE" and "pitch_garbage" in self.core.faults:
             data = bytes(self.core._rng.integers(0, 256, size=8, dtype=np.uint8).tolist())
         self._send_raw(arb, data)
-        if "can_error" in self.core.faults:
-            self._send_raw(0, b"", error=True)
+        if "can_error" in self.core.faults:  # error-passive: protocol errors on every frame
+            self._send_raw(*error_frame("passive"), error=True)
 
     def publish_sample(self) -> None:
         frame = self.core.sample()
@@ -313,8 +316,22 @@ class BoardNode:
         if frame is not None:
             self.send(frame)
 
+    def _announce_bus_state(self) -> None:
+        """Fault ``bus_off`` stands for the bus itself failing: the controller's
+        CAN controller reports it as an error frame (CAN_ERR_BUSOFF), and its end
+        as CAN_ERR_RESTARTED, the way SocketCAN does."""
+        off = "bus_off" in self.core.faults
+        if off != self._bus_off_announced:
+            self._bus_off_announced = off
+            self._send_raw(*error_frame("bus_off" if off else "restarted"), error=True)
+        passive = "can_error" in self.core.faults
+        if self._passive_announced and not passive:
+            self._send_raw(*error_frame("active"), error=True)
+        self._passive_announced = passive
+
     def publish_periodic(self) -> None:
         core = self.core
+        self._announce_bus_state()
         if core.t_s + 1e-9 >= self._next_status:
             self.send(core.status())
             self._next_status = core.t_s + core.cfg.status_period_s

@@ -48,8 +48,14 @@ FAULT_EFFECTS: dict[str, tuple[str, float | None]] = {
     "pitch_intermittent": ("each PITCH_STATE is lost with probability `param`", 0.3),
     "slider_stuck": ("the slider does not move", None),
     "slider_slow": ("the slider's speed limit is multiplied by `param`", 0.2),
-    "can_error": ("the board's transceiver emits an error frame after each frame", None),
-    "bus_off": ("the board goes bus-off: it sends and hears nothing", None),
+    "can_error": (
+        "protocol errors: an error-passive error frame after each frame (classes CRTL and PROT)",
+        None,
+    ),
+    "bus_off": (
+        "the bus fails: CAN_ERR_BUSOFF, then nothing is sent or heard; CAN_ERR_RESTARTED on clear",
+        None,
+    ),
 }
 FAULTS = tuple(FAULT_EFFECTS)
 FAULT_CODES = {name: i + 1 for i, name in enumerate(FAULTS)}

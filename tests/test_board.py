@@ -145,7 +145,14 @@ def test_garbage_and_error_frames_are_counted_by_the_receiver() -> None:
         pair.node.core.set_fault("can_error", True)
         pair.cycle()
         pair.cycle()
-        assert pair.link.decoder.drops["error_frame"] >= 1
+        # error frames go to the link's bus health (error-passive), not to the decoder
+        assert pair.link.health.state == "passive"
+        assert pair.link.health.by_class["protocol"] >= 2
+        assert pair.link.decoder.drops["error_frame"] == 0
+        pair.node.core.set_fault("can_error", False)
+        pair.cycle()
+        pair.cycle()
+        assert pair.link.health.state == "active"  # the controller's "back to error active"
     finally:
         pair.close()
 
@@ -160,6 +167,11 @@ def test_bus_off_board_is_silent_and_deaf_and_its_watchdog_trips() -> None:
         for _ in range(8):
             assert pair.cycle() is None
         assert pair.node.core.watchdog_tripped  # no setpoint can reach it
+        assert pair.link.health.state == "bus_off" and pair.link.health.bus_off_count == 1
+        pair.node.core.set_fault("bus_off", False)
+        pair.cycle()
+        pair.cycle()
+        assert pair.link.health.by_class.get("restarted") == 1  # CAN_ERR_RESTARTED on clear
     finally:
         pair.close()
 

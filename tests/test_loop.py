@@ -29,18 +29,30 @@ ROOT = Path(__file__).resolve().parents[1]
 class Rig:
     """Board thread (lockstep or real time) + onboard loop + ground station on loopback."""
 
-    def __init__(self, *, clock: str = "lockstep", period_s: float = 0.1) -> None:
+    def __init__(
+        self,
+        *,
+        clock: str = "lockstep",
+        period_s: float = 0.1,
+        lockstep_timeout_s: float = 2.0,
+        **supervisor: object,
+    ) -> None:
         import dataclasses
 
         cfg = load(None)
         self.cfg = dataclasses.replace(
-            cfg, loop=dataclasses.replace(cfg.loop, clock=clock, period_s=period_s)
+            cfg,
+            loop=dataclasses.replace(cfg.loop, clock=clock, period_s=period_s),
+            supervisor=dataclasses.replace(cfg.supervisor, **supervisor),  # type: ignore[arg-type]
         )
         ch = unique_virtual_channel("loop")
+        self.channel = ch
         self.bb = can.Bus(interface="virtual", channel=ch)
         self.cb = can.Bus(interface="virtual", channel=ch)
         self.core = BoardCore(self.cfg.glider, BoardConfig(period_s=period_s))
-        self.node = BoardNode(self.bb, self.core, clock=clock, lockstep_timeout_s=2.0)
+        self.node = BoardNode(
+            self.bb, self.core, clock=clock, lockstep_timeout_s=lockstep_timeout_s
+        )
         self.gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
         self.loop = build_loop(
             self.cfg, self.cb, mav_url=f"udpout:127.0.0.1:{self.gcs.link.local_port}"

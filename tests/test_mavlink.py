@@ -218,3 +218,51 @@ def test_malformed_datagrams_are_counted_and_dropped() -> None:
 def test_split_packets_never_raises(junk: bytes) -> None:
     pkts, bad = split_packets(junk)
     assert isinstance(pkts, list) and sum(bad.values()) >= 0
+
+
+def test_serial_radio_link_over_a_pty_reassembles_a_byte_stream() -> None:
+    """``serial:DEVICE:BAUD``: a pseudo-terminal stands in for the radio. Packets
+    arrive split at arbitrary bytes and mixed with line noise; the vehicle answers a
+    DO_SET_MODE with a COMMAND_ACK down the same wire."""
+    master, slave = os.openpty()
+    os.set_blocking(master, False)
+    v = Vehicle(f"serial:{os.ttyname(slave)}:57600")
+    try:
+        gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        cmd = gcs.command_long_encode(
+            1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1.0, 3.0, 0, 0, 0, 0, 0
+        ).pack(gcs)
+        stream = b"\x00\x55noise" + cmd + b"\xaa" + cmd
+        for i in range(0, len(stream), 7):  # seven bytes at a time, as a slow radio delivers
+            os.write(master, stream[i : i + 7])
+            v.service(1)
+        assert v.requests == [3, 3]
+        assert v.link.drops["garbage"] == 2 and v.link.drops["truncated"] == 0
+        # what the vehicle sent back, read off the wire by an independent parser
+        reader = mavlink.MAVLink(None)
+        reader.robust_parsing = True
+        got: list[str] = []
+        end = time.monotonic() + 5.0
+        while "COMMAND_ACK" not in got and time.monotonic() < end:
+            v.service(1)
+            try:
+                data = os.read(master, 4096)
+            except BlockingIOError:
+                continue
+            got += [m.get_type() for m in reader.parse_buffer(data) or []]
+        assert "COMMAND_ACK" in got and "HEARTBEAT" in got
+    finally:
+        v.link.close()
+        os.close(master)
+        os.close(slave)
+
+
+@pytest.mark.parametrize(
+    "url", ["serial:/dev/ttyUSB0", "serial::57600", "serial:/dev/ttyUSB0:12345", "tcp:x:1"]
+)
+def test_bad_link_urls_are_refused_with_the_forms_that_work(url: str) -> None:
+    from hil.mav import MavError, parse_url
+
+    with pytest.raises(MavError, match="expected"):
+        parse_url(url)
+    assert parse_url("serial:/dev/ttyAMA0:115200") == ("serial", "/dev/ttyAMA0", 115200)

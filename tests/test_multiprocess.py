@@ -164,5 +164,7 @@ def test_board_run_gcs_and_mavproxy_then_sigkill_puts_the_board_safe(tmp_path: P
                 first_trip = f.timestamp
                 break
     assert first_trip is not None
-    # tripped within the watchdog time (0.5 s) plus one status period
-    assert first_trip - setpoints[-1] <= 0.5 + 0.15
+    # the watchdog time (0.5 s), then up to one board period (0.1 s) until the board's
+    # step notices and one status period (0.1 s) until SLIDER_STATUS reports it; 50 ms
+    # for a loaded machine's scheduling
+    assert first_trip - setpoints[-1] <= 0.5 + 0.1 + 0.1 + 0.05

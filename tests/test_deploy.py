@@ -1,0 +1,264 @@
+"""Deployment: the systemd notify protocol (a stand-in for systemd), the watchdog fed
+only by the control loop, and the unit files as systemd itself reads them."""
+
+from __future__ import annotations
+
+import configparser
+import dataclasses
+import itertools
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.canlink import unique_virtual_channel
+from hil.config import load
+from hil.runcmd import build_loop
+from hil.sdnotify import Notifier
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class FakeSystemd:
+    """The receiving end of NOTIFY_SOCKET: records (time, thread-free) datagrams."""
+
+    def __init__(self, folder: Path) -> None:
+        self.path = str(folder / "notify.sock")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.05)
+        self.got: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._recv, daemon=True)
+        self._t.start()
+
+    def _recv(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.got.append((time.monotonic(), data.decode()))
+
+    def pings(self, since: float = 0.0, until: float = float("inf")) -> list[float]:
+        return [t for t, m in self.got if "WATCHDOG=1" in m.split("\n") and since <= t < until]
+
+    def has(self, line: str) -> bool:
+        return any(line in m.split("\n") for _, m in self.got)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(timeout=2)
+        self.sock.close()
+
+
+def test_notifier_speaks_the_sd_notify_protocol(tmp_path: Path) -> None:
+    sd = FakeSystemd(tmp_path)
+    try:
+        n = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "400000"})
+        assert n.enabled and n.watchdog_s == pytest.approx(0.4)
+        n.ready("starting")
+        n.ready("twice")  # READY is sent once
+        for t in (0.0, 0.05, 0.12, 0.13, 0.25, 0.4):  # at most one ping per 0.1 s
+            n.watchdog(now_s=100.0 + t)
+        n.stopping()
+        deadline = time.monotonic() + 2.0
+        while len(sd.got) < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        msgs = [m for _, m in sd.got]
+        assert msgs[0] == "READY=1\nSTATUS=starting"
+        assert msgs.count("WATCHDOG=1") == 4  # t = 0, 0.12, 0.25, 0.4
+        assert msgs[-1] == "STOPPING=1" and sum("READY=1" in m for m in msgs) == 1
+    finally:
+        sd.close()
+    # outside systemd, or when the watchdog is meant for another process: silent no-ops
+    assert not Notifier({}).enabled and not Notifier({}).notify("READY=1")
+    other = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "1000", "WATCHDOG_PID": "1"})
+    assert other.watchdog_s is None
+    assert Notifier({"NOTIFY_SOCKET": "@abstract-name"}).address == "\0abstract-name"
+
+
+def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> None:
+    """The loop stalls inside a tick while the MAVLink thread goes on: the pings stop
+    for exactly that long, and every ping comes from the loop's thread."""
+    sd = FakeSystemd(tmp_path)
+    cfg = load(None)
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, period_s=0.02))
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("sd"))
+    notifier = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "200000"})
+    senders: list[str] = []
+    original = notifier.notify
+
+    def recording_notify(message: str) -> bool:
+        if message == "WATCHDOG=1":
+            senders.append(threading.current_thread().name)
+        return original(message)
+
+    notifier.notify = recording_notify  # type: ignore[method-assign]
+    stall = threading.Event()
+    release = threading.Event()
+    stalled_at: list[float] = []
+
+    def on_tick(t_s: float, ps: object, res: object) -> None:
+        if stall.is_set() and not stalled_at:
+            stalled_at.append(time.monotonic())
+            release.wait(10.0)  # the control loop hangs here, inside a tick
+            stalled_at.append(time.monotonic())
+
+    loop = build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9", on_tick=on_tick, notifier=notifier)
+    ground_alive: list[bool] = []
+    runner = threading.Thread(target=loop.run, kwargs={"duration_s": 1e9}, name="control-loop")
+    try:
+        runner.start()
+        time.sleep(0.6)  # wall time is what the watchdog measures
+        stall.set()
+        time.sleep(1.0)
+        ground_alive.append(loop._ground_thread is not None and loop._ground_thread.is_alive())
+        release.set()
+        time.sleep(0.6)
+    finally:
+        release.set()
+        loop.stop_requested = True
+        runner.join(timeout=5)
+        loop.shutdown()
+        if loop.ground is not None:
+            loop.ground.link.close()
+        bus.shutdown()
+        sd.close()
+    t0, t1 = stalled_at
+    before = sd.pings(until=t0)
+    during = sd.pings(since=t0 + 0.01, until=t1)
+    after = sd.pings(since=t1)
+    assert sd.has("READY=1")
+    assert len(before) >= 5 and len(after) >= 5  # every 50 ms while it runs
+    assert during == []  # nothing while the loop is stuck, for a whole 1 s
+    assert max(b - a for a, b in itertools.pairwise(before)) < 0.2
+    assert set(senders) == {"control-loop"}
+    assert ground_alive == [True]  # the MAVLink thread went on; it does not feed the watchdog
+
+
+def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) -> None:
+    """The real process with the environment systemd gives a Type=notify unit:
+    READY=1, a steady WATCHDOG=1, none while the process is frozen (SIGSTOP), pings
+    again after SIGCONT, STOPPING=1 and a clean exit on SIGTERM."""
+    sd = FakeSystemd(tmp_path)
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "sd-notify-test"\n'
+        '[loop]\nperiod_s = 0.05\nclock = "realtime"\n'
+        '[mavlink]\nurl = "udpout:127.0.0.1:9"\n'
+    )
+    env = {"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "400000", "PATH": "/usr/bin:/bin"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not sd.has("READY=1") and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert sd.has("READY=1"), proc.communicate(timeout=10)[0] if proc.poll() else "no READY"
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGSTOP)
+        t_stop = time.monotonic()
+        time.sleep(1.0)
+        t_cont = time.monotonic()
+        proc.send_signal(signal.SIGCONT)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sd.close()
+    assert proc.returncode == 0, out
+    assert "systemd notify: on, watchdog 0.4 s" in out
+    assert len(sd.pings(until=t_stop)) >= 5
+    assert sd.pings(since=t_stop + 0.05, until=t_cont) == []
+    assert len(sd.pings(since=t_cont)) >= 5
+    assert sd.got[-1][1] == "STOPPING=1"
+
+
+def _unit(name: str) -> configparser.ConfigParser:
+    cp = configparser.ConfigParser(strict=False, interpolation=None)
+    cp.optionxform = str  # type: ignore[assignment,method-assign]
+    cp.read(ROOT / "deploy" / name)
+    return cp
+
+
+def test_the_service_unit_asks_for_notify_watchdog_restart_and_realtime_limits() -> None:
+    svc = _unit("petrel-hil.service")["Service"]
+    assert svc["Type"] == "notify" and svc["NotifyAccess"] == "main"
+    assert svc["WatchdogSec"] == "2s" and svc["Restart"] == "on-failure"
+    assert svc["LimitMEMLOCK"] == "infinity" and int(svc["LimitRTPRIO"]) >= 20
+    assert svc["ExecStart"].endswith("hil run --config /etc/petrel-hil/vehicle.toml")
+    can_unit = _unit("petrel-can@.service")["Service"]
+    assert can_unit["Type"] == "oneshot" and "CAN_RESTART_MS=100" in can_unit["Environment"]
+    # the vehicle configuration the service starts with is valid
+    vehicle = load(ROOT / "configs" / "vehicle.toml")
+    assert vehicle.can["interface"] == "socketcan" and vehicle.can["channel"] == "can0"
+    assert vehicle.persist.path and vehicle.persist.restart_policy == "failsafe"
+    assert vehicle.loop.realtime_priority is not None
+    assert vehicle.loop.realtime_priority <= int(svc["LimitRTPRIO"])
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not here")
+def test_systemd_itself_accepts_the_units(tmp_path: Path) -> None:
+    """systemd-analyze verify: parse warnings are printed, not failed, so none may appear."""
+    here = str(ROOT)
+    for name in ("petrel-hil.service", "petrel-can@.service"):
+        text = (ROOT / "deploy" / name).read_text()
+        # point the unit at this checkout, as install.sh would at /opt/petrel-hil
+        text = text.replace("/opt/petrel-hil/.venv/bin/hil", f"{sys.prefix}/bin/hil")
+        text = text.replace("/opt/petrel-hil", here)
+        (tmp_path / name).write_text(text)
+    res = subprocess.run(
+        ["systemd-analyze", "verify", "./petrel-hil.service", "./petrel-can@can0.service"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    noise = [
+        ln
+        for ln in res.stderr.splitlines()
+        if ln.strip() and "Failed to connect to bus" not in ln and "/sys/" not in ln
+    ]
+    assert res.returncode == 0 and noise == [], res.stderr
+
+
+def test_install_script_stages_the_service(tmp_path: Path) -> None:
+    res = subprocess.run(
+        ["bash", str(ROOT / "deploy" / "install.sh"), "--root", str(tmp_path), "--no-venv"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert (tmp_path / "etc/systemd/system/petrel-hil.service").is_file()
+    assert (tmp_path / "etc/systemd/system/petrel-can@.service").is_file()
+    assert load(tmp_path / "etc/petrel-hil/vehicle.toml").can["channel"] == "can0"
+    assert (tmp_path / "opt/petrel-hil/hil/loop.py").is_file()
+    assert not (tmp_path / "opt/petrel-hil/.venv").exists()
+    # a second install keeps the operator's configuration
+    (tmp_path / "etc/petrel-hil/vehicle.toml").write_text("# mine\n")
+    again = subprocess.run(
+        ["bash", str(ROOT / "deploy" / "install.sh"), "--root", str(tmp_path), "--no-venv"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert again.returncode == 0 and "keeping the existing" in again.stdout
+    assert (tmp_path / "etc/petrel-hil/vehicle.toml").read_text() == "# mine\n"

@@ -1,0 +1,232 @@
+"""Operator state across restarts: atomic writes (crash mid-write), both restart policies."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from hil import persist
+from hil.canlink import unique_virtual_channel
+from hil.config import ConfigError, PersistConfig, load
+from hil.persist import Persister, PersistError, Saved, write_atomic
+from hil.runcmd import build_loop
+from hil.supervisor import Mode
+from plant_sim.board import BoardConfig, BoardCore, BoardNode
+
+
+class Crash(Exception):
+    pass
+
+
+def test_a_crash_mid_write_leaves_the_old_file(tmp_path: Path) -> None:
+    path = tmp_path / "params.json"
+    old = persist.encode(Saved(mode=2, params={"PITCH_REF_DEG": -17.0}))
+    write_atomic(path, old)
+    big = Saved(mode=3, params={f"P{i}": float(i) for i in range(2000)})  # several chunks
+
+    def crash(written: int) -> None:
+        if written >= 4096:
+            raise Crash
+
+    with pytest.raises(Crash):
+        write_atomic(path, persist.encode(big), _between=crash)
+    assert path.read_bytes() == old
+    assert persist.load(path) == Saved(mode=2, params={"PITCH_REF_DEG": -17.0})
+    assert not list(tmp_path.glob(".*.tmp"))  # the half-written file is gone
+    write_atomic(path, persist.encode(big))
+    assert persist.load(path) == big
+
+
+def test_leftover_temporary_files_from_a_killed_writer_are_ignored(tmp_path: Path) -> None:
+    path = tmp_path / "params.json"
+    write_atomic(path, persist.encode(Saved(mode=1)))
+    (tmp_path / ".params.json.999.tmp").write_bytes(b'{"format": "petrel-hil/para')  # cut off
+    assert persist.load(path) == Saved(mode=1)
+    assert not (tmp_path / ".params.json.999.tmp").exists()
+
+
+WRITER = """
+import sys
+from hil import persist
+path, n = sys.argv[1], 0
+while True:
+    n += 1
+    state = persist.Saved(mode=n % 4, params={f"P{i}": float(n) for i in range(3000)})
+    persist.write_atomic(path, persist.encode(state))
+"""
+
+
+def test_sigkill_at_random_moments_never_leaves_a_broken_file(tmp_path: Path) -> None:
+    """A real crash: a writer process rewriting the file as fast as it can is killed
+    at 15 random moments; every time, the file is a whole old or new state."""
+    path = tmp_path / "params.json"
+    rng = __import__("random").Random(7)
+    seen: set[float] = set()
+    for _ in range(15):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)])
+        # let it write for a while; wall time here only picks the crash moment
+        time.sleep(0.3 + rng.random() * 0.3)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        saved = persist.load(path)
+        assert saved is not None
+        values = set(saved.params.values())
+        assert len(values) == 1 and len(saved.params) == 3000  # one whole state
+        n = values.pop()
+        assert saved.mode == int(n) % 4
+        seen.add(n)
+    assert len(seen) >= 2  # it did rewrite between kills
+
+
+@pytest.mark.parametrize(
+    ("content", "why"),
+    [
+        (b"{not json", "not valid JSON"),
+        (b'{"format": "other"}', "not a petrel-hil/params file"),
+        (b'{"format": "petrel-hil/params", "version": 9}', "version 9"),
+        (
+            b'{"format": "petrel-hil/params", "version": 1, "mode": 1, "params": {"X": "a"}}',
+            "params.X is not a finite number",
+        ),
+    ],
+)
+def test_an_unusable_file_is_an_error_naming_the_problem(
+    tmp_path: Path, content: bytes, why: str
+) -> None:
+    path = tmp_path / "p.json"
+    path.write_bytes(content)
+    with pytest.raises(PersistError, match=why):
+        persist.load(path)
+
+
+def test_persist_section_is_validated(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[persist]\npath = "x.json"\nrestart_policy = "sometimes"\n')
+    with pytest.raises(ConfigError, match=r"persist\.restart_policy"):
+        load(cfg)
+    cfg.write_text('[persist]\npath = "x.json"\nkeep = 1\n')
+    with pytest.raises(ConfigError, match=r"persist\.keep"):
+        load(cfg)
+
+
+class Vehicle:
+    """One 'boot' of the onboard process against a board on a virtual bus."""
+
+    def __init__(self, state: Path, policy: str) -> None:
+        cfg = load(None)
+        self.cfg = dataclasses.replace(
+            cfg,
+            loop=dataclasses.replace(cfg.loop, clock="lockstep"),
+            persist=PersistConfig(path=str(state), restart_policy=policy),
+        )
+        ch = unique_virtual_channel("persist")
+        self.bb = can.Bus(interface="virtual", channel=ch)
+        self.cb = can.Bus(interface="virtual", channel=ch)
+        self.core = BoardCore(self.cfg.glider, BoardConfig(period_s=self.cfg.loop.period_s))
+        self.node = BoardNode(self.bb, self.core, lockstep_timeout_s=1.0)
+        self.loop = build_loop(self.cfg, self.cb, mav_url="udpout:127.0.0.1:9")
+        self.node.start()
+
+    def run(self, ticks: int) -> None:
+        for _ in range(ticks):
+            got = self.loop.link.receive_sample(timeout_s=2.0)
+            assert got is not None
+            self.loop._tick(got[0], got[1])
+            self.loop.t_s += self.loop.sup.setup.ts_s
+            self.node.poll(timeout_s=2.0)
+
+    def crash(self) -> None:
+        """Stop without any orderly shutdown beyond what is already on disk."""
+        assert self.loop.persister is not None
+        self.loop.persister.flush()
+        if self.loop.ground is not None:
+            self.loop.ground.link.close()
+        self.bb.shutdown()
+        self.cb.shutdown()
+
+
+def _operate(state: Path, policy: str) -> None:
+    v = Vehicle(state, policy)
+    try:
+        v.run(3)
+        assert v.loop.sup.mode == Mode.FAILSAFE
+        assert v.loop.request_mode(int(Mode.RS))[0]
+        assert v.loop.params.set("PITCH_REF_DEG", -12.5)[0]
+        assert v.loop.params.set("RLS_LAMBDA", 0.985)[0]
+        assert not v.loop.params.set("RLS_LAMBDA", 1.5)[0]  # refused: not persisted
+        v.run(3)
+        assert v.loop.sup.mode == Mode.RS
+    finally:
+        v.crash()
+    body = json.loads(state.read_text())
+    assert body["mode"] == int(Mode.RS)
+    assert body["params"]["PITCH_REF_DEG"] == -12.5 and body["params"]["RLS_LAMBDA"] == 0.985
+    assert "SIM_FAULT" not in body["params"]
+
+
+def test_restart_policy_failsafe_keeps_the_parameters_and_starts_in_failsafe(
+    tmp_path: Path,
+) -> None:
+    state = tmp_path / "state" / "params.json"
+    _operate(state, "failsafe")
+    v = Vehicle(state, "failsafe")
+    try:
+        assert v.loop.sup.reference_rad == pytest.approx(-12.5 * 3.141592653589793 / 180)
+        assert v.loop.sup.rls_lambda() == pytest.approx(0.985)
+        v.run(5)
+        assert v.loop.sup.mode == Mode.FAILSAFE
+        assert any("restored" in n for n in v.loop.startup_notes)
+    finally:
+        v.crash()
+    assert json.loads(state.read_text())["mode"] == int(Mode.FAILSAFE)
+
+
+def test_restart_policy_resume_starts_in_the_saved_mode(tmp_path: Path) -> None:
+    state = tmp_path / "params.json"
+    _operate(state, "resume")
+    v = Vehicle(state, "resume")
+    try:
+        assert v.loop.sup.auto_mode == Mode.RS
+        v.run(3)
+        assert v.loop.sup.mode == Mode.RS
+        assert v.loop.sup.rls_lambda() == pytest.approx(0.985)
+    finally:
+        v.crash()
+
+
+def test_an_unusable_saved_file_is_set_aside_and_the_vehicle_starts_in_failsafe(
+    tmp_path: Path,
+) -> None:
+    state = tmp_path / "params.json"
+    state.write_bytes(b"\x00\x01 garbage")
+    v = Vehicle(state, "resume")
+    try:
+        assert v.loop.sup.auto_mode is None
+        v.run(3)
+        assert v.loop.sup.mode == Mode.FAILSAFE
+        assert any("unusable" in n for n in v.loop.startup_notes)
+    finally:
+        v.crash()
+    assert (tmp_path / "params.json.unusable").read_bytes() == b"\x00\x01 garbage"
+    assert persist.load(state) is not None  # a good file again, written by this boot
+
+
+def test_persister_writes_the_latest_state_off_the_callers_thread(tmp_path: Path) -> None:
+    path = tmp_path / "p.json"
+    p = Persister(path)
+    for i in range(200):
+        p.save(Saved(mode=i % 4, params={"N": float(i)}))
+    assert p.flush()
+    assert persist.load(path) == Saved(mode=199 % 4, params={"N": 199.0})
+    assert 1 <= p.writes <= 200
+    p.close()
+    assert os.path.exists(path)

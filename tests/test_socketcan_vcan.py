@@ -1,0 +1,274 @@
+"""The SocketCAN suite: board and controller as separate processes on a real vcan0.
+
+It runs where ``PETREL_VCAN`` names a SocketCAN interface that is up (``.ci/vcan``
+makes one: on the host where the kernel has vcan, otherwise inside a virtual
+machine). ``PETREL_VCAN_OUT`` (optional) is a folder for the evidence: the
+candump capture, its cantools decoding, the summary JSON. Everything is slow
+in a software-emulated guest, so the timeouts are generous and the scenario is
+short, but it is run in lockstep: the results do not depend on the guest's speed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+import protocols
+from hil.gcs import GroundStation
+from protocols.codec import Decoder, PitchState, SliderSetpoint, SliderStatus
+
+CHANNEL = os.environ.get("PETREL_VCAN", "")
+DBC_PATH = Path(protocols.__file__).with_name("petrel.dbc")
+PROJECT_IDS = {0x080, 0x100, 0x110, 0x701, 0x702, 0x7F0}
+
+
+def _socketcan_ready() -> tuple[bool, str]:
+    if not CHANNEL:
+        return False, "PETREL_VCAN is not set (.ci/vcan runs this suite on a real vcan0)"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.bind((CHANNEL,))
+        s.close()
+    except OSError as exc:
+        return False, f"no SocketCAN interface {CHANNEL!r}: {exc}"
+    return True, ""
+
+
+OK, WHY = _socketcan_ready()
+pytestmark = pytest.mark.skipif(not OK, reason=WHY)
+HIL = [sys.executable, "-m", "hil.cli"]
+SLOW = 600.0  # seconds: a software-emulated guest is many times slower than the host
+
+
+def _out(tmp_path: Path) -> Path:
+    out = Path(os.environ.get("PETREL_VCAN_OUT", str(tmp_path)))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+T0 = time.monotonic()
+
+
+def _progress(out: Path, text: str) -> None:
+    """A line in progress.log: the host can see how far a slow guest got."""
+    with (out / "progress.log").open("a") as f:
+        f.write(f"{time.monotonic() - T0:8.1f} s  {text}\n")
+
+
+def _wait(
+    pred: Any, timeout_s: float, what: str, alive: dict[str, tuple[Any, Path]] | None = None
+) -> None:
+    """Poll ``pred`` until true; fail at once if a process in ``alive`` has exited."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return
+        for name, (proc, log) in (alive or {}).items():
+            if proc.poll() is not None:
+                raise AssertionError(
+                    f"{name} exited ({proc.returncode}) while waiting for {what}: "
+                    + log.read_text()[-2000:]
+                )
+        time.sleep(0.2)  # polling other processes' progress, not waiting for physics
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+class Frames(can.Listener):
+    """Every frame on the bus, decoded by the project codec, as it arrives."""
+
+    def __init__(self) -> None:
+        self.decoder = Decoder(max_counter_delta=14)
+        self.pitch: dict[int, float] = {}
+        self.setpoints: list[SliderSetpoint] = []
+        self.status: list[tuple[float, SliderStatus]] = []
+        self.last_setpoint_t = 0.0
+        self.count = 0
+        self.answered: list[tuple[int, float]] = []  # (mode, pitch of the sample answered)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.count += 1
+        f = self.decoder.decode(msg.arbitration_id, msg.data, is_error_frame=msg.is_error_frame)
+        if isinstance(f, PitchState):
+            self.pitch[f.seq] = f.pitch_rad
+        elif isinstance(f, SliderSetpoint):
+            self.setpoints.append(f)
+            self.last_setpoint_t = time.monotonic()
+            # the 8-bit sequence number wraps: the latest sample with it is the one answered
+            if f.answers_seq in self.pitch:
+                self.answered.append((f.mode, self.pitch[f.answers_seq]))
+        elif isinstance(f, SliderStatus):
+            self.status.append((time.monotonic(), f))
+
+    def mode_count(self, mode: int) -> int:
+        return sum(1 for s in self.setpoints if s.mode == mode)
+
+
+def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Path) -> None:
+    out = _out(tmp_path)
+    port = 14650
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        f'[can]\ninterface = "socketcan"\nchannel = "{CHANNEL}"\n'
+        '[loop]\nperiod_s = 1.0\nclock = "lockstep"\ninitial_mode = "PID"\n'
+        f'[mavlink]\nurl = "udpout:127.0.0.1:{port}"\n'
+        "[supervisor]\nrs_disturbance_hz = 0.05\n"
+    )
+    capture = out / "candump.log"
+    candump = subprocess.Popen(
+        ["candump", "-L", CHANNEL], stdout=capture.open("w"), stderr=subprocess.DEVNULL
+    )
+    bus = can.Bus(interface="socketcan", channel=CHANNEL)
+    frames = Frames()
+    notifier = can.Notifier(bus, [frames])
+    # both processes at once: each takes a minute to start in a software-emulated guest
+    run = subprocess.Popen(
+        [*HIL, "run", "--config", str(cfg)],
+        stdout=(out / "run.out").open("w"),
+        stderr=subprocess.STDOUT,
+    )
+    board = subprocess.Popen(
+        [
+            *HIL, "plant", "--interface", "socketcan", "--channel", CHANNEL,
+            "--clock", "lockstep", "--period-s", "1", "--case", "1", "--freq-hz", "0.05",
+            "--duration-s", "1e9", "--watchdog-s", "2.5", "--lockstep-timeout-s", "3",
+            "--json", str(out / "board.json"),
+        ],
+        stdout=(out / "board.out").open("w"),
+        stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    # the ground station, on loopback, in this process (hil gcs is the same class)
+    gcs = GroundStation.open(f"udpin:127.0.0.1:{port}")
+    summary: dict[str, Any] = {"channel": CHANNEL}
+    both = {"hil run": (run, out / "run.out"), "hil plant": (board, out / "board.out")}
+    try:
+        _progress(out, "hil run and hil plant started; waiting for the HEARTBEAT")
+        _wait(
+            lambda: gcs.pump(0.5, lambda m: m.get_type() == "HEARTBEAT") is not None,
+            SLOW,
+            "the controller's HEARTBEAT",
+            both,
+        )
+        _progress(out, "controller up")
+        _wait(lambda: frames.mode_count(1) >= 30, SLOW, "30 PID setpoints", both)
+        _progress(out, f"{frames.mode_count(1)} PID setpoints; switching to RS over MAVLink")
+        ok, why = gcs.set_mode(2, timeout_s=60.0)
+        assert ok, why
+        _progress(out, f"switch answered: {why}")
+        # 300 s of simulated time under RS: settling (about 6 s) and then steady state
+        _wait(lambda: frames.mode_count(2) >= 300, SLOW, "300 RS setpoints", both)
+        assert gcs.status(timeout_s=60.0)["mode"] == "RS"
+        _progress(out, f"{frames.mode_count(2)} RS setpoints; SIGKILL to hil run")
+        # SIGKILL the controller: the board's watchdog must take over
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=60)
+        killed_after = frames.setpoints[-1]
+        _wait(
+            lambda: any(s.watchdog_fault for t, s in frames.status if t > frames.last_setpoint_t),
+            SLOW,
+            "the board's watchdog fault after the controller died",
+            {"hil plant": both["hil plant"]},
+        )
+    finally:
+        if run.poll() is None:
+            run.kill()
+        board.send_signal(signal.SIGTERM)
+        board.wait(timeout=SLOW)
+        gcs.close()
+        time.sleep(0.5)  # let candump drain the last frames before it is stopped
+        candump.send_signal(signal.SIGINT)
+        candump.wait(timeout=60)
+        notifier.stop()
+        bus.shutdown()
+    _progress(out, "watchdog seen; analysing")
+    board_res = json.loads((out / "board.json").read_text())
+    assert board_res["watchdog_tripped"] and abs(board_res["slider_m"]) < 0.07
+    # steady-state error under RS: the second half of the RS samples (after settling)
+    rs_pitch = [pitch for mode, pitch in frames.answered if mode == 2]
+    tail = rs_pitch[len(rs_pitch) // 2 :]
+    ref = math.radians(-17.0)
+    es_deg = max(abs(math.degrees(p - ref)) for p in tail)
+    summary.update(
+        rs_samples=len(rs_pitch),
+        es_deg=es_deg,
+        killed_answering_seq=killed_after.answers_seq,
+        frames_seen=frames.count,
+        drops=dict(frames.decoder.drops),
+    )
+    # the offline result at 0.05 Hz, Ts = 1 s: Es 0.0065 deg; the project's bound 0.05 deg
+    assert es_deg <= 0.05, summary
+    # candump's independent capture, decoded by cantools with the project's DBC
+    lines = capture.read_text().splitlines()
+    ours = [ln for ln in lines if int(ln.split()[2].split("#")[0], 16) in PROJECT_IDS]
+    assert len(ours) >= 600, f"candump captured only {len(ours)} project frames"
+    dec = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
+        input="\n".join(ours) + "\n",
+        capture_output=True,
+        text=True,
+        timeout=SLOW,
+    )
+    assert dec.returncode == 0, dec.stderr
+    decoded = [ln for ln in dec.stdout.splitlines() if ln.strip()]
+    (out / "candump.decoded.txt").write_text(dec.stdout)
+    names: dict[str, int] = {}
+    for ln in decoded:
+        m = re.search(r" :: ([A-Z0-9_]+)\(", ln)
+        assert m is not None, f"cantools could not decode: {ln}"
+        names[m.group(1)] = names.get(m.group(1), 0) + 1
+    assert len(decoded) == len(ours)
+    assert {
+        "PITCH_STATE",
+        "SLIDER_SETPOINT",
+        "SLIDER_STATUS",
+        "BOARD_HEARTBEAT",
+        "CONTROLLER_HEARTBEAT",
+    } <= set(names), names
+    summary.update(candump_frames=len(lines), decoded_by_cantools=names)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
+
+
+def test_error_frames_on_socketcan_reach_the_link_as_bus_health(tmp_path: Path) -> None:
+    """The kernel's error-frame path: an error frame (CAN_ERR_FLAG) on vcan0 arrives
+    at the controller's socketcan bus, is classified, and never reaches the decoder."""
+    from hil.canlink import ControllerLink
+    from protocols.canerr import error_frame
+    from protocols.codec import Sender
+
+    tx = can.Bus(interface="socketcan", channel=CHANNEL)
+    rx = can.Bus(interface="socketcan", channel=CHANNEL)
+    try:
+        link = ControllerLink(rx)
+        for state in ("passive", "bus_off"):
+            arb, data = error_frame(state)
+            tx.send(can.Message(arbitration_id=arb, data=data, is_error_frame=True))
+        arb, data = Sender().encode(
+            PitchState(pitch_rad=-0.3, rate_rad_s=0.0, seq=5, sample_time_ms=0)
+        )
+        tx.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        got = link.receive_sample(timeout_s=SLOW)
+        assert got is not None and got[0].seq == 5
+        h = link.health
+        assert h.error_frames == 2 and h.bus_off_count == 1
+        assert h.by_class.get("bus_off") == 1 and h.by_class.get("controller") == 1
+        assert h.transitions == [
+            ("active", "passive"),
+            ("passive", "bus_off"),
+            ("bus_off", "active"),
+        ]
+        assert link.decoder.drops["error_frame"] == 0
+    finally:
+        tx.shutdown()
+        rx.shutdown()
