@@ -109,6 +109,7 @@ class ControlLoop:
         self._persisted_mode: int | None = None
         self.startup_notes: list[str] = []  # reported once the loop runs
         self._next_can_heartbeat = 0.0
+        self._persist_errors_seen = 0
         self.params.on_change = lambda name, _v: self.persist() if name != "SIM_FAULT" else None
         self.ground = ground(self) if ground is not None else None
         self._ground_thread: threading.Thread | None = None
@@ -230,8 +231,13 @@ class ControlLoop:
             tm.f_est_hz, tm.a_est_deg = (
                 (est[0], math.degrees(est[1])) if est else (math.nan, math.nan)
             )
-        if self.persister is not None and self._mode_to_persist() != self._persisted_mode:
-            self.persist()
+        if self.persister is not None:
+            if self._mode_to_persist() != self._persisted_mode:
+                self.persist()
+            errors = self.persister.errors
+            if len(errors) > self._persist_errors_seen:  # a failed write: said once each
+                self._persist_errors_seen = len(errors)
+                self.sup.report(self.t_s, "warning", f"state not saved: {errors[-1]}")
         seq = ps.seq if ps is not None else 0
         self.link.mode = int(res.mode)
         if self.link.send_setpoint(min(max(res.command_m, -0.065), 0.065), seq, arrival_ns):

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -88,7 +89,16 @@ def build_loop(
         if on_tick is not None:
             on_tick(t_s, ps, res)
 
-    persister = Persister(cfg.persist.path) if cfg.persist.path else None
+    persister = None
+    if cfg.persist.path:
+        folder = Path(cfg.persist.path).parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"persist.path: cannot make {folder}: {exc.strerror}") from exc
+        if not os.access(folder, os.W_OK):
+            raise ConfigError(f"persist.path: {folder} is not writable by this process")
+        persister = Persister(cfg.persist.path)
     loop = ControlLoop(
         bus,
         sup,

@@ -230,3 +230,37 @@ def test_persister_writes_the_latest_state_off_the_callers_thread(tmp_path: Path
     assert 1 <= p.writes <= 200
     p.close()
     assert os.path.exists(path)
+
+
+def test_an_unwritable_persist_folder_stops_start_up_naming_the_field(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    cfg = load(None)
+    cfg = dataclasses.replace(cfg, persist=PersistConfig(path=str(blocker / "params.json")))
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("persist-bad"))
+    try:
+        with pytest.raises(ConfigError, match=r"persist\.path"):
+            build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9")
+    finally:
+        bus.shutdown()
+
+
+def test_a_failed_write_is_reported_and_the_loop_goes_on(tmp_path: Path) -> None:
+    state = tmp_path / "params.json"
+    v = Vehicle(state, "failsafe")
+    try:
+        v.run(2)
+        assert v.loop.persister is not None
+        v.loop.persister.flush()
+        state.unlink()
+        state.mkdir()  # the rename onto it now fails, as on a failing disk (even for root)
+        (state / "x").write_text("")
+        assert v.loop.params.set("PITCH_REF_DEG", -11.0)[0]
+        v.loop.persister.flush()
+        v.run(2)
+        assert v.loop.persister.errors
+        assert sum("state not saved" in e.text for e in v.loop.sup.events) == 1
+        assert v.loop.sup.reference_rad == pytest.approx(-11.0 * 3.141592653589793 / 180)
+        assert not list(tmp_path.glob(".params.json.*.tmp"))  # no debris left behind
+    finally:
+        v.crash()
