@@ -112,6 +112,7 @@ class BoardCore:
     history: deque[float] = field(default_factory=lambda: deque(maxlen=64))
     _pending: deque[tuple[float, float]] = field(default_factory=deque)
     _stuck_value: float | None = None
+    _bus_off_until: float = math.inf
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     def __post_init__(self) -> None:
@@ -129,6 +130,9 @@ class BoardCore:
             self.faults[name] = FAULT_DEFAULT_PARAM.get(name, 0.0) if not param else param
             if name == "pitch_stuck":
                 self._stuck_value = None
+            if name == "bus_off":  # a bus-off that the controller's restart-ms ends
+                span = self.faults[name]
+                self._bus_off_until = self.t_s + span if span > 0 else math.inf
         else:
             self.faults.pop(name, None)
 
@@ -208,6 +212,8 @@ class BoardCore:
             self.t_s += h
             self._release()
         self._watchdog()
+        if "bus_off" in self.faults and self.t_s >= self._bus_off_until - 1e-9:
+            self.faults.pop("bus_off")
 
     def status(self) -> SliderStatus:
         lim = self.params.slider

@@ -53,7 +53,8 @@ FAULT_EFFECTS: dict[str, tuple[str, float | None]] = {
         None,
     ),
     "bus_off": (
-        "the bus fails: CAN_ERR_BUSOFF, then nothing is sent or heard; CAN_ERR_RESTARTED on clear",
+        "the bus fails: CAN_ERR_BUSOFF, then nothing is sent or heard, for `param` s of"
+        " simulated time (0: until cleared; the kernel's restart-ms), then CAN_ERR_RESTARTED",
         None,
     ),
 }

@@ -143,3 +143,19 @@ def test_a_bus_that_refuses_frames_is_counted_and_the_loop_goes_on() -> None:
     finally:
         spy.shutdown()
         rig.close()
+
+
+def test_a_timed_bus_off_ends_by_itself_like_the_kernels_restart_ms() -> None:
+    rig = Rig(lockstep_timeout_s=0.2)
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=5)
+        rig.core.set_fault("bus_off", True, 0.5)  # 0.5 s of simulated time
+        rig.loop.run(ticks=12)
+        assert "bus_off" not in rig.core.faults
+        h = rig.loop.link.health
+        assert h.bus_off_count == 1 and h.by_class.get("restarted") == 1
+        assert h.state == "active"
+        assert rig.loop.sup.mode == Mode.FAILSAFE  # latched until an operator selects a mode
+    finally:
+        rig.close()

@@ -27,7 +27,15 @@ import pytest
 
 import protocols
 from hil.gcs import GroundStation
-from protocols.codec import Decoder, PitchState, SliderSetpoint, SliderStatus
+from protocols.codec import (
+    FAULT_CODES,
+    Decoder,
+    FaultInject,
+    PitchState,
+    Sender,
+    SliderSetpoint,
+    SliderStatus,
+)
 
 CHANNEL = os.environ.get("PETREL_VCAN", "")
 DBC_PATH = Path(protocols.__file__).with_name("petrel.dbc")
@@ -65,6 +73,12 @@ def _progress(out: Path, text: str) -> None:
     """A line in progress.log: the host can see how far a slow guest got."""
     with (out / "progress.log").open("a") as f:
         f.write(f"{time.monotonic() - T0:8.1f} s  {text}\n")
+
+
+def _named(gcs: GroundStation, name: str) -> float | None:
+    """The latest NAMED_VALUE_FLOAT ``name`` after a second of listening."""
+    gcs.pump(1.0)
+    return gcs.named.get(name)
 
 
 def _wait(
@@ -169,7 +183,26 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
         # 300 s of simulated time under RS: settling (about 6 s) and then steady state
         _wait(lambda: frames.mode_count(2) >= 300, SLOW, "300 RS setpoints", both)
         assert gcs.status(timeout_s=60.0)["mode"] == "RS"
-        _progress(out, f"{frames.mode_count(2)} RS setpoints; SIGKILL to hil run")
+        steady = len(frames.answered)  # the steady-state window ends here
+        # the bus fails for 4 s of simulated time (as restart-ms would end it): the board
+        # announces CAN_ERR_BUSOFF and goes deaf and mute; the loop must fail safe, say so
+        # over MAVLink, see the bus come back, and take an operator's mode again
+        _progress(out, f"{frames.mode_count(2)} RS setpoints; injecting a 4 s bus-off")
+        arb, data = Sender().encode(
+            FaultInject(fault=FAULT_CODES["bus_off"], enable=True, param=4.0)
+        )
+        bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        _wait(lambda: _named(gcs, "can_state") == 3.0, SLOW, "can_state 3 over MAVLink", both)
+        assert gcs.status(timeout_s=60.0)["mode"] == "FAILSAFE"
+        _progress(out, "bus-off reported, FAILSAFE; waiting for the restart")
+        _wait(lambda: _named(gcs, "can_state") == 0.0, SLOW, "can_state 0 again", both)
+        texts = " | ".join(gcs.texts)
+        summary["bus_off_texts"] = texts
+        assert "CAN bus-off" in texts and "recovered" in texts, texts
+        _wait(lambda: gcs.set_mode(2, timeout_s=60.0)[0], SLOW, "RS accepted again", both)
+        again = frames.mode_count(2)
+        _wait(lambda: frames.mode_count(2) >= again + 20, SLOW, "RS after the recovery", both)
+        _progress(out, "RS again after the recovery; SIGKILL to hil run")
         # SIGKILL the controller: the board's watchdog must take over
         run.send_signal(signal.SIGKILL)
         run.wait(timeout=60)
@@ -195,7 +228,7 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
     board_res = json.loads((out / "board.json").read_text())
     assert board_res["watchdog_tripped"] and abs(board_res["slider_m"]) < 0.07
     # steady-state error under RS: the second half of the RS samples (after settling)
-    rs_pitch = [pitch for mode, pitch in frames.answered if mode == 2]
+    rs_pitch = [pitch for mode, pitch in frames.answered[:steady] if mode == 2]
     tail = rs_pitch[len(rs_pitch) // 2 :]
     ref = math.radians(-17.0)
     es_deg = max(abs(math.degrees(p - ref)) for p in tail)
@@ -245,7 +278,6 @@ def test_error_frames_on_socketcan_reach_the_link_as_bus_health(tmp_path: Path) 
     at the controller's socketcan bus, is classified, and never reaches the decoder."""
     from hil.canlink import ControllerLink
     from protocols.canerr import error_frame
-    from protocols.codec import Sender
 
     tx = can.Bus(interface="socketcan", channel=CHANNEL)
     rx = can.Bus(interface="socketcan", channel=CHANNEL)
