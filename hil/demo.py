@@ -151,8 +151,6 @@ def run_demo(out: Path, *, duration_s: float, switch_at_s: float, config: str | 
                 tm.a_est_deg,
             )
         )
-        if ps is not None:
-            recorder.frame(t_s, "PITCH_STATE", {"PitchAngle": ps.pitch_rad, "SeqNo": ps.seq})
 
     loop = build_loop(
         cfg,

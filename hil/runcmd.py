@@ -70,6 +70,7 @@ def build_loop(
         )
 
     next_poles = [0.0]
+    last_health: list[tuple[int, int] | None] = [None]
 
     def tick_hook(t_s: float, ps: Any, res: Any) -> None:
         if recorder is not None:
@@ -83,6 +84,10 @@ def build_loop(
                 tm.f_est_hz,
                 tm.a_est_deg,
             )
+            health = (tm.can_state, tm.can_errors)
+            if health != last_health[0]:  # the CAN bus state, when it changes
+                recorder.frame(t_s, "bus_health", {"state": health[0], "error_frames": health[1]})
+                last_health[0] = health
             if t_s >= next_poles[0]:  # the designed poles, once a second
                 recorder.poles(t_s, sup.poles_z())
                 next_poles[0] = t_s + 1.0

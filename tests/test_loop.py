@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -12,6 +13,7 @@ from pathlib import Path
 import can
 import cantools
 import numpy as np
+import rerun.chunk
 from pymavlink import mavutil
 
 from hil.canlink import unique_virtual_channel
@@ -181,3 +183,27 @@ def test_demo_writes_its_run_folder(tmp_path: Path) -> None:
         kinds.add(m.get_type())
     assert "HEARTBEAT" in kinds and "COMMAND_ACK" in kinds
     assert np.isfinite(summary["phases"][1]["segments"][0]["es_deg"])
+    # the Rerun recording, read back: decoded CAN signals, MAVLink both ways, the
+    # controller's internals and the designed poles, on both timelines
+    rows: collections.Counter[str] = collections.Counter()
+    timelines: set[str] = set()
+    for chunk in rerun.chunk.RrdReader(out / "recording.rrd").stream():
+        rows[chunk.entity_path] += chunk.num_rows
+        timelines.update(chunk.timeline_names)
+    assert {"sim_time", "wall"} <= timelines
+    n = 800  # ticks: 800 s of Case 2 at Ts = 1 s
+    for entity in (
+        "/pitch/measured",
+        "/pitch/reference",
+        "/command/slider_mm",
+        "/mode/custom_mode",
+        "/can/PITCH_STATE/pitch_rad",
+        "/can/SLIDER_SETPOINT/cmd_m",
+        "/can/SLIDER_STATUS/pos_m",
+        "/design/poles",
+    ):
+        assert rows[entity] >= n - 10, (entity, rows[entity])
+    assert rows["/estimate/freq_hz"] > 0  # once the adaptive controller runs
+    assert rows["/mavlink/out"] > 10 and rows["/mavlink/in"] >= 1  # the switch came in
+    assert rows["/events"] >= 1
+    assert rows["/can/bus_health/state"] >= 1
