@@ -110,7 +110,11 @@ class ControlLoop:
         self.startup_notes: list[str] = []  # reported once the loop runs
         self._next_can_heartbeat = 0.0
         self._persist_errors_seen = 0
-        self.params.on_change = lambda name, _v: self.persist() if name != "SIM_FAULT" else None
+        # an accepted PARAM_SET is on disk before its PARAM_VALUE answer goes out (this runs
+        # in the MAVLink thread; mode changes from the loop are written asynchronously)
+        self.params.on_change = lambda name, _v: (
+            self.persist(wait=True) if name not in self.NOT_PERSISTED else None
+        )
         self.ground = ground(self) if ground is not None else None
         self._ground_thread: threading.Thread | None = None
         supervisor.on_event = self._event
@@ -132,11 +136,13 @@ class ControlLoop:
         values = {p.name: p.value for p in self.params.params if p.name not in self.NOT_PERSISTED}
         return Saved(mode=self._mode_to_persist(), params=values)
 
-    def persist(self) -> None:
+    def persist(self, *, wait: bool = False) -> None:
         if self.persister is not None:
             state = self.saved_state()
             self._persisted_mode = state.mode
             self.persister.save(state)
+            if wait:
+                self.persister.flush(timeout_s=2.0)
 
     def _event(self, ev: Event) -> None:
         self.notifier.status(f"mode {self.sup.mode.name}: {ev.text}")

@@ -264,3 +264,38 @@ def test_a_failed_write_is_reported_and_the_loop_goes_on(tmp_path: Path) -> None
         assert not list(tmp_path.glob(".params.json.*.tmp"))  # no debris left behind
     finally:
         v.crash()
+
+
+def test_sigkill_right_after_an_operators_param_set_keeps_the_change(tmp_path: Path) -> None:
+    """The real process: PARAM_SET over MAVLink, answered, then SIGKILL at once; the
+    next start has the value (an answered PARAM_SET is on disk before the answer)."""
+    from hil.gcs import GroundStation
+
+    state = tmp_path / "params.json"
+    cfg = tmp_path / "run.toml"
+    gcs = GroundStation.open("udpin:127.0.0.1:0")
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "persist-kill"\n'
+        '[loop]\nperiod_s = 0.1\nclock = "realtime"\n'
+        f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
+        f'[persist]\npath = "{state}"\nrestart_policy = "resume"\n'
+    )
+    cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg)]
+    try:
+        for boot, value in enumerate((-12.5, -9.0)):
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            try:
+                gcs.heartbeat = None
+                before = gcs.param_get("PITCH_REF_DEG", timeout_s=60.0)
+                assert before == (-17.0 if boot == 0 else -12.5)  # restored on the second boot
+                ok, got, why = gcs.param_set("PITCH_REF_DEG", value, timeout_s=10.0)
+                assert ok and got == value, why
+            finally:
+                proc.send_signal(signal.SIGKILL)  # no chance to flush anything
+                proc.wait(timeout=10)
+                assert proc.stdout is not None
+                proc.stdout.close()
+            assert persist.load(state) is not None
+            assert persist.load(state).params["PITCH_REF_DEG"] == value  # type: ignore[union-attr]
+    finally:
+        gcs.close()
