@@ -92,14 +92,26 @@ class MavlinkConfig:
 
 @dataclass(frozen=True, slots=True)
 class RecordConfig:
-    """Rerun recording: ``rrd`` (save to ``path``), ``spawn``, ``serve`` or ``none``."""
+    """Rerun recording: ``rrd`` (save to ``path``), ``spawn``, ``serve`` or ``none``.
+
+    ``max_file_mb``: with ``rrd``, start a new file (``path`` with -0001, -0002, ...
+    before the suffix, one recording id for all) once the present one passes this size;
+    ``keep_files``: how many of those to keep, the oldest removed first. Unset: one file
+    that grows (about 44 MB an hour at 10 Hz).
+    """
 
     sink: str = "none"
     path: str = "runs/recording.rrd"
+    max_file_mb: float | None = None
+    keep_files: int = 24
 
     def __post_init__(self) -> None:
         if self.sink not in ("none", "rrd", "spawn", "serve"):
             raise ConfigError("record.sink must be none, rrd, spawn or serve")
+        if self.max_file_mb is not None and not self.max_file_mb > 0:
+            raise ConfigError("record.max_file_mb must be > 0 (or absent)")
+        if not (isinstance(self.keep_files, int) and self.keep_files >= 1):
+            raise ConfigError("record.keep_files must be an integer >= 1")
 
 
 @dataclass(frozen=True, slots=True)

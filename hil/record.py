@@ -9,11 +9,13 @@ a spawned viewer, or a gRPC server for a remote viewer.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import queue
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import rerun as rr
@@ -48,15 +50,26 @@ class Recorder:
     """Queue in, Rerun out. ``sink``: ``rrd`` (to ``path``), ``spawn``, ``serve``."""
 
     def __init__(
-        self, sink: str = "rrd", path: str = "runs/recording.rrd", *, maxsize: int = 100_000
+        self,
+        sink: str = "rrd",
+        path: str = "runs/recording.rrd",
+        *,
+        maxsize: int = 100_000,
+        max_file_mb: float | None = None,
+        keep_files: int = 24,
     ) -> None:
         self.rec = rr.RecordingStream("petrel_hil")
+        self.recording_id = str(self.rec.get_recording_id())
+        self.path = Path(path)
+        self.max_file_bytes = None if max_file_mb is None else int(max_file_mb * 1e6)
+        self.keep_files = keep_files
+        self.files: list[Path] = []
+        self.removed = 0
         bp = blueprint()
         if sink == "rrd":
-            from pathlib import Path
-
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(path, default_blueprint=bp)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(self.path, default_blueprint=bp)
+            self.files.append(self.path)
         elif sink == "spawn":
             self.rec.spawn(default_blueprint=bp)
         elif sink == "serve":
@@ -153,6 +166,34 @@ class Recorder:
                 batch.append(nxt)
             for it in batch:
                 self._log_one(it)
+            self._maybe_rotate()
+
+    def _maybe_rotate(self) -> None:
+        """With max_file_mb: continue in a new file, same recording id, and keep only
+        the newest ``keep_files`` files. Runs on the consumer thread, the only user of
+        ``self.rec`` after start-up."""
+        if self.max_file_bytes is None or not self.files:
+            return
+        try:
+            size = self.files[-1].stat().st_size
+        except OSError:
+            return
+        if size < self.max_file_bytes:
+            return
+        self.rec.flush()
+        self.rec.disconnect()
+        nxt = self.path.with_name(
+            f"{self.path.stem}-{len(self.files) + self.removed:04d}{self.path.suffix}"
+        )
+        self.rec = rr.RecordingStream("petrel_hil", recording_id=self.recording_id)
+        self.rec.save(nxt, default_blueprint=blueprint())
+        self._static()
+        self.files.append(nxt)
+        while len(self.files) > self.keep_files:
+            old = self.files.pop(0)
+            self.removed += 1
+            with contextlib.suppress(OSError):
+                old.unlink()
 
     def close(self) -> None:
         self.q.put(None)

@@ -188,7 +188,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     bus = open_bus(args, cfg.can)
     recorder = None
     if cfg.record.sink != "none":
-        recorder = Recorder(cfg.record.sink, cfg.record.path)
+        recorder = Recorder(
+            cfg.record.sink,
+            cfg.record.path,
+            max_file_mb=cfg.record.max_file_mb,
+            keep_files=cfg.record.keep_files,
+        )
     notifier = Notifier()
     loop = build_loop(cfg, bus, recorder=recorder, notifier=notifier)
     if cfg.loop.realtime_priority is not None:
