@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -51,7 +52,7 @@ class ParamStore:
     """Named parameters in a fixed order (PARAM_VALUE's index)."""
 
     params: list[Param] = field(default_factory=list)
-    lock: Any = None  # held while a value is applied (the control loop's lock)
+    lock: threading.Lock | None = None  # held while a value is applied (the loop's lock)
     on_change: Callable[[str, float], None] | None = None  # after a value is accepted
 
     def add(self, p: Param) -> None:

@@ -187,18 +187,18 @@ class MavLink:
         self.serial_fd: int | None = None
         self._stream = b""  # a serial stream's incomplete last packet
         self.remote: tuple[str, int] | None = None
+        self.sock: socket.socket | None = None
         if kind == "serial":
             self.serial_fd = open_serial(host, port)
-            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # unused, closed
-            self.sock.close()
         else:
-            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self.sock.setblocking(False)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setblocking(False)
             if kind == "udpout":
                 self.remote = (host, port)
-                self.sock.bind((host if host.startswith("127.") else "0.0.0.0", 0))
+                sock.bind((host if host.startswith("127.") else "0.0.0.0", 0))
             else:
-                self.sock.bind((host, port))
+                sock.bind((host, port))
+            self.sock = sock
         self.tx = mavlink.MAVLink(_Writer(self), srcSystem=system_id, srcComponent=component_id)
         self.rx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.rx.robust_parsing = True
@@ -220,6 +220,8 @@ class MavLink:
 
     @property
     def local_port(self) -> int:
+        if self.sock is None:
+            raise MavError("a serial link has no local port")
         return int(self.sock.getsockname()[1])
 
     # --- out
@@ -235,7 +237,7 @@ class MavLink:
                 return
             self._log(buf)
             return
-        if self.remote is None:
+        if self.remote is None or self.sock is None:
             return
         try:
             self.sock.sendto(buf, self.remote)
@@ -318,6 +320,7 @@ class MavLink:
         return [(packets, None)]
 
     def _read_udp(self) -> list[tuple[list[bytes], Any]]:
+        assert self.sock is not None
         got = []
         while True:
             try:
@@ -374,7 +377,8 @@ class MavLink:
         if self.serial_fd is not None:
             os.close(self.serial_fd)
             self.serial_fd = None
-        self.sock.close()
+        if self.sock is not None:
+            self.sock.close()
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None

@@ -146,14 +146,14 @@ def restore(loop: ControlLoop, path: str, policy: str) -> Mode | None:
     A file that cannot be used is set aside (renamed ``*.unusable``) and reported;
     the process starts from its configuration, in FAILSAFE unless configured
     otherwise, rather than not at all: it is the vehicle's only controller."""
-    notes: list[str] = []
+    notes = loop.startup_notes
     try:
         saved = persist.load(path)
     except persist.PersistError as exc:
         aside = Path(path).with_name(Path(path).name + ".unusable")
         with contextlib.suppress(OSError):
             Path(path).replace(aside)
-        loop.startup_notes.append(f"saved state unusable, set aside: {exc}")
+        notes.append(f"saved state unusable, set aside: {exc}")
         return None
     if saved is None:
         return None
@@ -170,15 +170,14 @@ def restore(loop: ControlLoop, path: str, policy: str) -> Mode | None:
                 notes.append(f"saved {name} not applied: {why}")
     finally:
         loop.params.on_change = on_change
-    loop.startup_notes.extend(notes)
-    loop.startup_notes.append(f"restored {applied} parameters from {path}")
+    notes.append(f"restored {applied} parameters from {path}")
     if policy == "resume":
         try:
             mode = Mode(saved.mode)
         except ValueError:
-            loop.startup_notes.append(f"saved mode {saved.mode} unknown: not resumed")
+            notes.append(f"saved mode {saved.mode} unknown: not resumed")
             return None
-        loop.startup_notes.append(f"restart policy resume: {mode.name}")
+        notes.append(f"restart policy resume: {mode.name}")
         return mode
     return None
 

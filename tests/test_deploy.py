@@ -22,6 +22,7 @@ from hil.canlink import unique_virtual_channel
 from hil.config import load
 from hil.runcmd import build_loop
 from hil.sdnotify import Notifier
+from tests.procs import HIL
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -159,7 +160,7 @@ def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) ->
     )
     env = {"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "400000", "PATH": "/usr/bin:/bin"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg)],
+        [*HIL, "run", "--config", str(cfg)],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import subprocess
-import sys
 from pathlib import Path
 
 import can
@@ -20,6 +19,7 @@ from hil.scenarios import case2
 from hil.sim import LoopSetup, make_rs, simulate, substeps_for
 from plant_sim.board import BoardConfig
 from plant_sim.glider import GliderParams
+from tests.procs import HIL
 
 NETNS_OK, NETNS_WHY = netns.available()
 
@@ -100,7 +100,6 @@ def test_plant_refuses_an_unknown_fault(capsys: pytest.CaptureFixture[str]) -> N
 def test_board_and_controller_processes_over_udp_multicast_in_a_private_netns(
     tmp_path: Path,
 ) -> None:
-    py = [sys.executable, "-m", "hil.cli"]
     out = tmp_path / "client.json"
     board_json = tmp_path / "board.json"
     with netns.private_namespace("petrel-test") as ns:
@@ -108,7 +107,7 @@ def test_board_and_controller_processes_over_udp_multicast_in_a_private_netns(
             netns.in_namespace(
                 ns,
                 [
-                    *py,
+                    *HIL,
                     "plant",
                     "--interface",
                     "udp_multicast",
@@ -132,7 +131,7 @@ def test_board_and_controller_processes_over_udp_multicast_in_a_private_netns(
                 netns.in_namespace(
                     ns,
                     [
-                        *py,
+                        *HIL,
                         "lockstep",
                         "--interface",
                         "udp_multicast",

@@ -7,22 +7,74 @@ namespace that has nothing but ``lo``, so no packet can leave the machine.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import can
 import pytest
 
 from hil import netns
+from tests.procs import HIL, Output
 
 OK, WHY = netns.available()
 pytestmark = pytest.mark.skipif(not OK, reason=f"needs a private network namespace: {WHY}")
-HIL = [sys.executable, "-m", "hil.cli"]
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
+
+
+WATCHDOG_LISTENER = """
+import sys, time
+import can
+from protocols.codec import Decoder, SliderStatus
+bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+dec = Decoder(max_counter_delta=14)
+print("listening", flush=True)
+end = time.monotonic() + 30
+while time.monotonic() < end:
+    msg = bus.recv(timeout=1.0)
+    if msg is None:
+        continue
+    f = dec.decode(msg.arbitration_id, msg.data, is_error_frame=msg.is_error_frame)
+    if isinstance(f, SliderStatus) and f.watchdog_fault:
+        print("watchdog", flush=True)
+        bus.shutdown()
+        sys.exit(0)
+bus.shutdown()
+sys.exit(1)
+"""
+
+
+class Console:
+    """MAVProxy's terminal: the test types its next line when the last one has been
+    answered."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        assert proc.stdout is not None
+        self.proc = proc
+        self.output = Output(proc.stdout)
+        self.count = self.output.count
+        self.wait_for = self.output.wait_for
+
+    @property
+    def text(self) -> str:
+        return self.output.text
+
+    def type(self, line: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(line)
+        self.proc.stdin.flush()
+
+    def close(self) -> str:
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        return self.output.join()
 
 
 def _config(tmp: Path, port: int) -> Path:
@@ -105,26 +157,23 @@ def test_board_run_gcs_and_mavproxy_then_sigkill_puts_the_board_safe(tmp_path: P
                 stderr=subprocess.STDOUT,
                 text=True,
             )
-            assert proc.stdin is not None
-            # MAVProxy reads stdin as an operator types: give it time to connect and
-            # fetch the parameters between lines (these waits are for it, not physics)
-            time.sleep(6.0)
-            proc.stdin.write(script)
-            proc.stdin.flush()
-            time.sleep(3.0)
-            proc.stdin.write("param set PITCH_REF_DEG -12\n")
-            proc.stdin.flush()
-            time.sleep(3.0)
-            proc.stdin.write("param show PITCH_REF_DEG\n")
-            proc.stdin.flush()
-            time.sleep(2.0)
-            proc.send_signal(signal.SIGINT)
-            try:
-                out, _ = proc.communicate(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                out, _ = proc.communicate()
-            assert "DO_SET_MODE: ACCEPTED" in out, out[-2000:]
+            console = Console(proc)
+            # an operator types the next line once MAVProxy has answered the last one
+            console.wait_for(r"Received \d+ parameters", 60)
+            console.type(script)
+            console.wait_for(r"DO_SET_MODE: ACCEPTED", 30)
+            console.type("param set PITCH_REF_DEG -12\n")
+            # MAVProxy shows its cache, updated when the vehicle's PARAM_VALUE comes
+            # back: ask again after each answer until it shows the new value
+            shown = r"PITCH_REF_DEG\s+-?\d"
+            for _ in range(100):
+                answers = console.count(shown)
+                console.type("param show PITCH_REF_DEG\n")
+                console.wait_for(shown, 30, times=answers + 1)
+                if console.count(r"PITCH_REF_DEG\s+-12"):
+                    break
+            out = console.close()
+            assert re.search(r"PITCH_REF_DEG\s+-12", out), out[-2000:]
             get = subprocess.run(
                 netns.in_namespace(ns, [*gcs, "param", "get", "PITCH_REF_DEG"]),
                 capture_output=True,
@@ -136,10 +185,20 @@ def test_board_run_gcs_and_mavproxy_then_sigkill_puts_the_board_safe(tmp_path: P
                 netns.in_namespace(ns, [*gcs, "status"]), capture_output=True, text=True, timeout=60
             )
             assert json.loads(st.stdout)["mode"] == "ADAPTIVE_RS"
-            # SIGKILL the controller: the board's watchdog must take over
+            # SIGKILL the controller: the board's watchdog must take over. A listener on
+            # the bus says when the board reports it (then the board may be stopped).
+            listener = subprocess.Popen(
+                netns.in_namespace(ns, [sys.executable, "-c", WATCHDOG_LISTENER]),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+            assert listener.stdout is not None
+            assert listener.stdout.readline().strip() == "listening"
             run.send_signal(signal.SIGKILL)
             run.wait(timeout=10)
-            time.sleep(1.5)
+            heard, _ = listener.communicate(timeout=60)
+            assert listener.returncode == 0 and "watchdog" in heard, heard
         finally:
             if run.poll() is None:
                 run.kill()

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
+import random
 import signal
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import can
@@ -21,6 +21,7 @@ from hil.persist import Persister, PersistError, Saved, write_atomic
 from hil.runcmd import build_loop
 from hil.supervisor import Mode
 from plant_sim.board import BoardConfig, BoardCore, BoardNode
+from tests.procs import HIL
 
 
 class Crash(Exception):
@@ -62,26 +63,38 @@ while True:
     n += 1
     state = persist.Saved(mode=n % 4, params={f"P{i}": float(n) for i in range(3000)})
     persist.write_atomic(path, persist.encode(state))
+    print(n, flush=True)  # one whole write done; the next one starts at once
 """
 
 
 def test_sigkill_at_random_moments_never_leaves_a_broken_file(tmp_path: Path) -> None:
     """A real crash: a writer process rewriting the file as fast as it can is killed
-    at 15 random moments; every time, the file is a whole old or new state."""
+    15 times, each time after a seeded random number of completed writes, so the kill
+    lands somewhere inside the next write; every time, the file is a whole state, the
+    last one reported complete or the one after it."""
     path = tmp_path / "params.json"
-    rng = __import__("random").Random(7)
+    rng = random.Random(7)
     seen: set[float] = set()
     for _ in range(15):
-        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)])
-        # let it write for a while; wall time here only picks the crash moment
-        time.sleep(0.3 + rng.random() * 0.3)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
+        )
+        assert proc.stdout is not None
+        target = rng.randint(1, 12)
+        done = 0
+        while done < target:
+            line = proc.stdout.readline()
+            assert line, "the writer stopped by itself"
+            done = int(line)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
+        proc.stdout.close()
         saved = persist.load(path)
         assert saved is not None
         values = set(saved.params.values())
         assert len(values) == 1 and len(saved.params) == 3000  # one whole state
         n = values.pop()
+        assert n in (float(done), float(done + 1))  # old or new, nothing in between
         assert saved.mode == int(n) % 4
         seen.add(n)
     assert len(seen) >= 2  # it did rewrite between kills
@@ -220,16 +233,37 @@ def test_an_unusable_saved_file_is_set_aside_and_the_vehicle_starts_in_failsafe(
     assert persist.load(state) is not None  # a good file again, written by this boot
 
 
-def test_persister_writes_the_latest_state_off_the_callers_thread(tmp_path: Path) -> None:
+def test_persister_writes_the_latest_state_off_the_callers_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """save() never waits for the disk: while the writer is stuck in its first write,
+    199 more saves return at once, and they cost one more write (the latest), made on
+    the persister's own thread."""
     path = tmp_path / "p.json"
+    gate = threading.Event()
+    entered = threading.Event()
+    writers: list[str] = []
+    real_write = persist.write_atomic
+
+    def slow_write(target: str | Path, data: bytes, **kw: object) -> None:
+        writers.append(threading.current_thread().name)
+        entered.set()
+        gate.wait(10.0)  # the disk is slow
+        real_write(target, data)
+
+    monkeypatch.setattr(persist, "write_atomic", slow_write)
     p = Persister(path)
-    for i in range(200):
-        p.save(Saved(mode=i % 4, params={"N": float(i)}))
+    p.save(Saved(mode=0, params={"N": 0.0}))
+    assert entered.wait(5.0)  # the writer is now inside the first write
+    for i in range(1, 200):
+        p.save(Saved(mode=i % 4, params={"N": float(i)}))  # none of these may block
+    assert p.writes == 0 and not path.exists()
+    gate.set()
     assert p.flush()
     assert persist.load(path) == Saved(mode=199 % 4, params={"N": 199.0})
-    assert 1 <= p.writes <= 200
+    assert p.writes == 2  # the first, then only the latest of the other 199
+    assert writers == ["persist", "persist"]
     p.close()
-    assert os.path.exists(path)
 
 
 def test_an_unwritable_persist_folder_stops_start_up_naming_the_field(tmp_path: Path) -> None:
@@ -280,7 +314,7 @@ def test_sigkill_right_after_an_operators_param_set_keeps_the_change(tmp_path: P
         f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
         f'[persist]\npath = "{state}"\nrestart_policy = "resume"\n'
     )
-    cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg)]
+    cmd = [*HIL, "run", "--config", str(cfg)]
     try:
         for boot, value in enumerate((-12.5, -9.0)):
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

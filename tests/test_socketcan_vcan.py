@@ -10,6 +10,7 @@ short, but it is run in lockstep: the results do not depend on the guest's speed
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -18,6 +19,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -36,6 +38,7 @@ from protocols.codec import (
     SliderSetpoint,
     SliderStatus,
 )
+from tests.procs import HIL, Output
 
 CHANNEL = os.environ.get("PETREL_VCAN", "")
 DBC_PATH = Path(protocols.__file__).with_name("petrel.dbc")
@@ -56,7 +59,6 @@ def _socketcan_ready() -> tuple[bool, str]:
 
 OK, WHY = _socketcan_ready()
 pytestmark = pytest.mark.skipif(not OK, reason=WHY)
-HIL = [sys.executable, "-m", "hil.cli"]
 SLOW = 600.0  # seconds: a software-emulated guest is many times slower than the host
 
 
@@ -84,7 +86,8 @@ def _named(gcs: GroundStation, name: str) -> float | None:
 def _wait(
     pred: Any, timeout_s: float, what: str, alive: dict[str, tuple[Any, Path]] | None = None
 ) -> None:
-    """Poll ``pred`` until true; fail at once if a process in ``alive`` has exited."""
+    """Until ``pred`` holds, re-checked whenever a frame arrives on the bus (and at
+    least every half second); fail at once if a process in ``alive`` has exited."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if pred():
@@ -95,8 +98,13 @@ def _wait(
                     f"{name} exited ({proc.returncode}) while waiting for {what}: "
                     + log.read_text()[-2000:]
                 )
-        time.sleep(0.2)  # polling other processes' progress, not waiting for physics
+        with BUS_PROGRESS:
+            BUS_PROGRESS.wait(timeout=0.5)
     raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+BUS_PROGRESS = threading.Condition()  # notified for every frame the test's listener hears
+END_OF_CAPTURE = 0x7FF  # not a project id: sent last, so candump is known to have all
 
 
 class Frames(can.Listener):
@@ -124,6 +132,8 @@ class Frames(can.Listener):
                 self.answered.append((f.mode, self.pitch[f.answers_seq]))
         elif isinstance(f, SliderStatus):
             self.status.append((time.monotonic(), f))
+        with BUS_PROGRESS:
+            BUS_PROGRESS.notify_all()
 
     def mode_count(self, mode: int) -> int:
         return sum(1 for s in self.setpoints if s.mode == mode)
@@ -140,9 +150,15 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
         "[supervisor]\nrs_disturbance_hz = 0.05\n"
     )
     capture = out / "candump.log"
+    # line-buffered, so what it has printed is what it has heard
     candump = subprocess.Popen(
-        ["candump", "-L", CHANNEL], stdout=capture.open("w"), stderr=subprocess.DEVNULL
+        ["stdbuf", "-oL", "candump", "-L", CHANNEL],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
     )
+    assert candump.stdout is not None
+    dump = Output(candump.stdout, sink=capture)
     bus = can.Bus(interface="socketcan", channel=CHANNEL)
     frames = Frames()
     notifier = can.Notifier(bus, [frames])
@@ -219,9 +235,13 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
         board.send_signal(signal.SIGTERM)
         board.wait(timeout=SLOW)
         gcs.close()
-        time.sleep(0.5)  # let candump drain the last frames before it is stopped
+        # candump has everything once it has printed the frame sent after all others
+        bus.send(can.Message(arbitration_id=END_OF_CAPTURE, data=b"end", is_extended_id=False))
+        with contextlib.suppress(AssertionError):  # a short capture fails below, not here
+            dump.wait_for(rf" {CHANNEL} {END_OF_CAPTURE:03X}#", SLOW)
         candump.send_signal(signal.SIGINT)
         candump.wait(timeout=60)
+        dump.join()
         notifier.stop()
         bus.shutdown()
     _progress(out, "watchdog seen; analysing")
@@ -243,6 +263,7 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
     assert es_deg <= 0.05, summary
     # candump's independent capture, decoded by cantools with the project's DBC
     lines = capture.read_text().splitlines()
+    assert f"{END_OF_CAPTURE:03X}#" in lines[-1], "candump did not capture to the end"
     ours = [ln for ln in lines if int(ln.split()[2].split("#")[0], 16) in PROJECT_IDS]
     assert len(ours) >= 600, f"candump captured only {len(ours)} project frames"
     dec = subprocess.run(
