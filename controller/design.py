@@ -130,7 +130,11 @@ class PoleSpec:
     direct: tuple[complex, ...] = ()
 
     def __post_init__(self) -> None:
-        if not self.aux_rate_rad_s > 0:
+        if not (math.isfinite(self.wn_rad_s) and self.wn_rad_s > 0):
+            raise DesignError("poles.wn_rad_s must be a finite number > 0")
+        if not (math.isfinite(self.zeta) and self.zeta > 0):
+            raise DesignError("poles.zeta must be a finite number > 0 (0 puts poles on |z| = 1)")
+        if not (math.isfinite(self.aux_rate_rad_s) and self.aux_rate_rad_s > 0):
             raise DesignError("poles.aux_rate_rad_s must be > 0")
         if any(abs(z) >= 1.0 for z in self.direct):
             raise DesignError("poles.direct must lie strictly inside the unit circle")

@@ -1,326 +1,460 @@
-"""The ``hil`` command line: paper, design, bench.
+"""The ``hil`` entry point: the argument tree only.
 
-Exit status: 0 success, 2 bad usage or configuration (one line naming the field),
-1 a failure while running.
+Each command's work is in ``hil/commands/<name>.py`` (a ``main(args)``),
+imported only when that command runs, so ``hil --help`` and ``hil gcs`` start
+quickly. Every value a flag takes is checked here (finite, in range) before a
+command starts.
+
+Exit status: 0 success; 2 bad usage, configuration or input (one line on
+stderr naming the flag, field or file); 1 a design that cannot be made, or a
+run that failed (the vehicle did not answer, the board never sent a sample).
+No traceback reaches the user: anything unexpected is one line and exit 1
+(``HIL_DEBUG=1`` shows the traceback).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import importlib
 import math
+import os
 import sys
-import time
-from collections.abc import Sequence
-from pathlib import Path
-from typing import Any
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
 
-from rich.console import Console
-from rich.table import Table
-
-from controller.poly import DesignError
-from hil.config import ConfigError, load
-
-console = Console()
-
-
-def _fmt(v: Any, nd: int = 2) -> str:
-    if v is None:
-        return "never"
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            return "-"
-        return f"{v:.{nd}f}"
-    return str(v)
+#: The operator's mode names (MAVLink custom_mode numbers), for help texts.
+MODE_HELP = "FAILSAFE (0), PID (1), RS (2), ADAPTIVE_RS (3); names in any case, or numbers"
+DEFAULT_GCS_URL = "udpin:127.0.0.1:14550"
+FAULT_NAMES = (
+    "pitch_off, pitch_stuck, pitch_garbage, pitch_delayed, pitch_intermittent,"
+    " slider_stuck, slider_slow, can_error, bus_off"
+)
 
 
-def _write_json(path: str, data: Any) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+class UsageError(Exception):
+    """Raised instead of argparse's exit, so :func:`main` returns 2 with one line."""
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    return x
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``hil demo: argument --duration-s: must be > 0``."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: {message}")
 
 
-def cmd_paper(args: argparse.Namespace) -> int:
-    from rich.progress import Progress
-
-    from hil import paper, plots
-
-    cfg = load(args.config)
-    ts = args.ts if args.ts is not None else cfg.design.ts_s
-    if not ts > 0:
-        raise ConfigError("--ts must be > 0")
-    cases = paper.CASES if args.case == "all" else (args.case,)
-    t0 = time.perf_counter()
-    with Progress(console=console, transient=True) as prog:
-        task = prog.add_task("simulating", total=len(paper.jobs_for(cases, ts, cfg.glider)))
-
-        def tick(done: int, total: int) -> None:
-            prog.update(task, completed=done, total=total)
-
-        report, raw = paper.run_all(cases, ts, params=cfg.glider, jobs=args.jobs, progress=tick)
-    report = _jsonable(report)
-    report["wall_s"] = time.perf_counter() - t0
-    _print_paper(report)
-    if args.json:
-        _write_json(args.json, report)
-        console.print(f"wrote {args.json}")
-    if args.plots:
-        files = plots.write_all(raw, args.plots, ts)
-        console.print(f"wrote {len(files)} figures to {args.plots}")
-    console.print(f"wall time {report['wall_s']:.1f} s")
-    return 0
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in every option's help, descriptions as written."""
 
 
-def _print_paper(report: dict[str, Any]) -> None:
-    if "case1" in report:
-        tab = Table(title="Case 1: known tone A = 1 deg (ours | paper's Table 2)")
-        for col in (
-            "f (Hz)",
-            "Ts (s)",
-            "RS Ts (s)",
-            "RS Es (deg)",
-            "PID Ts (s)",
-            "PID Es (deg)",
-            "Eq.65 PID Es",
-        ):
-            tab.add_column(col, justify="right")
-        for row in report["case1"]:
-            p = row["paper"]
-            eq65 = row.get("pid_eq65")
-            tab.add_row(
-                _fmt(row["f_hz"]),
-                _fmt(row["ts_s"], 1),
-                f"{_fmt(row['rs']['settling_s'], 1)} | {_fmt(p['rs']['settling_s'], 0)}",
-                f"{_fmt(row['rs']['es_deg'], 4)} | {_fmt(p['rs']['es_deg'])}",
-                f"{_fmt(row['pid']['settling_s'], 1)} | {_fmt(p['pid']['settling_s'], 0)}",
-                f"{_fmt(row['pid']['es_deg'], 3)} | {_fmt(p['pid']['es_deg'])}",
-                _fmt(eq65["es_deg"], 2) if eq65 else "",
-            )
-        console.print(tab)
-    if "case2" in report:
-        c2 = report["case2"]
-        tab = Table(title="Case 2: unknown piecewise tone (ours | paper)")
-        for col in (
-            "segment (s)",
-            "f true/est (Hz)",
-            "f err %",
-            "A true/est (deg)",
-            "A err %",
-            "RS Es",
-            "PID Es",
-        ):
-            tab.add_column(col, justify="right")
-        for s in c2["segments"]:
-            tab.add_row(
-                f"{s['t0_s']:.0f}-{s['t1_s']:.0f}",
-                f"{s['f_true_hz']:.3f} / {_fmt(s['f_est_hz'], 4)}",
-                _fmt(s["f_err_pct"]),
-                f"{s['a_true']:.2f} / {_fmt(s['a_est'], 3)} | {s['paper']['a_est']}",
-                _fmt(s["a_err_pct"]),
-                f"{_fmt(s['rs']['es_deg'], 4)} | {s['paper']['rs']['es_deg']}",
-                f"{_fmt(s['pid']['es_deg'], 3)} | {s['paper']['pid']['es_deg']}",
-            )
-        console.print(tab)
-        console.print(
-            f"Case 2 settling: RS {_fmt(c2['rs']['settling_s'], 1)} s | paper 57 s;"
-            f" PID {_fmt(c2['pid']['settling_s'], 1)} s | paper 910 s"
-        )
-    if "case3" in report:
-        c3 = report["case3"]
-        console.print(
-            f"Case 3 ({c3['disturbance']}):\n"
-            f"  RS Es {_fmt(c3['rs']['es_deg'], 3)} deg | paper < 0.73;"
-            f"  PID Es {_fmt(c3['pid']['es_deg'], 3)} deg | paper up to 2.42;"
-            f"  GA RS {_fmt(c3['rs']['ga_db'], 1)} dB, PID {_fmt(c3['pid']['ga_db'], 1)} dB"
-        )
+# --- value checks (argparse ``type=``) ----------------------------------------------------
 
 
-def cmd_design(args: argparse.Namespace) -> int:
-    import numpy as np
+def _number(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
 
-    from controller.design import Plant, PoleSpec, central_poles, design_rs, tone_w
-    from controller.hinf import closed_loop_roots, hinf_state_feedback
-    from hil.sim import LoopSetup
 
-    cfg = load(args.config)
-    ts = args.ts if args.ts is not None else cfg.design.ts_s
-    f = args.disturbance_hz if args.disturbance_hz is not None else cfg.design.disturbance_hz
-    if not ts > 0:
-        raise ConfigError("--ts must be > 0")
-    if not f > 0:
-        raise ConfigError("--disturbance-hz must be > 0")
-    setup = LoopSetup(
-        cfg.glider,
-        ts,
-        math.radians(cfg.design.theta_trim_deg),
-        poles=cfg.poles,
-        delay_s=cfg.design.delay_s,
-        notch_rate_rad_s=cfg.design.notch_rate_rad_s,
+def positive(text: str) -> float:
+    """A finite number > 0."""
+    v = _number(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def non_negative(text: str) -> float:
+    """A finite number >= 0."""
+    v = _number(text)
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def finite(text: str) -> float:
+    return _number(text)
+
+
+def count(minimum: int) -> Callable[[str], int]:
+    """A whole number >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
+        return v
+
+    return parse
+
+
+def at_least(minimum: float) -> Callable[[str], float]:
+    """A finite number >= ``minimum``."""
+
+    def parse(text: str) -> float:
+        v = _number(text)
+        if not v >= minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum:g}, got {text}")
+        return v
+
+    return parse
+
+
+# --- the tree -------------------------------------------------------------------------------
+
+
+def _cmd(sub: Any, name: str, *, help: str, description: str | None = None) -> Parser:
+    p: Parser = sub.add_parser(
+        name, help=help, description=description or help, formatter_class=_Formatter
     )
-    plant: Plant = setup.plant()
-    extra: dict[str, Any] = {}
-    spec = cfg.poles
-    if args.poles == "hinf":
-        res = hinf_state_feedback(plant)
-        spec = PoleSpec(
-            direct=tuple(closed_loop_roots(res)), aux_rate_rad_s=cfg.poles.aux_rate_rad_s
-        )
-        extra["hinf_gamma"] = res.gamma
-        extra["hinf_k"] = res.k.ravel().tolist()
-    p0 = central_poles(plant, spec)
-    d = design_rs(plant, p0, w_rad=tone_w(f, ts), rho=setup.rho)
-    poles = d.closed_loop_poles
-    out = {
-        "ts_s": ts,
-        "disturbance_hz": f,
-        "theta_trim_deg": cfg.design.theta_trim_deg,
-        "a": plant.a.tolist(),
-        "b": plant.b.tolist(),
-        "d": plant.d,
-        "p": d.p.tolist(),
-        "r": d.r.tolist(),
-        "s": d.s.tolist(),
-        "t": [d.t],
-        "disturbance_d": d.disturbance_d.tolist(),
-        "closed_loop_poles": [[float(z.real), float(z.imag)] for z in poles],
-        "r0": d.r0.tolist(),
-        "s0": d.s0.tolist(),
-        "q_num": d.q_num.tolist(),
-        "q_den": d.q_den.tolist(),
-        "bezout_residual": d.bezout_residual(),
-        "poles_source": args.poles,
-        **extra,
-    }
-    np.set_printoptions(precision=6, suppress=False)
-    for key in ("a", "b", "d", "p", "r", "s", "t", "disturbance_d"):
-        console.print(f"{key:>14} = {out[key]}")
-    console.print(f"{'|z| poles':>14} = {np.round(np.abs(poles), 4).tolist()}")
-    console.print(f"{'residual':>14} = {out['bezout_residual']:.2e}  (max |A S + q^-d B R - P|)")
-    if args.json:
-        _write_json(args.json, out)
-        console.print(f"wrote {args.json}")
-    return 0
+    return p
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    from hil.bench import bench_can, bench_controller, bench_loop
-
-    if args.what == "loop":
-        rows = bench_loop(seconds=args.seconds)
-        tab = Table(title=f"onboard loop in real time, {args.seconds:g} s a rate")
-        for col in ("rate", "lateness med/p99/max (us)", "missed", "latency med/p99 (us)"):
-            tab.add_column(col, justify="right")
-        for r in rows:
-            la, lt = r["lateness_us"], r["latency_us"]
-            tab.add_row(
-                f"{r['rate_hz']:g} Hz",
-                f"{la['median']:.0f} / {la['p99']:.0f} / {la['max']:.0f}",
-                str(r["missed_deadlines"]),
-                f"{lt['median']:.0f} / {lt['p99']:.0f}",
-            )
-        console.print(tab)
-        console.print(
-            f"real-time: {rows[0]['realtime']}; target at 100 Hz: p99 latency < 1000 us, 0 missed"
-        )
-        if args.json:
-            _write_json(args.json, rows)
-        return 0
-
-    if args.what == "can":
-        res = bench_can()
-        tab = Table(title="lockstep control cycles (RS at Ts = 0.1 s, board simulator)")
-        for col in ("bus", "cycles/s (median)", "frames/s"):
-            tab.add_column(col, justify="right")
-        fpc = res["frames_per_cycle"]
-        tab.add_row(
-            "virtual", f"{res['virtual_cycles_per_s']:.0f}", f"{res['virtual_frames_per_s']:.0f}"
-        )
-        udp = res["udp_multicast_cycles_per_s"]
-        if udp is None:
-            tab.add_row("udp_multicast", "skipped", res["udp_multicast_skipped"])
-        else:
-            tab.add_row("udp_multicast (netns)", f"{udp:.0f}", f"{udp * fpc:.0f}")
-        tab.add_row("classic CAN 1 Mbit/s ceiling", "", "7400-9000")
-        console.print(tab)
-        console.print(f"{fpc:.2f} frames per cycle; target >= 2000 cycles/s over virtual")
-        if args.json:
-            _write_json(args.json, res)
-        return 0
-    res = bench_controller(samples=args.samples)
-    tab = Table(title=f"adaptive RS step, {res['samples']} samples (every sample redesigns)")
-    for col in ("", "median (us)", "p99 (us)"):
-        tab.add_column(col, justify="right")
-    tab.add_row("adaptive step", f"{res['median_us']:.1f}", f"{res['p99_us']:.1f}")
-    tab.add_row(
-        "baseline (no redesign)",
-        f"{res['baseline_median_us']:.1f}",
-        f"{res['baseline_p99_us']:.1f}",
+def _json_flag(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--json",
+        metavar="FILE",
+        default=None,
+        help=f"also write {what} as JSON (folder must exist)",
     )
-    console.print(tab)
-    verdict = "meets" if res["p99_us"] < res["target_p99_us"] else "MISSES"
-    console.print(
-        f"max {res['max_us']:.1f} us; ratio {res['ratio_median']:.2f};"
-        f" p99 {verdict} the 100 us target"
+
+
+def _config_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--config", metavar="FILE", default=None, help="TOML configuration (default: built-ins)"
     )
-    if args.json:
-        _write_json(args.json, res)
-    return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil", description="Petrel glider HIL bridge")
-    sub = ap.add_subparsers(dest="command", required=True)
+def _bus_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--interface",
+        default=None,
+        help="python-can interface: virtual, socketcan, udp_multicast, ..."
+        " (default: the configuration's [can] table, else virtual)",
+    )
+    p.add_argument(
+        "--channel",
+        default=None,
+        help="bus channel, e.g. vcan0 or can0 (default: 'petrel';"
+        " udp_multicast: the project's group, only inside a private network namespace)",
+    )
 
-    p = sub.add_parser("paper", help="reproduce the seed paper's cases offline")
-    p.add_argument("--case", choices=["1", "2", "3", "all"], default="all")
-    p.add_argument("--ts", type=float, default=None, help="sampling period (s), default 1")
-    p.add_argument("--json", metavar="FILE")
-    p.add_argument("--plots", metavar="DIR")
-    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
-    p.add_argument("--config", metavar="FILE")
-    p.set_defaults(func=cmd_paper)
 
-    d = sub.add_parser("design", help="print the RS design for a known tone")
-    d.add_argument("--ts", type=float, default=None)
-    d.add_argument("--disturbance-hz", type=float, default=None)
-    d.add_argument("--poles", choices=["eq68", "hinf"], default="eq68")
-    d.add_argument("--json", metavar="FILE")
-    d.add_argument("--config", metavar="FILE")
-    d.set_defaults(func=cmd_design)
+def _add_paper(sub: Any) -> None:
+    p = _cmd(
+        sub,
+        "paper",
+        help="reproduce the seed paper's cases offline, beside its Table 2",
+        description="Runs RS and PID on the seed paper's Cases 1-3 (offline closed loop on the"
+        " nonlinear plant) and prints our numbers beside the paper's.",
+    )
+    p.add_argument("--case", choices=["1", "2", "3", "all"], default="all", help="which case")
+    p.add_argument("--ts", type=positive, default=None, help="sampling period (s); default 1")
+    _json_flag(p, "the report")
+    p.add_argument(
+        "--plots", metavar="DIR", default=None, help="write the analogues of Figures 4-11 here"
+    )
+    p.add_argument(
+        "--jobs", type=count(1), default=None, help="worker processes (default: cores, <= 4)"
+    )
+    _config_flag(p)
+    p.set_defaults(command_module="paper")
 
-    b = sub.add_parser("bench", help="benchmarks that print numbers")
-    b.add_argument("what", choices=["controller", "can", "loop"])
-    b.add_argument("--seconds", type=float, default=60.0, help="loop bench: seconds a rate")
-    b.add_argument("--samples", type=int, default=20000)
-    b.add_argument("--json", metavar="FILE")
-    b.set_defaults(func=cmd_bench)
 
-    from hil import gcs, plantcmd, runcmd
+def _add_design(sub: Any) -> None:
+    d = _cmd(
+        sub,
+        "design",
+        help="print the RS design for a known tone",
+        description="Designs the RS controller (pole placement, Youla-Kucera internal model)"
+        " for a tone below Nyquist and prints A, B, d, P, R, S, T and the closed-loop poles.",
+    )
+    d.add_argument("--ts", type=positive, default=None, help="sampling period (s); default 1")
+    d.add_argument(
+        "--disturbance-hz",
+        type=positive,
+        default=None,
+        help="the tone (Hz), below Nyquist 1/(2 Ts); default 0.05",
+    )
+    d.add_argument(
+        "--poles",
+        choices=["eq68", "hinf"],
+        default="eq68",
+        help="central poles: the paper's Eq. 68, or an H-infinity state feedback",
+    )
+    _json_flag(d, "the design")
+    _config_flag(d)
+    d.set_defaults(command_module="design")
 
-    plantcmd.add_parsers(sub)
-    runcmd.add_parsers(sub)
-    gcs.add_parser(sub)
+
+def _add_bench(sub: Any) -> None:
+    b = _cmd(sub, "bench", help="benchmarks that print numbers (controller, can, loop)")
+    bs = b.add_subparsers(dest="what", required=True, metavar="BENCH")
+    c = _cmd(
+        bs,
+        "controller",
+        help="per-sample cost of one adaptive RS step",
+        description="Times one adaptive step (estimator + redesign + RST law) against a"
+        " baseline without redesign, both in this run: median, p99 and max in microseconds.",
+    )
+    c.add_argument("--samples", type=count(100), default=20000, help="samples timed")
+    _json_flag(c, "median_us, p99_us, samples, ...")
+    n = _cmd(
+        bs,
+        "can",
+        help="lockstep control cycles per second over CAN",
+        description="Lockstep cycles per second of RS at Ts = 0.1 s against the board"
+        " simulator over python-can's virtual bus, and udp_multicast inside a private network"
+        " namespace (skipped, with the reason, where none can be made).",
+    )
+    n.add_argument("--cycles", type=count(10), default=2000, help="cycles per run")
+    _json_flag(n, "virtual_cycles_per_s, udp_multicast_cycles_per_s, frames_per_cycle")
+    lo = _cmd(
+        bs,
+        "loop",
+        help="the onboard loop in real time at 10 and 100 Hz",
+        description="The onboard loop against the board simulator in real time: wake-up"
+        " lateness median/p99/max, missed deadlines, arrival-to-setpoint latency.",
+    )
+    lo.add_argument(
+        "--seconds", type=at_least(1.0), default=60.0, help="seconds of real time at each rate"
+    )
+    _json_flag(lo, "one row per rate")
+    b.set_defaults(command_module="bench")
+
+
+def _add_plant(sub: Any) -> None:
+    p = _cmd(
+        sub,
+        "plant",
+        help="the simulated Petrel actuator board on a CAN bus",
+        description="The actuator board simulator (glider pitch dynamics, slider, sensor,"
+        " watchdog, faults) speaking the project's DBC on any python-can bus.",
+    )
+    _bus_flags(p)
+    p.add_argument(
+        "--clock",
+        choices=["lockstep", "realtime"],
+        default="lockstep",
+        help="lockstep: advance one period per setpoint; realtime: the wall clock",
+    )
+    p.add_argument("--speed", type=positive, default=1.0, help="real-time speed factor")
+    p.add_argument("--period-s", type=positive, default=0.1, help="pitch publication period (s)")
+    p.add_argument("--duration-s", type=positive, default=4000.0, help="simulated time to run (s)")
+    p.add_argument(
+        "--case", choices=["none", "1", "2", "3"], default="none", help="the paper's disturbance"
+    )
+    p.add_argument("--freq-hz", type=positive, default=0.05, help="Case 1's tone (Hz)")
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="NAME[=PARAM]",
+        help=f"start with a fault on (repeatable): {FAULT_NAMES}",
+    )
+    p.add_argument(
+        "--noise-deg", type=non_negative, default=0.0, help="pitch sensor noise, std (deg)"
+    )
+    p.add_argument("--seed", type=count(0), default=0, help="noise seed")
+    p.add_argument(
+        "--watchdog-s", type=positive, default=0.5, help="no setpoint for this long: watchdog"
+    )
+    p.add_argument(
+        "--transport-delay-s", type=non_negative, default=0.0, help="slider command delay (s)"
+    )
+    p.add_argument(
+        "--lockstep-timeout-s",
+        type=positive,
+        default=1.0,
+        help="lockstep: wait this long for a setpoint before advancing anyway",
+    )
+    p.add_argument(
+        "--log", metavar="FILE", default=None, help="raw CAN log (.log candump, .blf, .asc)"
+    )
+    _json_flag(p, "the summary")
+    _config_flag(p)
+    p.set_defaults(command_module="plant")
+
+
+def _add_lockstep(sub: Any) -> None:
+    q = _cmd(
+        sub,
+        "lockstep",
+        help="a controller against the board over the bus, sample by sample",
+        description="A development client: one controller answers every PITCH_STATE the"
+        " board sends, with no supervisor, MAVLink or recording (hil run is the vehicle's).",
+    )
+    _bus_flags(q)
+    q.add_argument("--samples", type=count(1), default=1000, help="samples to answer")
+    q.add_argument("--period-s", type=positive, default=0.1, help="the board's period (s)")
+    q.add_argument(
+        "--controller", choices=["rs", "adaptive", "pid"], default="adaptive", help="controller"
+    )
+    q.add_argument(
+        "--freq-hz", type=positive, default=None, help="known tone for --controller rs (Hz)"
+    )
+    q.add_argument(
+        "--reference",
+        choices=["paper", "hold"],
+        default="hold",
+        help="paper: Eq. 66 (-17 then +17 deg); hold: -17 deg",
+    )
+    q.add_argument("--timeout-s", type=positive, default=1.0, help="wait per sample (s)")
+    q.add_argument(
+        "--max-timeouts", type=count(0), default=20, help="give up after this many waits"
+    )
+    _json_flag(q, "the summary")
+    _config_flag(q)
+    q.set_defaults(command_module="lockstep")
+
+
+def _add_run(sub: Any) -> None:
+    r = _cmd(
+        sub,
+        "run",
+        help="the onboard controller process",
+        description="The vehicle's process: CAN loop, supervisor (PID / RS / ADAPTIVE_RS,"
+        " failsafe), MAVLink link, Rerun recording, systemd notify and watchdog, persisted"
+        " parameters. Prints a status line every few seconds and a summary at exit.",
+    )
+    _config_flag(r)
+    _bus_flags(r)
+    r.add_argument(
+        "--duration-s", type=positive, default=None, help="stop after this long (default: never)"
+    )
+    r.add_argument("--quiet", action="store_true", help="no periodic status line")
+    r.add_argument(
+        "--status-every-s", type=positive, default=5.0, help="seconds between status lines"
+    )
+    r.add_argument(
+        "--summary",
+        metavar="FILE",
+        default=None,
+        help="write the exit summary here too (default: summary.json beside the recording,"
+        " when recording to a file)",
+    )
+    r.set_defaults(command_module="run")
+
+
+def _add_demo(sub: Any) -> None:
+    d = _cmd(
+        sub,
+        "demo",
+        help="board + controller + ground station: the paper's Case 2, switched live",
+        description="The main job: the board simulator, the onboard loop and a ground"
+        " station in one command, the paper's Case 2 in lockstep; PID first, then the ground"
+        " station switches to ADAPTIVE_RS over MAVLink.",
+    )
+    d.add_argument(
+        "--out", metavar="DIR", default=None, help="run folder (default runs/demo-<time>)"
+    )
+    d.add_argument("--duration-s", type=positive, default=4000.0, help="simulated time (s)")
+    d.add_argument(
+        "--switch-at-s",
+        type=positive,
+        default=1500.0,
+        help="PID -> ADAPTIVE_RS at this time (s), before the end of the run; the default"
+        " lies 500 s from the tone change (1000 s) and the reference step (2000 s), so that"
+        " the plots tell the three apart",
+    )
+    _config_flag(d)
+    d.set_defaults(command_module="demo")
+
+
+def _add_gcs(sub: Any) -> None:
+    g = _cmd(
+        sub,
+        "gcs",
+        help="operator client: status | mode NAME | param get/set | watch",
+        description="A small ground station for the vehicle's MAVLink link.\n\n"
+        "  hil gcs status              mode, failsafe, pitch, named values\n"
+        "  hil gcs mode NAME           " + MODE_HELP + "\n"
+        "  hil gcs param get NAME\n"
+        "  hil gcs param set NAME VALUE\n"
+        "  hil gcs watch               print what the vehicle says",
+    )
+    g.add_argument(
+        "--url",
+        default=DEFAULT_GCS_URL,
+        help="where to listen (udpin:HOST:PORT), send (udpout:HOST:PORT) or serial:DEVICE:BAUD",
+    )
+    g.add_argument(
+        "--key-file", default=None, help="MAVLink 2 signing key (32 bytes or 64 hex digits)"
+    )
+    g.add_argument("--timeout-s", type=positive, default=5.0, help="wait for an answer (s)")
+    g.add_argument("--seconds", type=positive, default=10.0, help="how long 'watch' listens (s)")
+    g.add_argument("action", choices=["status", "mode", "param", "watch"], help="what to do")
+    g.add_argument("args", nargs="*", help="mode NAME | param get NAME | param set NAME VALUE")
+    g.set_defaults(command_module="gcs")
+
+
+def build_parser() -> Parser:
+    ap = Parser(
+        prog="hil",
+        description="Petrel glider HIL bridge: adaptive RS pitch control over CAN and MAVLink",
+        formatter_class=_Formatter,
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (
+        _add_demo,
+        _add_run,
+        _add_gcs,
+        _add_plant,
+        _add_lockstep,
+        _add_paper,
+        _add_design,
+        _add_bench,
+    ):
+        add(sub)
     return ap
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from controller.poly import DesignError
+    from hil.commands.common import RunError
+    from hil.config import ConfigError
+
     try:
-        return int(args.func(args))
+        args = build_parser().parse_args(argv)
+    except UsageError as exc:
+        print(_one_line(exc), file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    try:
+        module = importlib.import_module(f"hil.commands.{args.command_module}")
+        return int(module.main(args))
     except ConfigError as exc:
-        print(f"hil: configuration error: {exc}", file=sys.stderr)
+        print(f"hil {args.command}: {_one_line(exc)}", file=sys.stderr)
         return 2
     except DesignError as exc:
-        print(f"hil: design error: {exc}", file=sys.stderr)
+        print(f"hil {args.command}: design error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except RunError as exc:
+        print(f"hil {args.command}: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"hil {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if os.environ.get("HIL_DEBUG"):
+            traceback.print_exc()
+        print(
+            f"hil {args.command}: failed: {type(exc).__name__}: {_one_line(exc)}"
+            " (HIL_DEBUG=1 shows the traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -9,18 +9,71 @@ from __future__ import annotations
 
 import math
 import tomllib
+import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from controller.design import PoleSpec
 from controller.poly import DesignError
-from hil.supervisor import SupervisorConfig, SupervisorError
+from hil.mavurl import MavError, parse_url
 from plant_sim.glider import GliderParams, ModelError, SliderLimits
 
 
 class ConfigError(ValueError):
     """Invalid configuration; the message names the field."""
+
+
+def nyquist_hz(ts_s: float) -> float:
+    return 0.5 / ts_s
+
+
+def check_tone(freq_hz: float, ts_s: float, name: str, ts_name: str) -> None:
+    """Refuse a tone that is not finite, not > 0, or at or above Nyquist (it would alias).
+
+    ``name`` and ``ts_name`` are how the caller's user calls the two values
+    (``design.disturbance_hz``, ``--ts``, ``RS_TONE_HZ`` ...)."""
+    if not (isinstance(freq_hz, int | float) and math.isfinite(freq_hz) and freq_hz > 0):
+        raise ConfigError(f"{name} must be a frequency > 0 Hz, not {freq_hz!r}")
+    ny = nyquist_hz(ts_s)
+    if freq_hz >= ny:
+        raise ConfigError(
+            f"{name} = {freq_hz:g} Hz is at or above the Nyquist frequency {ny:g} Hz"
+            f" of {ts_name} = {ts_s:g} s: it would alias; choose a tone below {ny:g} Hz"
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorConfig:
+    """Failsafe and mode policy (``[supervisor]``).
+
+    Parameters
+    ----------
+    stale_periods : pitch older than this many periods is stale (failsafe).
+    rs_disturbance_hz : the fixed internal model of mode RS (below the loop's Nyquist).
+    failsafe_on_board_fault : a sensor, slider or bus fault flag from the board
+        triggers the failsafe.
+    resume_after_bus_recovery : when the CAN bus comes back from bus-off, go back
+        to the mode that was active before it (default False: the failsafe latches
+        until an operator selects a mode, as for every other failsafe).
+    gcs_loss_failsafe_s : losing the ground station for this long triggers the
+        failsafe. None (default): a glider is out of contact for hours at a time,
+        and that is normal.
+    """
+
+    stale_periods: float = 3.0
+    rs_disturbance_hz: float = 0.05
+    failsafe_on_board_fault: bool = True
+    gcs_loss_failsafe_s: float | None = None
+    resume_after_bus_recovery: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.stale_periods >= 1.0:
+            raise ConfigError("supervisor.stale_periods must be >= 1")
+        if not self.rs_disturbance_hz > 0:
+            raise ConfigError("supervisor.rs_disturbance_hz must be > 0")
+        if self.gcs_loss_failsafe_s is not None and not self.gcs_loss_failsafe_s > 0:
+            raise ConfigError("supervisor.gcs_loss_failsafe_s must be > 0 (or absent)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,8 +131,6 @@ class MavlinkConfig:
     attitude_rate_hz: float = 10.0
 
     def __post_init__(self) -> None:
-        from hil.mav import MavError, parse_url
-
         try:
             parse_url(self.url)
         except MavError as exc:
@@ -148,16 +199,68 @@ class Config:
     persist: PersistConfig = field(default_factory=PersistConfig)
 
 
+def _show(value: Any) -> str:
+    """A value as the TOML file spells it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value + '"'
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return "a list"
+    return repr(value)
+
+
+_KINDS: dict[str, tuple[str, tuple[type, ...]]] = {
+    "float": ("a number", (int, float)),
+    "int": ("a whole number", (int,)),
+    "bool": ("true or false", (bool,)),
+    "str": ("a string", (str,)),
+}
+
+
+def _check_type(name: str, hint: Any, value: Any) -> Any:
+    """``value`` as field ``name`` of type ``hint`` wants it, or ConfigError naming it."""
+    args = typing.get_args(hint)
+    if args and type(None) in args:  # X | None: TOML has no null, so only X is possible
+        hint = next(a for a in args if a is not type(None))
+    if typing.get_origin(hint) is tuple:  # poles.direct: [[re, im], ...]
+        if not isinstance(value, list) or not all(
+            isinstance(z, list)
+            and len(z) == 2
+            and all(isinstance(c, int | float) and not isinstance(c, bool) for c in z)
+            for z in value
+        ):
+            raise ConfigError(f"{name} must be a list of [real, imaginary] pairs")
+        return tuple(complex(re, im) for re, im in value)
+    kind = getattr(hint, "__name__", str(hint))
+    if kind not in _KINDS:
+        return value
+    what, types = _KINDS[kind]
+    if (isinstance(value, bool) and kind != "bool") or not isinstance(value, types):
+        raise ConfigError(f"{name} must be {what}, not {_show(value)}")
+    if kind == "float":
+        number = float(typing.cast(float, value))
+        if not math.isfinite(number):
+            raise ConfigError(f"{name} must be a finite number, not {_show(value)}")
+        return number
+    return value
+
+
 def _build(cls: Any, table: dict[str, Any], section: str) -> Any:
     if not isinstance(table, dict):
-        raise ConfigError(f"[{section}] must be a table")
+        raise ConfigError(f"[{section}] must be a table, not {_show(table)}")
+    hints = typing.get_type_hints(cls)
     names = {f.name for f in fields(cls) if f.init}
-    for key in table:
+    args: dict[str, Any] = {}
+    for key, value in table.items():
         if key not in names:
             raise ConfigError(f"{section}.{key} is not a known setting")
+        args[key] = _check_type(f"{section}.{key}", hints.get(key), value)
     try:
-        return cls(**table)
-    except (ConfigError, ModelError, DesignError, SupervisorError, ValueError, TypeError) as exc:
+        return cls(**args)
+    except (ConfigError, ModelError, DesignError, ValueError, TypeError) as exc:
         msg = str(exc)
         raise ConfigError(msg if section in msg else f"{section}: {msg}") from exc
 
@@ -170,6 +273,12 @@ def load(path: str | Path | None) -> Config:
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError as exc:
         raise ConfigError(f"configuration file not found: {path}") from exc
+    except IsADirectoryError as exc:
+        raise ConfigError(f"configuration file {path} is a folder") from exc
+    except OSError as exc:
+        raise ConfigError(f"configuration file {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"configuration file {path}: not UTF-8 text") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     known = {
@@ -188,20 +297,29 @@ def load(path: str | Path | None) -> Config:
             raise ConfigError(f"[{key}] is not a known section")
     design = _build(DesignConfig, data.get("design", {}), "design")
     poles = _build(PoleSpec, data.get("poles", {}), "poles")
-    gl = dict(data.get("glider", {}))
+    gl = data.get("glider", {})
+    if not isinstance(gl, dict):
+        raise ConfigError(f"[glider] must be a table, not {_show(gl)}")
+    gl = dict(gl)
     slider = _build(SliderLimits, gl.pop("slider", {}), "glider.slider")
     glider = _build(GliderParams, {**gl, "slider": slider}, "glider")
     can_table = data.get("can", {})
     if not isinstance(can_table, dict) or (can_table and "interface" not in can_table):
         raise ConfigError("[can] must be a table with at least can.interface")
+    loop = _build(LoopConfig, data.get("loop", {}), "loop")
+    supervisor = _build(SupervisorConfig, data.get("supervisor", {}), "supervisor")
+    check_tone(design.disturbance_hz, design.ts_s, "design.disturbance_hz", "design.ts_s")
+    check_tone(
+        supervisor.rs_disturbance_hz, loop.period_s, "supervisor.rs_disturbance_hz", "loop.period_s"
+    )
     return Config(
         design=design,
         poles=poles,
         glider=glider,
         can=dict(can_table),
-        loop=_build(LoopConfig, data.get("loop", {}), "loop"),
+        loop=loop,
         mavlink=_build(MavlinkConfig, data.get("mavlink", {}), "mavlink"),
-        supervisor=_build(SupervisorConfig, data.get("supervisor", {}), "supervisor"),
+        supervisor=supervisor,
         record=_build(RecordConfig, data.get("record", {}), "record"),
         persist=_build(PersistConfig, data.get("persist", {}), "persist"),
     )

@@ -19,6 +19,25 @@ from contextlib import contextmanager
 GROUP_V4 = "239.74.163.2"
 
 
+def outside_interfaces() -> list[str]:
+    """The network interfaces of this process's namespace other than loopback.
+
+    Empty inside a namespace made by :func:`private_namespace`; on a host,
+    the interfaces a multicast packet could leave by."""
+    import socket
+
+    return sorted(name for _, name in socket.if_nameindex() if name != "lo")
+
+
+#: How to make a private namespace by hand and run a command in it.
+NETNS_RECIPE = (
+    "sudo ip netns add petrel && sudo ip netns exec petrel ip link set lo up"
+    " && sudo ip netns exec petrel ip link set lo multicast on"
+    " && sudo ip netns exec petrel ip route add 224.0.0.0/4 dev lo;"
+    " then: sudo ip netns exec petrel .venv/bin/hil ..."
+)
+
+
 def available() -> tuple[bool, str]:
     """(True, "") if namespaces can be made here, else (False, the reason)."""
     if os.geteuid() != 0:

@@ -389,3 +389,41 @@ def round_trip(frame: Frame) -> Frame:
     decoded = Decoder().decode(arb, data)
     assert decoded is not None
     return decoded
+
+
+def signal_range(kind: type[Any], field_name: str) -> tuple[float, float]:
+    """The DBC's [min, max] of one field of a frame type (its physical units)."""
+    _msg, _did, limits = _layout(kind.NAME)
+    for fname, _sig, lo, hi in limits:
+        if fname == field_name:
+            return lo, hi
+    raise KeyError(f"{kind.NAME} has no field {field_name!r}")
+
+
+def clamp_to_wire(kind: type[Any], field_name: str, value: float) -> float:
+    """``value`` clipped to the range the DBC admits for that field."""
+    lo, hi = signal_range(kind, field_name)
+    return min(max(value, lo), hi)
+
+
+def wire_command(u_m: float) -> float:
+    """The slider command the board decodes from ``u_m`` (clipped to the DBC range)."""
+    sp = round_trip(
+        SliderSetpoint(cmd_m=clamp_to_wire(SliderSetpoint, "cmd_m", u_m), answers_seq=0, mode=0)
+    )
+    assert isinstance(sp, SliderSetpoint)
+    return sp.cmd_m
+
+
+def wire_pitch(y_rad: float) -> float:
+    """The pitch the controller decodes from a measurement ``y_rad`` (the DBC's resolution)."""
+    ps = round_trip(
+        PitchState(
+            pitch_rad=clamp_to_wire(PitchState, "pitch_rad", y_rad),
+            rate_rad_s=0.0,
+            seq=0,
+            sample_time_ms=0,
+        )
+    )
+    assert isinstance(ps, PitchState)
+    return ps.pitch_rad

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from controller.design import Plant
-from hil.sim import LoopSetup
+from hil.controllers import LoopSetup
 from plant_sim.glider import GliderParams
 
 THETA0 = math.radians(-17.0)

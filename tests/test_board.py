@@ -8,7 +8,8 @@ import can
 import numpy as np
 import pytest
 
-from hil.canlink import ControllerLink, unique_virtual_channel
+from hil.bus import unique_virtual_channel
+from hil.onboard.canlink import ControllerLink
 from plant_sim.board import FAULTS, BoardConfig, BoardCore, BoardError, BoardNode
 from plant_sim.glider import GliderParams
 from protocols.codec import FAULT_CODES, FaultInject, PitchState, Sender, SliderSetpoint

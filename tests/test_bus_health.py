@@ -6,8 +6,9 @@ from __future__ import annotations
 import can
 import pytest
 
-from hil.canlink import ControllerLink, unique_virtual_channel
-from hil.supervisor import Mode
+from hil.bus import unique_virtual_channel
+from hil.onboard.canlink import ControllerLink
+from hil.onboard.supervisor import Mode
 from protocols import canerr
 from protocols.canerr import BusHealth, classify, error_frame, implied_state
 from protocols.codec import PitchState, Sender

@@ -18,10 +18,10 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.canlink import unique_virtual_channel
+from hil.bus import unique_virtual_channel
 from hil.config import load
-from hil.runcmd import build_loop
-from hil.sdnotify import Notifier
+from hil.onboard.build import build_loop
+from hil.onboard.sdnotify import Notifier
 from tests.procs import HIL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,7 +150,8 @@ def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> Non
 def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) -> None:
     """The real process with the environment systemd gives a Type=notify unit:
     READY=1, a steady WATCHDOG=1, none while the process is frozen (SIGSTOP), pings
-    again after SIGCONT, STOPPING=1 and a clean exit on SIGTERM."""
+    again after SIGCONT, STOPPING=1 and an orderly exit on SIGTERM (status 1, because
+    no board ever answered on this bus)."""
     sd = FakeSystemd(tmp_path)
     cfg = tmp_path / "run.toml"
     cfg.write_text(
@@ -184,7 +185,10 @@ def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) ->
         if proc.poll() is None:
             proc.kill()
         sd.close()
-    assert proc.returncode == 0, out
+    # no board on this bus: a clean stop, the summary, and exit 1 saying why
+    assert proc.returncode == 1, out
+    assert "never received a PITCH_STATE on sd-notify-test" in out
+    assert '"samples": 0' in out
     assert "systemd notify: on, watchdog 0.4 s" in out
     assert len(sd.pings(until=t_stop)) >= 5
     assert sd.pings(since=t_stop + 0.3, until=t_cont) == []  # 0.3 s: datagrams in flight
@@ -251,7 +255,7 @@ def test_install_script_stages_the_service(tmp_path: Path) -> None:
     assert (tmp_path / "etc/systemd/system/petrel-hil.service").is_file()
     assert (tmp_path / "etc/systemd/system/petrel-can@.service").is_file()
     assert load(tmp_path / "etc/petrel-hil/vehicle.toml").can["channel"] == "can0"
-    assert (tmp_path / "opt/petrel-hil/hil/loop.py").is_file()
+    assert (tmp_path / "opt/petrel-hil/hil/onboard/loop.py").is_file()
     assert not (tmp_path / "opt/petrel-hil/.venv").exists()
     # a second install keeps the operator's configuration
     (tmp_path / "etc/petrel-hil/vehicle.toml").write_text("# mine\n")

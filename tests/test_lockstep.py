@@ -12,13 +12,15 @@ import numpy as np
 import pytest
 
 from hil import netns
-from hil.bench import bench_can
-from hil.canlink import lockstep_virtual, wire_command, wire_pitch
 from hil.cli import main
-from hil.scenarios import case2
-from hil.sim import LoopSetup, make_rs, simulate, substeps_for
+from hil.commands.bench import bench_can
+from hil.commands.lockstep import lockstep_virtual
+from hil.controllers import LoopSetup, make_rs
+from hil.study.scenarios import case2
+from hil.study.sim import simulate, substeps_for
 from plant_sim.board import BoardConfig
 from plant_sim.glider import GliderParams
+from protocols.codec import wire_command, wire_pitch
 from tests.procs import HIL
 
 NETNS_OK, NETNS_WHY = netns.available()

@@ -16,13 +16,13 @@ import numpy as np
 import rerun.chunk
 from pymavlink import mavutil
 
-from hil.canlink import unique_virtual_channel
+from hil.bus import unique_virtual_channel
 from hil.cli import main
 from hil.config import load
-from hil.gcs import GroundStation
-from hil.mav import MavLink
-from hil.runcmd import build_loop
-from hil.supervisor import Mode
+from hil.ground.gcs import GroundStation
+from hil.ground.mav import MavLink
+from hil.onboard.build import build_loop
+from hil.onboard.supervisor import Mode
 from plant_sim.board import BoardConfig, BoardCore, BoardNode
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,8 +10,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.groundlink import GroundLink, Param, ParamStore, Telemetry
-from hil.mav import MavLink, signing_timestamp, split_packets
+from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
+from hil.ground.mav import MavLink, signing_timestamp, split_packets
 
 KEY = bytes(range(32))
 
@@ -261,7 +261,7 @@ def test_serial_radio_link_over_a_pty_reassembles_a_byte_stream() -> None:
     "url", ["serial:/dev/ttyUSB0", "serial::57600", "serial:/dev/ttyUSB0:12345", "tcp:x:1"]
 )
 def test_bad_link_urls_are_refused_with_the_forms_that_work(url: str) -> None:
-    from hil.mav import MavError, parse_url
+    from hil.ground.mav import MavError, parse_url
 
     with pytest.raises(MavError, match="expected"):
         parse_url(url)

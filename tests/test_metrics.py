@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil import metrics
+from hil.study import metrics
 
 
 def test_settling_time_of_a_first_order_step() -> None:

@@ -14,12 +14,12 @@ from pathlib import Path
 import can
 import pytest
 
-from hil import persist
-from hil.canlink import unique_virtual_channel
+from hil.bus import unique_virtual_channel
 from hil.config import ConfigError, PersistConfig, load
-from hil.persist import Persister, PersistError, Saved, write_atomic
-from hil.runcmd import build_loop
-from hil.supervisor import Mode
+from hil.onboard import persist
+from hil.onboard.build import build_loop
+from hil.onboard.persist import Persister, PersistError, Saved, write_atomic
+from hil.onboard.supervisor import Mode
 from plant_sim.board import BoardConfig, BoardCore, BoardNode
 from tests.procs import HIL
 
@@ -57,7 +57,7 @@ def test_leftover_temporary_files_from_a_killed_writer_are_ignored(tmp_path: Pat
 
 WRITER = """
 import sys
-from hil import persist
+from hil.onboard import persist
 path, n = sys.argv[1], 0
 while True:
     n += 1
@@ -303,7 +303,7 @@ def test_a_failed_write_is_reported_and_the_loop_goes_on(tmp_path: Path) -> None
 def test_sigkill_right_after_an_operators_param_set_keeps_the_change(tmp_path: Path) -> None:
     """The real process: PARAM_SET over MAVLink, answered, then SIGKILL at once; the
     next start has the value (an answered PARAM_SET is on disk before the answer)."""
-    from hil.gcs import GroundStation
+    from hil.ground.gcs import GroundStation
 
     state = tmp_path / "params.json"
     cfg = tmp_path / "run.toml"

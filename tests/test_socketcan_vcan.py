@@ -28,7 +28,7 @@ import can
 import pytest
 
 import protocols
-from hil.gcs import GroundStation
+from hil.ground.gcs import GroundStation
 from protocols.codec import (
     FAULT_CODES,
     Decoder,
@@ -297,7 +297,7 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
 def test_error_frames_on_socketcan_reach_the_link_as_bus_health(tmp_path: Path) -> None:
     """The kernel's error-frame path: an error frame (CAN_ERR_FLAG) on vcan0 arrives
     at the controller's socketcan bus, is classified, and never reaches the decoder."""
-    from hil.canlink import ControllerLink
+    from hil.onboard.canlink import ControllerLink
     from protocols.canerr import error_frame
 
     tx = can.Bus(interface="socketcan", channel=CHANNEL)

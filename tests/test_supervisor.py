@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from hil.sim import LoopSetup
-from hil.supervisor import Mode, Supervisor
+from hil.controllers import LoopSetup
+from hil.onboard.supervisor import Mode, Supervisor
 from plant_sim.board import BoardConfig, BoardCore
 from plant_sim.glider import GliderParams
 from protocols.codec import SliderSetpoint

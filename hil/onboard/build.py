@@ -1,33 +1,33 @@
-"""``hil run --config FILE`` (the onboard process) and ``hil demo`` (everything in one command)."""
+"""Building the onboard process from a configuration: the loop and everything it owns.
+
+:func:`build_loop` composes the supervisor, the CAN link, the ground link, the
+recorder and the persisted operator state (restored by :func:`restore`, before
+the first tick). ``hil run`` and ``hil demo`` both start here, and so do the
+tests that drive the loop on simulated time.
+"""
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
-import json
 import math
 import os
-import signal
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import can
-import numpy as np
 
-from hil import persist
-from hil.config import Config, ConfigError, load
-from hil.groundlink import GroundLink
-from hil.loop import ControlLoop, try_realtime
-from hil.mav import MavError, MavLink, load_key
-from hil.persist import Persister
-from hil.plantcmd import add_bus_arguments, open_bus
+from hil.config import Config, ConfigError
+from hil.controllers import LoopSetup
+from hil.ground.groundlink import GroundLink
+from hil.ground.mav import MavError, MavLink, load_key
+from hil.onboard import persist
+from hil.onboard.loop import ControlLoop
+from hil.onboard.persist import Persister
+from hil.onboard.sdnotify import Notifier
+from hil.onboard.supervisor import MODE_BY_NAME, Mode, Supervisor
 from hil.record import Recorder
-from hil.sdnotify import Notifier
-from hil.sim import LoopSetup
-from hil.supervisor import MODE_BY_NAME, Mode, Supervisor
 
 
 def build_loop(
@@ -180,99 +180,3 @@ def restore(loop: ControlLoop, path: str, policy: str) -> Mode | None:
         notes.append(f"restart policy resume: {mode.name}")
         return mode
     return None
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    cfg = load(args.config)
-    bus = open_bus(args, cfg.can)
-    recorder = None
-    if cfg.record.sink != "none":
-        recorder = Recorder(
-            cfg.record.sink,
-            cfg.record.path,
-            max_file_mb=cfg.record.max_file_mb,
-            keep_files=cfg.record.keep_files,
-        )
-    notifier = Notifier()
-    loop = build_loop(cfg, bus, recorder=recorder, notifier=notifier)
-    if cfg.loop.realtime_priority is not None:
-        loop.stats.realtime = try_realtime(cfg.loop.realtime_priority)
-    print(
-        f"hil run: {cfg.loop.clock} loop at {1 / cfg.loop.period_s:g} Hz;"
-        f" real time: {loop.stats.realtime};"
-        f" systemd notify: {'on' if notifier.enabled else 'off'}"
-        + (f", watchdog {notifier.watchdog_s:g} s" if notifier.watchdog_s else ""),
-        flush=True,
-    )
-    for note in loop.startup_notes:
-        print(f"hil run: {note}", flush=True)
-
-    def _stop(*_: Any) -> None:
-        loop.stop_requested = True
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
-    try:
-        stats = loop.run(duration_s=args.duration_s)
-    finally:
-        notifier.stopping()
-        loop.shutdown()
-        if loop.persister is not None:
-            loop.persister.close()
-        bus.shutdown()
-        if loop.ground is not None:
-            loop.ground.link.close()
-        if recorder is not None:
-            recorder.close()
-    lat = np.asarray(stats.latency_us or [0.0])
-    summary = {
-        "ticks": stats.ticks,
-        "samples": stats.samples,
-        "missed_ticks": stats.missed_ticks,
-        "overruns": stats.overruns,
-        "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
-        "mode": loop.sup.mode.name,
-        "can_drops": dict(loop.link.decoder.drops),
-        "mavlink_drops": dict(loop.ground.link.drops) if loop.ground else {},
-        "realtime": stats.realtime,
-        "can_bus": {
-            "state": loop.link.health.state,
-            "error_frames": loop.link.health.error_frames,
-            "bus_off_count": loop.link.health.bus_off_count,
-        },
-        "watchdog_pings": notifier.sent,
-    }
-    print(json.dumps(summary))
-    return 0
-
-
-def add_parsers(sub: Any) -> None:
-    r = sub.add_parser("run", help="the onboard controller process")
-    r.add_argument("--config", metavar="FILE")
-    add_bus_arguments(r)
-    r.add_argument(
-        "--duration-s", type=float, default=None, help="stop after this long (default: never)"
-    )
-    r.set_defaults(func=cmd_run)
-
-    d = sub.add_parser(
-        "demo", help="board + controller + ground station: the paper's Case 2, switched live"
-    )
-    d.add_argument(
-        "--out", metavar="DIR", default=None, help="run folder (default runs/demo-<time>)"
-    )
-    d.add_argument("--duration-s", type=float, default=4000.0)
-    d.add_argument(
-        "--switch-at-s", type=float, default=2000.0, help="PID -> ADAPTIVE_RS at this time"
-    )
-    d.add_argument("--config", metavar="FILE")
-    d.set_defaults(func=cmd_demo_entry)
-
-
-def cmd_demo_entry(args: argparse.Namespace) -> int:
-    from hil.demo import run_demo
-
-    out = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
-    return run_demo(
-        out, duration_s=args.duration_s, switch_at_s=args.switch_at_s, config=args.config
-    )

@@ -26,6 +26,10 @@ from typing import Any, BinaryIO
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from hil.mavurl import BAUD_RATES, URL_FORMS, MavError, parse_url
+
+__all__ = ["BAUD_RATES", "URL_FORMS", "MavError", "MavLink", "load_key", "parse_url"]
+
 STX_V2, STX_V1 = 0xFD, 0xFE
 SIGNED_FLAG = 0x01
 SIGNATURE_LEN = 13
@@ -41,36 +45,6 @@ MAV_DROP_CATEGORIES = (
     "bad_signature",
     "replay",
 )
-
-
-class MavError(ValueError):
-    """Invalid link configuration (URL, key file)."""
-
-
-BAUD_RATES = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
-URL_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD"
-
-
-def parse_url(url: str) -> tuple[str, str, int]:
-    """``udpout:HOST:PORT`` (send to a ground station), ``udpin:HOST:PORT`` (listen;
-    port 0 picks a free one), or ``serial:DEVICE:BAUD`` (a radio on a serial port,
-    e.g. ``serial:/dev/ttyUSB0:57600``)."""
-    if url.startswith("serial:"):
-        device, _, baud_s = url[len("serial:") :].rpartition(":")
-        if not device or not baud_s.isdigit() or int(baud_s) not in BAUD_RATES:
-            raise MavError(
-                f"mavlink url {url!r}: expected serial:DEVICE:BAUD with BAUD one of "
-                + ", ".join(map(str, BAUD_RATES))
-            )
-        return "serial", device, int(baud_s)
-    try:
-        kind, host, port_s = url.split(":")
-        port = int(port_s)
-    except ValueError as exc:
-        raise MavError(f"mavlink url {url!r}: expected {URL_FORMS}") from exc
-    if kind not in ("udpin", "udpout") or not 0 <= port < 65536 or (kind == "udpout" and port == 0):
-        raise MavError(f"mavlink url {url!r}: expected {URL_FORMS}")
-    return kind, host, port
 
 
 def open_serial(device: str, baud: int) -> int:
@@ -97,7 +71,10 @@ def open_serial(device: str, baud: int) -> int:
 
 def load_key(path: str | Path) -> bytes:
     """A 32-byte signing key: the file holds 64 hex digits or 32 raw bytes."""
-    raw = Path(path).read_bytes()
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise MavError(f"signing key {path}: {exc.strerror}") from exc
     text = raw.strip()
     try:
         key = bytes.fromhex(text.decode("ascii"))
@@ -193,11 +170,16 @@ class MavLink:
         else:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.setblocking(False)
-            if kind == "udpout":
-                self.remote = (host, port)
-                sock.bind((host if host.startswith("127.") else "0.0.0.0", 0))
-            else:
-                sock.bind((host, port))
+            try:
+                if kind == "udpout":
+                    self.remote = (socket.gethostbyname(host), port)
+                    sock.bind((host if host.startswith("127.") else "0.0.0.0", 0))
+                else:
+                    sock.bind((host, port))
+            except OSError as exc:  # unknown host, address in use, not ours
+                sock.close()
+                why = exc.strerror or str(exc)
+                raise MavError(f"mavlink url {url!r}: cannot use {host}:{port}: {why}") from exc
             self.sock = sock
         self.tx = mavlink.MAVLink(_Writer(self), srcSystem=system_id, srcComponent=component_id)
         self.rx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
@@ -215,8 +197,12 @@ class MavLink:
         self.on_message: Any = None  # called with ("in"|"out", message) off the control path
         self._tlog: BinaryIO | None = None
         if tlog is not None:
-            Path(tlog).parent.mkdir(parents=True, exist_ok=True)
-            self._tlog = open(tlog, "ab")
+            try:
+                Path(tlog).parent.mkdir(parents=True, exist_ok=True)
+                self._tlog = open(tlog, "ab")
+            except OSError as exc:
+                self.close()
+                raise MavError(f"telemetry log {tlog}: {exc.strerror}") from exc
 
     @property
     def local_port(self) -> int:

@@ -1,4 +1,4 @@
-"""``hil gcs``: a small operator client for the vehicle's MAVLink link.
+"""The operator's client for the vehicle's MAVLink link (``hil gcs``, ``hil demo``).
 
 It listens where the vehicle sends (``udpin:127.0.0.1:14550`` by default),
 learns the vehicle's address from its HEARTBEAT, and then asks: the status,
@@ -8,18 +8,16 @@ parameter read or write, or a stream of what the vehicle says.
 
 from __future__ import annotations
 
-import json
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.mav import MavLink, load_key
-
-MODE_NAMES = {0: "FAILSAFE", 1: "PID", 2: "RS", 3: "ADAPTIVE_RS"}
-MODE_NUMBERS = {v: k for k, v in MODE_NAMES.items()}
+from hil.ground.mav import MavLink, load_key
+from protocols.modes import MODE_NAMES
 
 
 class GcsError(RuntimeError):
@@ -37,6 +35,7 @@ class GroundStation:
     named: dict[str, float] = field(default_factory=dict)
     attitude: Any = None
     texts: list[str] = field(default_factory=list)
+    backlog: deque[Any] = field(default_factory=deque)  # received, not yet looked at
 
     @classmethod
     def open(cls, url: str, *, key_file: str | None = None, system_id: int = 255) -> GroundStation:
@@ -58,14 +57,20 @@ class GroundStation:
             self.texts.append(text.rstrip("\x00"))
 
     def pump(self, timeout_s: float, until: Any = None) -> Any:
-        """Receive for up to ``timeout_s``; return the first message ``until(msg)`` accepts."""
+        """Receive for up to ``timeout_s``; return the first message ``until(msg)`` accepts.
+
+        What arrived with it and after it stays queued for the next call."""
         end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            for msg in self.link.wait(end - time.monotonic()):
+        while True:
+            while self.backlog:
+                msg = self.backlog.popleft()
                 self._absorb(msg)
                 if until is not None and until(msg):
                     return msg
-        return None
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                return None
+            self.backlog.extend(self.link.wait(remaining))
 
     def connect(self, timeout_s: float = 5.0) -> Any:
         hb = self.pump(timeout_s, lambda m: m.get_type() == "HEARTBEAT")
@@ -115,9 +120,12 @@ class GroundStation:
         if ack is None:
             raise GcsError("no COMMAND_ACK for DO_SET_MODE")
         ok = int(ack.result) == mavlink.MAV_RESULT_ACCEPTED
-        if not ok:
-            self.pump(0.3)
-        return ok, "ACCEPTED" if ok else "; ".join(self.texts) or f"result {int(ack.result)}"
+        if ok:
+            return True, "ACCEPTED"
+        if not self.texts:  # the reason comes as a STATUSTEXT beside the ACK
+            self.pump(0.5, lambda m: m.get_type() == "STATUSTEXT")
+        result = _RESULTS.get(int(ack.result), f"result {int(ack.result)}")
+        return False, self.texts[-1] if self.texts else result
 
     def param_get(self, name: str, timeout_s: float = 5.0) -> float:
         if self.heartbeat is None:
@@ -158,56 +166,14 @@ class GroundStation:
         self.link.close()
 
 
+_RESULTS = {
+    mavlink.MAV_RESULT_DENIED: "denied",
+    mavlink.MAV_RESULT_UNSUPPORTED: "unsupported",
+    mavlink.MAV_RESULT_FAILED: "failed",
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected",
+}
+
+
 def _pid(msg: Any) -> str:
     pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
     return pid.rstrip("\x00")
-
-
-def run_cli(args: Any) -> int:
-    gs = GroundStation.open(args.url, key_file=args.key_file)
-    try:
-        if args.action == "status":
-            print(json.dumps(gs.status(args.timeout_s), indent=2))
-            return 0
-        if args.action == "mode":
-            name = args.args[0].upper() if args.args else ""
-            if name not in MODE_NUMBERS and not name.isdigit():
-                raise GcsError(f"mode must be one of {', '.join(MODE_NUMBERS)}")
-            ok, why = gs.set_mode(
-                MODE_NUMBERS.get(name, int(name) if name.isdigit() else 0), args.timeout_s
-            )
-            print(f"{name}: {why}")
-            return 0 if ok else 1
-        if args.action == "param":
-            if len(args.args) == 2 and args.args[0] == "get":
-                print(f"{args.args[1]} = {gs.param_get(args.args[1], args.timeout_s):g}")
-                return 0
-            if len(args.args) == 3 and args.args[0] == "set":
-                ok, got, why = gs.param_set(args.args[1], float(args.args[2]), args.timeout_s)
-                print(f"{args.args[1]} = {got:g}" + ("" if ok else f"  (refused: {why})"))
-                return 0 if ok else 1
-            raise GcsError("usage: hil gcs param get NAME | param set NAME VALUE")
-        if args.action == "watch":
-            end = time.monotonic() + args.seconds
-            while time.monotonic() < end:
-                for msg in gs.link.wait(min(0.5, end - time.monotonic())):
-                    gs._absorb(msg)
-                    print(msg)
-            return 0
-        raise GcsError(f"unknown action {args.action}")
-    except GcsError as exc:
-        print(f"hil gcs: {exc}")
-        return 1
-    finally:
-        gs.close()
-
-
-def add_parser(sub: Any) -> None:
-    g = sub.add_parser("gcs", help="operator client: status | mode NAME | param get/set | watch")
-    g.add_argument("--url", default="udpin:127.0.0.1:14550")
-    g.add_argument("--key-file", default=None, help="MAVLink 2 signing key (32 bytes or 64 hex)")
-    g.add_argument("--timeout-s", type=float, default=5.0)
-    g.add_argument("--seconds", type=float, default=10.0, help="how long 'watch' listens")
-    g.add_argument("action", choices=["status", "mode", "param", "watch"])
-    g.add_argument("args", nargs="*")
-    g.set_defaults(func=run_cli)

@@ -18,8 +18,9 @@ import numpy as np
 
 from controller.design import modulus_margin
 from controller.pid import PAPER_EQ65, PIDGains
-from hil import metrics
-from hil.scenarios import (
+from hil.controllers import Controller, LoopSetup, ScheduledRS, make_pid, make_rs
+from hil.study import metrics
+from hil.study.scenarios import (
     CASE1_FREQS_HZ,
     CASE2_SEGMENTS,
     T_END_S,
@@ -31,7 +32,7 @@ from hil.scenarios import (
     reference_rad,
     reference_segments,
 )
-from hil.sim import Controller, LoopSetup, ScheduledRS, SimResult, make_pid, make_rs, simulate
+from hil.study.sim import SimResult, simulate
 from plant_sim.glider import GliderParams
 
 #: The seed's published numbers (Table 2 and the Case 2/3 text).

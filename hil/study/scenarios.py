@@ -143,3 +143,12 @@ class WaveSpectrum:
 def case3() -> Disturbance:
     """Case 3: a synthetic JONSWAP sea (the paper's measured waves are not public)."""
     return Disturbance(waves=WaveSpectrum())
+
+
+def scenario_disturbance(case: str, freq_hz: float) -> Disturbance:
+    """The disturbance of ``hil plant --case``: none, Case 1 at ``freq_hz``, Case 2 or 3."""
+    if case == "none":
+        return Disturbance()
+    if case == "1":
+        return case1(freq_hz)
+    return case2() if case == "2" else case3()

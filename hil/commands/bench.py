@@ -1,4 +1,4 @@
-"""Benchmarks that print numbers: ``hil bench controller``.
+"""``hil bench controller | can | loop``: benchmarks that print numbers.
 
 Timing on shared machines is noisy, so every figure is a median and a p99
 over many samples, with a baseline measured in the same run.
@@ -6,6 +6,7 @@ over many samples, with a baseline measured in the same run.
 
 from __future__ import annotations
 
+import argparse
 import gc
 import json
 import math
@@ -21,9 +22,10 @@ import scipy.signal
 
 from controller.adaptive import AdaptiveGuards
 from hil import netns
-from hil.canlink import lockstep_virtual
+from hil.commands.common import check_output_file, console, write_json
+from hil.commands.lockstep import lockstep_virtual
+from hil.controllers import LoopSetup, make_rs
 from hil.netns import in_namespace
-from hil.sim import LoopSetup, make_rs
 from plant_sim.board import BoardConfig
 from plant_sim.glider import GliderParams
 
@@ -205,11 +207,11 @@ def _loop_run(rate_hz: float, seconds: float) -> dict[str, Any]:
 
     import can
 
-    from hil.canlink import unique_virtual_channel
+    from hil.bus import unique_virtual_channel
     from hil.config import load
-    from hil.loop import try_realtime
-    from hil.runcmd import build_loop
-    from hil.supervisor import Mode
+    from hil.onboard.build import build_loop
+    from hil.onboard.loop import try_realtime
+    from hil.onboard.supervisor import Mode
     from plant_sim.board import BoardCore, BoardNode
 
     period = 1.0 / rate_hz
@@ -265,3 +267,69 @@ def bench_loop(
     if seconds < 1.0:
         raise ValueError("the loop bench needs at least 1 s a rate")
     return [_loop_run(r, seconds) for r in rates]
+
+
+def main(args: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    check_output_file(args.json, "--json")
+    if args.what == "loop":
+        rows = bench_loop(seconds=args.seconds)
+        tab = Table(title=f"onboard loop in real time, {args.seconds:g} s a rate")
+        for col in ("rate", "lateness med/p99/max (us)", "missed", "latency med/p99 (us)"):
+            tab.add_column(col, justify="right")
+        for r in rows:
+            la, lt = r["lateness_us"], r["latency_us"]
+            tab.add_row(
+                f"{r['rate_hz']:g} Hz",
+                f"{la['median']:.0f} / {la['p99']:.0f} / {la['max']:.0f}",
+                str(r["missed_deadlines"]),
+                f"{lt['median']:.0f} / {lt['p99']:.0f}",
+            )
+        console.print(tab)
+        console.print(
+            f"real-time: {rows[0]['realtime']}; target at 100 Hz: p99 latency < 1000 us, 0 missed"
+        )
+        if args.json:
+            write_json(args.json, rows)
+        return 0
+
+    if args.what == "can":
+        res = bench_can(cycles=args.cycles)
+        tab = Table(title="lockstep control cycles (RS at Ts = 0.1 s, board simulator)")
+        for col in ("bus", "cycles/s (median)", "frames/s"):
+            tab.add_column(col, justify="right")
+        fpc = res["frames_per_cycle"]
+        tab.add_row(
+            "virtual", f"{res['virtual_cycles_per_s']:.0f}", f"{res['virtual_frames_per_s']:.0f}"
+        )
+        udp = res["udp_multicast_cycles_per_s"]
+        if udp is None:
+            tab.add_row("udp_multicast", "skipped", res["udp_multicast_skipped"])
+        else:
+            tab.add_row("udp_multicast (netns)", f"{udp:.0f}", f"{udp * fpc:.0f}")
+        tab.add_row("classic CAN 1 Mbit/s ceiling", "", "7400-9000")
+        console.print(tab)
+        console.print(f"{fpc:.2f} frames per cycle; target >= 2000 cycles/s over virtual")
+        if args.json:
+            write_json(args.json, res)
+        return 0
+    res = bench_controller(samples=args.samples)
+    tab = Table(title=f"adaptive RS step, {res['samples']} samples (every sample redesigns)")
+    for col in ("", "median (us)", "p99 (us)"):
+        tab.add_column(col, justify="right")
+    tab.add_row("adaptive step", f"{res['median_us']:.1f}", f"{res['p99_us']:.1f}")
+    tab.add_row(
+        "baseline (no redesign)",
+        f"{res['baseline_median_us']:.1f}",
+        f"{res['baseline_p99_us']:.1f}",
+    )
+    console.print(tab)
+    verdict = "meets" if res["p99_us"] < res["target_p99_us"] else "MISSES"
+    console.print(
+        f"max {res['max_us']:.1f} us; ratio {res['ratio_median']:.2f};"
+        f" p99 {verdict} the 100 us target"
+    )
+    if args.json:
+        write_json(args.json, res)
+    return 0

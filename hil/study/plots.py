@@ -10,7 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from hil.scenarios import CASE2_SEGMENTS
+from hil.study.scenarios import CASE2_SEGMENTS
 
 LABELS = {"rs": "RS (ours)", "pid": "PID (tuned)", "pid_paper": "PID (Eq. 65 gains)"}
 

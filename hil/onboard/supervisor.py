@@ -1,7 +1,7 @@
 """The onboard supervisor: controller modes, bumpless switches, refusals, the latched failsafe.
 
 Pure logic on the times it is given (no clock, no I/O), so every behaviour is
-tested on simulated time; :mod:`hil.loop` drives it in real time.
+tested on simulated time; :mod:`hil.onboard.loop` drives it in real time.
 
 Modes are MAVLink ``custom_mode`` numbers: FAILSAFE 0, PID 1, RS 2 (fixed
 internal model), ADAPTIVE_RS 3. A requested switch is *prepared* when asked
@@ -16,61 +16,17 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import IntEnum
 
 from controller.adaptive import AdaptiveRS
 from controller.design import tone_w
 from controller.pid import PID
 from controller.poly import DesignError
-from hil.sim import LoopSetup, ScheduledRS, make_pid, make_rs
+from hil.config import SupervisorConfig
+from hil.controllers import LoopSetup, ScheduledRS, make_pid, make_rs
 from protocols.codec import PitchState, SliderStatus
+from protocols.modes import MODE_BY_NAME, Mode
 
-
-class Mode(IntEnum):
-    FAILSAFE = 0
-    PID = 1
-    RS = 2
-    ADAPTIVE_RS = 3
-
-
-MODE_BY_NAME = {m.name: m for m in Mode}
-
-
-class SupervisorError(ValueError):
-    """Invalid supervisor configuration."""
-
-
-@dataclass(frozen=True, slots=True)
-class SupervisorConfig:
-    """Failsafe and mode policy.
-
-    Parameters
-    ----------
-    stale_periods : pitch older than this many periods is stale (failsafe).
-    rs_disturbance_hz : the fixed internal model of mode RS.
-    failsafe_on_board_fault : a sensor, slider or bus fault flag from the board
-        triggers the failsafe.
-    resume_after_bus_recovery : when the CAN bus comes back from bus-off, go back
-        to the mode that was active before it (default False: the failsafe latches
-        until an operator selects a mode, as for every other failsafe).
-    gcs_loss_failsafe_s : losing the ground station for this long triggers the
-        failsafe. None (default): a glider is out of contact for hours at a time,
-        and that is normal.
-    """
-
-    stale_periods: float = 3.0
-    rs_disturbance_hz: float = 0.05
-    failsafe_on_board_fault: bool = True
-    gcs_loss_failsafe_s: float | None = None
-    resume_after_bus_recovery: bool = False
-
-    def __post_init__(self) -> None:
-        if not self.stale_periods >= 1.0:
-            raise SupervisorError("supervisor.stale_periods must be >= 1")
-        if not self.rs_disturbance_hz > 0:
-            raise SupervisorError("supervisor.rs_disturbance_hz must be > 0")
-        if self.gcs_loss_failsafe_s is not None and not self.gcs_loss_failsafe_s > 0:
-            raise SupervisorError("supervisor.gcs_loss_failsafe_s must be > 0 (or absent)")
+__all__ = ["MODE_BY_NAME", "Event", "Mode", "Supervisor", "SupervisorConfig", "TickResult"]
 
 
 @dataclass(slots=True)
@@ -151,38 +107,40 @@ class Supervisor:
     def sensor_fresh(self, t_s: float) -> bool:
         return t_s - self.last_sample_t_s <= self.cfg.stale_periods * self.setup.ts_s + 1e-9
 
-    def request_mode(self, mode: int, t_s: float) -> tuple[bool, str]:
-        """Prepare a switch to ``mode``; (accepted, reason). Performed at the next tick."""
+    def request_mode(self, mode: int, t_s: float, *, announce: bool = True) -> tuple[bool, str]:
+        """Prepare a switch to ``mode``; (accepted, reason). Performed at the next tick.
+
+        A refusal is also an event (a STATUSTEXT) when ``announce``; the ground link
+        asks with ``announce=False`` and says the reason itself, once."""
         try:
             m = Mode(mode)
         except ValueError:
-            return False, f"unknown mode {mode}"
+            return False, "refused: unknown mode"
         if m == Mode.FAILSAFE:
             self.pending = m
             return True, "FAILSAFE requested"
-        if self.bus_state == "bus_off":
-            why = "refused: CAN bus-off, the board is unreachable"
-            self._emit(t_s, "warning", f"{m.name} {why}")
-            return False, why
-        if not self.sensor_fresh(t_s):
-            why = "refused: pitch sensor stale"
-            self._emit(t_s, "warning", f"{m.name} {why}")
-            return False, why
-        if self.cfg.failsafe_on_board_fault and self._board_fault():
-            why = f"refused: board fault ({self._board_fault()})"
-            self._emit(t_s, "warning", f"{m.name} {why}")
-            return False, why
-        ctrl = self._controllers.get(m)
-        if ctrl is None:
-            why = f"refused: no valid design ({self.design_errors.get(m, 'unavailable')})"
-            self._emit(t_s, "warning", f"{m.name} {why}")
-            return False, why
-        if isinstance(ctrl, ScheduledRS) and not self._design_valid(ctrl.ctrl):
-            why = "refused: no valid RS design"
-            self._emit(t_s, "warning", f"{m.name} {why}")
+        why = self._refusal(m, t_s)
+        if why:
+            if announce:
+                self._emit(t_s, "warning", f"{m.name} {why}")
             return False, why
         self.pending = m
         return True, f"{m.name} at next tick"
+
+    def _refusal(self, m: Mode, t_s: float) -> str:
+        """Why a switch to ``m`` cannot be made now ("" if it can)."""
+        if self.bus_state == "bus_off":
+            return "refused: CAN bus-off, the board is unreachable"
+        if not self.sensor_fresh(t_s):
+            return "refused: pitch sensor stale"
+        if self.cfg.failsafe_on_board_fault and self._board_fault():
+            return f"refused: board fault ({self._board_fault()})"
+        ctrl = self._controllers.get(m)
+        if ctrl is None:
+            return f"refused: no valid design ({self.design_errors.get(m, 'unavailable')})"
+        if isinstance(ctrl, ScheduledRS) and not self._design_valid(ctrl.ctrl):
+            return "refused: no valid RS design"
+        return ""
 
     def set_reference(self, theta_rad: float) -> None:
         self.reference_rad = theta_rad
@@ -315,6 +273,9 @@ class Supervisor:
                 u = safe
             if isinstance(ctrl, ScheduledRS) and ctrl.status.fault:
                 self._enter_failsafe(t_s, f"redesign failed: {ctrl.status.fault}")
+                u = safe
+            elif not math.isfinite(u):
+                self._enter_failsafe(t_s, "controller: command not finite")
                 u = safe
         self.last_command_m = u
         return TickResult(

@@ -1,16 +1,15 @@
-"""Offline closed loop on simulated time: the glider model, a disturbance, and any controller.
+"""Building the controllers from a configuration: used on the vehicle and offline alike.
 
-This is the reference run that the CAN path will be compared against: a
-sampled controller (zero-order hold at ``ts_s``) and the nonlinear plant
-integrated by RK4 at ``ts_s / substeps``. The output (pitch plus the output
-disturbance) is recorded on the fine grid, so metrics see what happens
-between samples too.
+:class:`LoopSetup` is everything one run's controllers are built from (the
+glider's parameters, the period, the trim, the central poles); :func:`make_rs`
+and :func:`make_pid` build the RS (fixed, adaptive or central) and PID
+controllers from it. :class:`ScheduledRS` re-linearises the adaptive RS when
+the reference moves (gain scheduling).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -20,108 +19,16 @@ from numpy.typing import NDArray
 from controller.adaptive import AdaptiveGuards, AdaptiveRS
 from controller.design import Plant, PoleSpec, central_poles, tone_w
 from controller.pid import PID, PIDGains, tune_pid
-from plant_sim.glider import GliderParams, State, rk4_step, trim
+from plant_sim.glider import GliderParams, State, trim
 from plant_sim.linear import discrete_model
 
 FloatArray = NDArray[np.float64]
 
-#: Internal integration step is at most this (s).
-MAX_INTERNAL_STEP_S = 0.1
-
 
 class Controller(Protocol):
+    """One sample: reference and measurement in, command out."""
+
     def step(self, r: float, y: float) -> float: ...
-
-
-@dataclass(slots=True)
-class SimResult:
-    """Signals of one run. Fine grid: ``t_fine`` (pitch incl. disturbance, slider).
-    Sample grid: ``t`` (measurement y, reference r, command u, estimates)."""
-
-    t_fine: FloatArray
-    pitch_fine: FloatArray
-    ref_fine: FloatArray
-    dist_fine: FloatArray
-    slider_fine: FloatArray
-    t: FloatArray
-    y: FloatArray
-    r: FloatArray
-    u: FloatArray
-    f_est_hz: FloatArray
-    a_est_deg: FloatArray
-    u_trim_m: float
-    extra: dict[str, float] = field(default_factory=dict)
-
-
-def substeps_for(ts_s: float) -> int:
-    """Internal RK4 steps per control period (step <= MAX_INTERNAL_STEP_S)."""
-    return max(1, math.ceil(ts_s / MAX_INTERNAL_STEP_S - 1e-9))
-
-
-def simulate(
-    params: GliderParams,
-    controller: Controller,
-    *,
-    ts_s: float,
-    t_end_s: float,
-    reference: Callable[[FloatArray], FloatArray],
-    disturbance: Callable[[FloatArray], FloatArray],
-    x0: State,
-    measure: Callable[[float], float] | None = None,
-    actuate: Callable[[float], float] | None = None,
-) -> SimResult:
-    """Run the sampled loop from ``x0`` for ``t_end_s`` seconds.
-
-    ``measure`` may transform each measurement and ``actuate`` each command on
-    its way to the plant (a codec round trip: the CAN wire's quantisation).
-    """
-    n = round(t_end_s / ts_s)
-    m = substeps_for(ts_s)
-    h = ts_s / m
-    t_fine = np.arange(n * m + 1, dtype=float) * h
-    dist = disturbance(t_fine)
-    ref = reference(t_fine)
-    th = np.empty(n * m + 1)
-    sl = np.empty(n * m + 1)
-    u_out = np.empty(n)
-    y_out = np.empty(n)
-    f_est = np.full(n, np.nan)
-    a_est = np.full(n, np.nan)
-    x = x0
-    th[0], sl[0] = x[0], x[2]
-    est_of = controller.ctrl.estimator if isinstance(controller, ScheduledRS) else None
-    dist_l = dist.tolist()
-    ref_l = ref.tolist()
-    for k in range(n):
-        j = k * m
-        y = x[0] + dist_l[j]
-        if measure is not None:
-            y = measure(y)
-        u = controller.step(ref_l[j], y)
-        y_out[k], u_out[k] = y, u
-        if actuate is not None:
-            u = actuate(u)
-        if est_of is not None and est_of.valid:
-            est = est_of.estimate()
-            f_est[k] = est.freq_hz
-            a_est[k] = math.degrees(est.amplitude)
-        for i in range(1, m + 1):
-            x = rk4_step(params, x, u, h)
-            th[j + i], sl[j + i] = x[0], x[2]
-    return SimResult(
-        t_fine=t_fine,
-        pitch_fine=th + dist,
-        ref_fine=ref,
-        dist_fine=dist,
-        slider_fine=sl,
-        t=np.arange(n, dtype=float) * ts_s,
-        y=y_out,
-        r=ref[::m][:n],
-        u=u_out,
-        f_est_hz=f_est,
-        a_est_deg=a_est,
-        u_trim_m=x0[2],
-    )
 
 
 @dataclass(frozen=True, slots=True)

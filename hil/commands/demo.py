@@ -9,6 +9,7 @@ summary.json and demo.png.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
@@ -19,22 +20,23 @@ from typing import Any
 
 import can
 import numpy as np
-from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from hil import metrics
-from hil.canlink import unique_virtual_channel
-from hil.config import load
-from hil.gcs import GroundStation
-from hil.mav import MavLink
+from hil.bus import unique_virtual_channel
+from hil.commands.common import RunError, check_output_dir, console, fmt, jsonable
+from hil.config import Config, ConfigError, load
+from hil.ground.gcs import GroundStation
+from hil.ground.mav import MavLink
+from hil.onboard.build import build_loop
+from hil.onboard.supervisor import Mode
 from hil.record import Recorder
-from hil.runcmd import build_loop
-from hil.scenarios import CASE2_SEGMENTS, T_STEP_S, case2, reference_rad
-from hil.supervisor import Mode
+from hil.study import metrics
+from hil.study.scenarios import CASE2_SEGMENTS, T_STEP_S, case2, reference_rad
 from plant_sim.board import BoardConfig, BoardCore, BoardNode
 
-console = Console()
+#: The demo runs the paper's Case 2 at the paper's period.
+DEMO_TS_S = 1.0
 
 
 def _phase_summary(
@@ -96,15 +98,19 @@ def _plot(
     ax[0].set_ylabel("pitch (deg)")
     ax[1].plot(t, u * 1e3, lw=0.7)
     ax[1].set_ylabel("slider cmd (mm)")
-    ax[2].plot(t, f_est, lw=0.8, label="estimated")
-    for s0, s1, f, _ in CASE2_SEGMENTS:
-        ax[2].hlines(f, s0, s1, colors="k", linestyles="--", lw=0.8)
+    ax[2].plot(t, f_est, lw=0.8, label="estimated (ADAPTIVE_RS)")
+    for i, (s0, s1, f, _) in enumerate(CASE2_SEGMENTS):
+        ax[2].hlines(
+            f, s0, s1, colors="k", linestyles="--", lw=0.8, label="true tone" if i == 0 else None
+        )
     ax[2].set_ylabel("tone (Hz)")
     ax[2].set_xlabel("time (s)")
     for a in ax:
-        a.axvline(switch_at, color="r", lw=0.8)
+        a.axvline(switch_at, color="r", lw=0.8, label="switch to ADAPTIVE_RS")
+        a.axvline(T_STEP_S, color="0.5", lw=0.8, ls=":", label="reference step")
         a.grid(alpha=0.3)
-    ax[0].legend(fontsize=7)
+    ax[0].legend(fontsize=7, loc="upper left")
+    ax[2].legend(fontsize=7, loc="upper left")
     ax[0].set_title(
         f"hil demo: Case 2, PID until {switch_at:g} s, then ADAPTIVE_RS (set over MAVLink)"
     )
@@ -113,12 +119,31 @@ def _plot(
     plt.close(fig)
 
 
-def run_demo(out: Path, *, duration_s: float, switch_at_s: float, config: str | None) -> int:
+def main(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    duration_s, switch_at_s = args.duration_s, args.switch_at_s
+    if not switch_at_s + DEMO_TS_S <= duration_s - DEMO_TS_S:
+        raise ConfigError(
+            f"--switch-at-s {switch_at_s:g} must lie inside the run (--duration-s"
+            f" {duration_s:g}), at least {DEMO_TS_S:g} s from either end"
+        )
+    cfg = load(args.config)
+    check_output_dir(out, "--out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot make the folder: {exc.strerror}") from exc
+    try:
+        return run_demo(out, cfg, duration_s=duration_s, switch_at_s=switch_at_s)
+    except BaseException as exc:
+        print(f"hil demo: stopped ({type(exc).__name__}); partial run folder left at {out}")
+        raise
+
+
+def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -> int:
     t_wall = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = load(config)
     cfg = dataclasses.replace(
-        cfg, loop=dataclasses.replace(cfg.loop, period_s=1.0, clock="lockstep")
+        cfg, loop=dataclasses.replace(cfg.loop, period_s=DEMO_TS_S, clock="lockstep")
     )
     ts = cfg.loop.period_s
     dist = case2()
@@ -222,22 +247,36 @@ def run_demo(out: Path, *, duration_s: float, switch_at_s: float, config: str | 
         "files": ["recording.rrd", "can.log", "telemetry.tlog", "summary.json", "demo.png"],
     }
     _plot(out / "demo.png", t, y, r, u, f_est, switch_at_s)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (out / "summary.json").write_text(
+        json.dumps(jsonable(summary), indent=2, default=float, allow_nan=False) + "\n"
+    )
     tab = Table(title=f"hil demo: {out}")
-    for col in ("phase", "segment (s)", "Es (deg)", "f est / true (Hz)", "A est / true (deg)"):
+    for col in (
+        "phase",
+        "segment (s)",
+        "Es (deg)",
+        "settling (s)",
+        "f est / true (Hz)",
+        "A est / true (deg)",
+    ):
         tab.add_column(col, justify="right")
     for ph in summary["phases"]:
+        settle = ph.get("settling_s", math.nan)
         for s in ph["segments"]:
+            in_seg = s["t0_s"] <= T_STEP_S < s["t1_s"]
             tab.add_row(
                 ph["controller"],
                 f"{s['t0_s']:.0f}-{s['t1_s']:.0f}",
-                f"{s['es_deg']:.4f}",
-                f"{s.get('f_est_hz', float('nan')):.4f} / {s['f_true_hz']}",
-                f"{s.get('a_est', float('nan')):.3f} / {s['a_true']}",
+                fmt(s["es_deg"], 4),
+                fmt(settle, 1, none="never") if in_seg and "settling_s" in ph else "-",
+                f"{fmt(s.get('f_est_hz'), 4)} / {s['f_true_hz']}",
+                f"{fmt(s.get('a_est'), 3)} / {s['a_true']}",
             )
     console.print(tab)
     console.print(
-        f"switch to ADAPTIVE_RS over MAVLink: {switch_result[1]};"
+        f"switch to ADAPTIVE_RS over MAVLink at {switch_at_s:g} s: {switch_result[1]};"
         f" wall time {summary['wall_s']:.1f} s"
     )
-    return 0 if summary["switch"]["accepted"] else 1
+    if not summary["switch"]["accepted"]:
+        raise RunError(f"the switch to ADAPTIVE_RS was not accepted: {switch_result[1]}")
+    return 0

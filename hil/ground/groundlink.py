@@ -1,7 +1,7 @@
 """The vehicle's side of the ground-station link: heartbeat, telemetry, modes, parameters.
 
 Speaks to any MAVLink ground station (MAVProxy, ``hil gcs``) through
-:class:`hil.mav.MavLink`. Mode changes arrive as SET_MODE or COMMAND_LONG
+:class:`hil.ground.mav.MavLink`. Mode changes arrive as SET_MODE or COMMAND_LONG
 MAV_CMD_DO_SET_MODE (param2 = custom mode) and go to the supervisor's
 ``request_mode``; every COMMAND_LONG is answered with a COMMAND_ACK, refusals
 also with a STATUSTEXT saying why. Parameters are range-checked: an
@@ -21,7 +21,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.mav import MavLink
+from hil.ground.mav import MavLink
+from protocols.modes import MODE_NAMES
 
 SEVERITY = {
     "critical": mavlink.MAV_SEVERITY_CRITICAL,
@@ -29,6 +30,10 @@ SEVERITY = {
     "notice": mavlink.MAV_SEVERITY_NOTICE,
     "info": mavlink.MAV_SEVERITY_INFO,
 }
+
+
+def _mode_name(number: int) -> str:
+    return MODE_NAMES.get(number, f"mode {number}")
 
 
 @dataclass(slots=True)
@@ -189,15 +194,15 @@ class GroundLink:
         if kind == "SET_MODE":
             ok, why = self.request_mode(int(msg.custom_mode))
             if not ok:
-                self.statustext("warning", f"mode {msg.custom_mode} {why}")
+                self.statustext("warning", f"{_mode_name(int(msg.custom_mode))} {why}")
         elif kind == "COMMAND_LONG":
             if int(msg.command) == mavlink.MAV_CMD_DO_SET_MODE:
                 ok, why = self.request_mode(int(msg.param2))
+                if not ok:  # the reason first, so it is in when the ACK is read
+                    self.statustext("warning", f"{_mode_name(int(msg.param2))} {why}")
                 self._ack(
                     msg.command, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
                 )
-                if not ok:
-                    self.statustext("warning", f"mode {int(msg.param2)} {why}")
             else:
                 self._ack(msg.command, mavlink.MAV_RESULT_UNSUPPORTED)
                 self.statustext("info", f"command {int(msg.command)} unsupported")

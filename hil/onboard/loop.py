@@ -24,11 +24,11 @@ from dataclasses import dataclass, field
 
 import can
 
-from hil.canlink import ControllerLink
-from hil.groundlink import GroundLink, Param, ParamStore, Telemetry
-from hil.persist import Persister, Saved
-from hil.sdnotify import Notifier
-from hil.supervisor import Event, Mode, Supervisor
+from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
+from hil.onboard.canlink import ControllerLink
+from hil.onboard.persist import Persister, Saved
+from hil.onboard.sdnotify import Notifier
+from hil.onboard.supervisor import Event, Mode, Supervisor
 from protocols.codec import FAULTS, ControllerHeartbeat, FaultInject, Sender
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -94,7 +94,8 @@ class ControlLoop:
         self.bus = bus
         self.sup = supervisor
         self.clock = clock
-        self.link = ControllerLink(bus)
+        lim = supervisor.setup.params.slider  # setpoints clipped to the configured travel
+        self.link = ControllerLink(bus, limits_m=(lim.travel_min_m, lim.travel_max_m))
         self.stats = LoopStats()
         self.lock = threading.Lock()
         self.stop_requested = False
@@ -121,8 +122,9 @@ class ControlLoop:
 
     # --- shared with the ground link (under the lock)
     def request_mode(self, mode: int) -> tuple[bool, str]:
+        """From the ground link, which reports a refusal itself (one STATUSTEXT)."""
         with self.lock:
-            return self.sup.request_mode(mode, self.t_s)
+            return self.sup.request_mode(mode, self.t_s, announce=False)
 
     # --- persistence (the write itself happens on the persister's thread)
     NOT_PERSISTED = ("SIM_FAULT",)  # a simulator action, not a setting
@@ -246,7 +248,7 @@ class ControlLoop:
                 self.sup.report(self.t_s, "warning", f"state not saved: {errors[-1]}")
         seq = ps.seq if ps is not None else 0
         self.link.mode = int(res.mode)
-        if self.link.send_setpoint(min(max(res.command_m, -0.065), 0.065), seq, arrival_ns):
+        if self.link.send_setpoint(res.command_m, seq, arrival_ns):
             self.stats.latency_us.append(self.link.stats.latencies_us[-1])
         if self.t_s >= self._next_can_heartbeat:  # CONTROLLER_HEARTBEAT, 1 Hz of loop time
             self._can_heartbeat(int(res.mode))

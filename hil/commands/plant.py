@@ -1,0 +1,110 @@
+"""``hil plant``: the simulated Petrel actuator board on a python-can bus.
+
+The bus comes from ``--interface``/``--channel`` or the configuration's
+``[can]`` table (:mod:`hil.bus`); for udp_multicast the channel defaults to
+the project's multicast group, which must only be used inside a private
+network namespace (:mod:`hil.netns`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.bus import open_bus
+from hil.commands.common import check_output_file, write_json
+from hil.config import ConfigError, load
+from hil.study.scenarios import scenario_disturbance
+from plant_sim.board import FAULTS, BoardConfig, BoardCore, BoardError, BoardNode
+
+
+def _parse_faults(items: list[str]) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for item in items:
+        name, _, param = item.partition("=")
+        if name not in FAULTS:
+            raise ConfigError(f"--fault {name!r} is not a known fault ({', '.join(FAULTS)})")
+        try:
+            value = float(param) if param else None
+        except ValueError as exc:
+            raise ConfigError(f"--fault {item!r}: the parameter is not a number") from exc
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ConfigError(f"--fault {item!r}: the parameter must be a finite number >= 0")
+        out[name] = value
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    check_output_file(args.json, "--json")
+    check_output_file(args.log, "--log")
+    cfg_file = load(args.config)
+    try:
+        bcfg = BoardConfig(
+            period_s=args.period_s,
+            watchdog_s=args.watchdog_s,
+            noise_deg=args.noise_deg,
+            seed=args.seed,
+            transport_delay_s=args.transport_delay_s,
+        )
+    except BoardError as exc:
+        raise ConfigError(str(exc)) from exc
+    faults = _parse_faults(args.fault)
+    dist = scenario_disturbance(args.case, args.freq_hz)
+    core = BoardCore(cfg_file.glider, bcfg, disturbance=lambda t: float(dist.at(np.array([t]))[0]))
+    for name, param in faults.items():
+        try:
+            core.set_fault(name, True, param)
+        except (BoardError, ValueError) as exc:
+            raise ConfigError(f"--fault {name}: {exc}") from exc
+    bus = open_bus(args, cfg_file.can)
+    listeners: list[can.Listener] = []
+    if args.log:
+        try:
+            listeners.append(can.Logger(args.log))
+        except (OSError, ValueError) as exc:
+            bus.shutdown()
+            raise ConfigError(f"--log {args.log}: {exc}") from exc
+    node = BoardNode(
+        bus,
+        core,
+        clock=args.clock,
+        speed=args.speed,
+        lockstep_timeout_s=args.lockstep_timeout_s,
+        listeners=listeners,
+    )
+    stopping = {"flag": False}
+
+    def _stop(*_: Any) -> None:
+        stopping["flag"] = True
+        node.stop_requested = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    try:
+        node.run(duration_s=args.duration_s, stop=lambda: stopping["flag"])
+    finally:
+        for lst in listeners:
+            lst.stop()
+        bus.shutdown()
+    summary = {
+        "sim_time_s": core.t_s,
+        "cycles": node.stats.cycles,
+        "sent": node.stats.sent,
+        "received": node.stats.received,
+        "lockstep_timeouts": node.stats.lockstep_timeouts,
+        "drops": dict(node.decoder.drops),
+        "watchdog_tripped": core.watchdog_tripped,
+        "slider_m": core.x[2],
+        "pitch_deg": math.degrees(core.x[0]),
+        "faults": sorted(core.faults),
+    }
+    if args.json:
+        write_json(args.json, summary)
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,191 @@
+"""``hil run``: the onboard process, from a configuration file to a summary at exit.
+
+While it runs it prints a status line every ``--status-every-s`` (mode,
+samples, missed deadlines, the tone estimate, the CAN bus), and says so when
+no board answers. At exit it prints a JSON summary and writes it to
+``--summary`` (default: ``summary.json`` beside the recording, or beside the
+telemetry log). It exits 1 if it never received a sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.bus import bus_kwargs, open_bus
+from hil.commands.common import RunError, check_output_file, console, jsonable
+from hil.config import Config, load
+from hil.onboard.build import build_loop
+from hil.onboard.loop import ControlLoop, try_realtime
+from hil.onboard.sdnotify import Notifier
+from hil.record import Recorder
+
+
+def _summary_path(args: argparse.Namespace, cfg: Config) -> Path | None:
+    if args.summary:
+        return Path(args.summary)
+    if cfg.record.sink == "rrd":
+        return Path(cfg.record.path).parent / "summary.json"
+    if cfg.mavlink.tlog:
+        return Path(cfg.mavlink.tlog).parent / "summary.json"
+    return None
+
+
+def status_line(loop: ControlLoop, *, silent_s: float, channel: str) -> str:
+    """One line of what the loop is doing (the periodic status of ``hil run``)."""
+    st = loop.stats
+    tm = loop.snapshot()
+    est = (
+        f"tone {tm.f_est_hz:.4f} Hz {tm.a_est_deg:.2f} deg"
+        if math.isfinite(tm.f_est_hz)
+        else "tone -"
+    )
+    line = (
+        f"t {loop.t_s:7.1f} s | {loop.sup.mode.name:<11} | samples {st.samples}/{st.ticks}"
+        f" | missed {st.missed_ticks} | {est} | CAN {loop.link.health.state}"
+    )
+    if silent_s > 0:
+        line += f" | NO BOARD: no PITCH_STATE on {channel} for {silent_s:.0f} s"
+    return line
+
+
+class StatusPrinter:
+    """Prints :func:`status_line` every ``every_s`` from its own thread (off the control path)."""
+
+    def __init__(self, loop: ControlLoop, *, every_s: float, channel: str) -> None:
+        self.loop = loop
+        self.every_s = every_s
+        self.channel = channel
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="status")
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        last_samples, silent_since = 0, time.monotonic()
+        while not self._stop.wait(self.every_s):
+            now = time.monotonic()
+            if self.loop.stats.samples != last_samples:
+                last_samples, silent_since = self.loop.stats.samples, now
+            silent = now - silent_since if now - silent_since >= self.every_s * 0.99 else 0.0
+            try:
+                print(
+                    "hil run: " + status_line(self.loop, silent_s=silent, channel=self.channel),
+                    flush=True,
+                )
+            except (OSError, ValueError):  # a closed stdout never stops the process
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+
+def _summary(loop: ControlLoop, notifier: Notifier, wall_s: float) -> dict[str, Any]:
+    stats = loop.stats
+    lat = np.asarray(stats.latency_us or [0.0])
+    est = loop.sup.estimate()
+    return {
+        "ticks": stats.ticks,
+        "samples": stats.samples,
+        "missed_ticks": stats.missed_ticks,
+        "overruns": stats.overruns,
+        "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+        "mode": loop.sup.mode.name,
+        "failsafe_reason": loop.sup.failsafe_reason,
+        "estimate": ({"f_hz": est[0], "a_deg": math.degrees(est[1])} if est is not None else None),
+        "can_drops": dict(loop.link.decoder.drops),
+        "mavlink_drops": dict(loop.ground.link.drops) if loop.ground else {},
+        "realtime": stats.realtime,
+        "can_bus": {
+            "state": loop.link.health.state,
+            "error_frames": loop.link.health.error_frames,
+            "bus_off_count": loop.link.health.bus_off_count,
+        },
+        "watchdog_pings": notifier.sent,
+        "loop_time_s": loop.t_s,
+        "wall_s": wall_s,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    check_output_file(args.summary, "--summary")
+    cfg = load(args.config)
+    summary_file = _summary_path(args, cfg)
+    channel = str(bus_kwargs(args, cfg.can).get("channel"))
+    bus = open_bus(args, cfg.can)
+    recorder = None
+    try:
+        if cfg.record.sink != "none":
+            recorder = Recorder(
+                cfg.record.sink,
+                cfg.record.path,
+                max_file_mb=cfg.record.max_file_mb,
+                keep_files=cfg.record.keep_files,
+            )
+        notifier = Notifier()
+        loop = build_loop(cfg, bus, recorder=recorder, notifier=notifier)
+    except BaseException:
+        bus.shutdown()
+        if recorder is not None:
+            recorder.close()
+        raise
+    if cfg.loop.realtime_priority is not None:
+        loop.stats.realtime = try_realtime(cfg.loop.realtime_priority)
+    print(
+        f"hil run: {cfg.loop.clock} loop at {1 / cfg.loop.period_s:g} Hz on {channel};"
+        f" real time: {loop.stats.realtime};"
+        f" systemd notify: {'on' if notifier.enabled else 'off'}"
+        + (f", watchdog {notifier.watchdog_s:g} s" if notifier.watchdog_s else ""),
+        flush=True,
+    )
+    for note in loop.startup_notes:
+        print(f"hil run: {note}", flush=True)
+
+    def _stop(*_: Any) -> None:
+        loop.stop_requested = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    printer = None
+    if not args.quiet:
+        printer = StatusPrinter(loop, every_s=args.status_every_s, channel=channel)
+        printer.start()
+    t0 = time.perf_counter()
+    try:
+        loop.run(duration_s=args.duration_s)
+    finally:
+        if printer is not None:
+            printer.stop()
+        notifier.stopping()
+        loop.shutdown()
+        if loop.persister is not None:
+            loop.persister.close()
+        bus.shutdown()
+        if loop.ground is not None:
+            loop.ground.link.close()
+        if recorder is not None:
+            recorder.close()
+    summary = _summary(loop, notifier, time.perf_counter() - t0)
+    print(json.dumps(jsonable(summary)), flush=True)
+    if summary_file is not None:
+        try:
+            summary_file.parent.mkdir(parents=True, exist_ok=True)
+            summary_file.write_text(json.dumps(jsonable(summary), indent=2) + "\n")
+        except OSError as exc:
+            console.print(f"hil run: summary not written to {summary_file}: {exc.strerror}")
+    if loop.stats.samples == 0:
+        raise RunError(
+            f"never received a PITCH_STATE on {channel}: no board answered"
+            " (is hil plant or the actuator board on this bus?)"
+        )
+    return 0

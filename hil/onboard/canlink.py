@@ -1,0 +1,121 @@
+"""The controller's side of the CAN link: measurements in, setpoints out, over one bus.
+
+:class:`ControllerLink` wraps a python-can bus with the project codec: it
+turns PITCH_STATE frames into measurements and sends the SLIDER_SETPOINT that
+answers them (echoing the sample's sequence number and the measured latency).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from protocols.canerr import BusHealth
+from protocols.codec import (
+    BoardHeartbeat,
+    Decoder,
+    PitchState,
+    Sender,
+    SliderSetpoint,
+    SliderStatus,
+    signal_range,
+)
+
+
+@dataclass(slots=True)
+class LinkStats:
+    samples: int = 0
+    setpoints: int = 0
+    missed_samples: int = 0  # gaps in the PITCH_STATE sequence numbers
+    transit_us: list[float] = field(default_factory=list)  # sender's timestamp to our wake-up
+    latencies_us: list[float] = field(default_factory=list)
+    send_errors: int = 0
+    nonfinite_commands: int = 0
+
+
+class ControllerLink:
+    """Measurements in, setpoints out, over one bus."""
+
+    def __init__(
+        self, bus: can.BusABC, *, mode: int = 3, limits_m: tuple[float, float] | None = None
+    ) -> None:
+        self.bus = bus
+        self.mode = mode
+        # the slider travel a setpoint is clipped to: the configured limits within the DBC's
+        lo, hi = signal_range(SliderSetpoint, "cmd_m")
+        if limits_m is not None:
+            lo, hi = max(lo, limits_m[0]), min(hi, limits_m[1])
+        if not lo < hi:
+            raise ValueError(f"slider limits {limits_m} leave no travel within the DBC's range")
+        self.limits_m = (lo, hi)
+        self.sender = Sender()
+        self.decoder = Decoder()
+        self.stats = LinkStats()
+        self.last_status: SliderStatus | None = None
+        self._last_seq: int | None = None
+        self.on_frame: Callable[[object], None] | None = None  # every decoded frame
+        self.health = BusHealth()  # from the kernel's error frames (SocketCAN)
+
+    def receive_sample(self, timeout_s: float) -> tuple[PitchState, int] | None:
+        """The next PITCH_STATE and its arrival time (ns), or None on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            msg = self.bus.recv(timeout=remaining)
+            if msg is None:
+                return None
+            t_ns = time.monotonic_ns()
+            if msg.is_error_frame:
+                self.health.on_error_frame(msg.arbitration_id, bytes(msg.data))
+                continue
+            if msg.timestamp:
+                self.stats.transit_us.append((time.time() - msg.timestamp) * 1e6)
+            frame = self.decoder.decode(
+                msg.arbitration_id,
+                msg.data,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+            )
+            if frame is not None and self.on_frame is not None:
+                self.on_frame(frame)
+            if isinstance(frame, PitchState | SliderStatus | BoardHeartbeat):
+                self.health.on_valid_frame()
+            if isinstance(frame, SliderStatus):
+                self.last_status = frame
+            if isinstance(frame, PitchState):
+                if self._last_seq is not None:
+                    self.stats.missed_samples += (frame.seq - self._last_seq - 1) % 256
+                self._last_seq = frame.seq
+                self.stats.samples += 1
+                return frame, t_ns
+
+    def send_setpoint(self, cmd_m: float, answers_seq: int, arrival_ns: int) -> bool:
+        """Send the setpoint answering a sample, clipped to :attr:`limits_m`;
+        False (counted) if the bus refused it or the command is not finite (the
+        supervisor never passes one: a non-finite command is a failsafe there)."""
+        if not math.isfinite(cmd_m):
+            self.stats.nonfinite_commands += 1
+            return False
+        cmd_m = min(max(cmd_m, self.limits_m[0]), self.limits_m[1])
+        latency_us = min(65535, max(0, (time.monotonic_ns() - arrival_ns) // 1000))
+        sp = SliderSetpoint(
+            cmd_m=cmd_m, answers_seq=answers_seq, mode=self.mode, latency_us=latency_us
+        )
+        arb, data = self.sender.encode(sp)
+        try:
+            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        except can.CanError:  # bus-off, queue full, interface down: counted, never raised
+            self.stats.send_errors += 1
+            return False
+        if self.on_frame is not None:
+            self.on_frame(sp)
+        self.stats.setpoints += 1
+        self.stats.latencies_us.append(float(latency_us))
+        return True
