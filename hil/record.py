@@ -2,8 +2,9 @@
 
 The loop puts small tuples on a queue (never blocking: when the queue is full
 the event is counted as dropped); a consumer thread logs them in batches on
-two timelines, ``sim_time`` (the loop's time) and ``wall`` (wall clock), with
-a blueprint that opens on the useful plots. Sinks: an .rrd file (default),
+two timelines, ``sim_time`` (the loop's, i.e. the vehicle's, time: the
+default, the whole run in view) and ``wall`` (wall clock), with a blueprint
+of two tabs: the controller and the traffic (see :func:`blueprint`). Sinks: an .rrd file (default),
 a spawned viewer, or a gRPC server for a remote viewer.
 """
 
@@ -21,22 +22,67 @@ from typing import Any
 import rerun as rr
 import rerun.blueprint as rrb
 
+#: The default timeline: the loop's (vehicle's) time, which the whole run is shown on.
+TIMELINE = "sim_time"
+#: The controller modes as the state timeline names them (MAVLink custom_mode numbers).
+MODE_LABELS = {0: "FAILSAFE", 1: "PID", 2: "RS", 3: "ADAPTIVE_RS"}
+_WHOLE_RUN = rrb.TimeAxis(
+    link="Independent",
+    view_range=rrb.TimeRange(
+        start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
+    ),
+)
+
+
+def _series(origin: str, name: str, *, legend: bool = True) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(
+        origin=origin,
+        name=name,
+        axis_x=_WHOLE_RUN,
+        plot_legend=rrb.PlotLegend("LeftTop", visible=legend),
+    )
+
 
 def blueprint() -> rrb.Blueprint:
-    return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.TimeSeriesView(origin="/pitch", name="pitch (deg): measured and reference"),
-            rrb.TimeSeriesView(origin="/command", name="slider command (mm)"),
-            rrb.Horizontal(
-                rrb.TimeSeriesView(origin="/estimate", name="disturbance estimate"),
-                rrb.TimeSeriesView(origin="/mode", name="mode"),
-            ),
-            rrb.Horizontal(
-                rrb.Spatial2DView(origin="/design", name="closed-loop poles (z-plane)"),
-                rrb.TextLogView(origin="/events", name="events"),
-            ),
+    """Two tabs: the controller (pitch, slider, estimate, mode, poles, events) and the
+    traffic (CAN frames with their signals, MAVLink in and out, frame rates and drops).
+    Opens on the loop's time (``sim_time``) with the whole run in view."""
+    control = rrb.Vertical(
+        _series("/pitch", "pitch (deg): reference and measured"),
+        _series("/command", "slider (mm): command and position"),
+        rrb.Horizontal(
+            _series("/estimate/freq_hz", "tone frequency estimate (Hz)", legend=False),
+            _series("/estimate/amp_deg", "tone amplitude estimate (deg)", legend=False),
         ),
-        collapse_panels=True,
+        rrb.Horizontal(
+            rrb.StateTimelineView(origin="/mode", name="mode", time_view=_WHOLE_RUN),
+            rrb.TextLogView(origin="/events", name="events"),
+        ),
+        rrb.Spatial2DView(
+            origin="/design",
+            name="closed-loop poles, z-plane (x: Re z, y: Im z)",
+            visual_bounds=rrb.VisualBounds2D(x_range=[-1.2, 1.2], y_range=[-1.2, 1.2]),
+        ),
+        row_shares=[3, 2, 2, 2, 3],
+        name="controller",
+    )
+    traffic = rrb.Vertical(
+        rrb.DataframeView(origin="/can", name="CAN frames (decoded signals)"),
+        rrb.Horizontal(
+            rrb.TextLogView(origin="/mavlink/in", name="MAVLink in"),
+            rrb.TextLogView(origin="/mavlink/out", name="MAVLink out"),
+        ),
+        rrb.Horizontal(
+            _series("/traffic/rate_hz", "frames per second, by frame"),
+            _series("/traffic/drops", "frames dropped, by reason (cumulative)"),
+        ),
+        name="traffic",
+    )
+    return rrb.Blueprint(
+        rrb.Tabs(control, traffic, active_tab=0),
+        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
     )
 
 
@@ -78,17 +124,53 @@ class Recorder:
             raise ValueError(f"unknown recording sink {sink!r}")
         self.q: queue.Queue[tuple[Any, ...] | None] = queue.Queue(maxsize=maxsize)
         self.stats = RecorderStats()
+        self._last_mode: int | None = None
+        self._frame_counts: dict[str, int] = {}
+        self._rate_t0: float | None = None
         self._static()
         self._thread = threading.Thread(target=self._consume, daemon=True, name="rerun")
         self._thread.start()
 
     def _static(self) -> None:
         log = self.rec.log
-        log("pitch/measured", rr.SeriesLines(names="measured"), static=True)
-        log("pitch/reference", rr.SeriesLines(names="reference"), static=True)
-        log("command/slider_mm", rr.SeriesLines(names="slider command"), static=True)
+        # the reference wide and behind, the measurement thin on top of it
+        log(
+            "pitch/reference",
+            rr.SeriesLines(names="reference", colors=[255, 140, 0], widths=4.0),
+            static=True,
+        )
+        log(
+            "pitch/measured",
+            rr.SeriesLines(names="measured", colors=[31, 119, 180], widths=1.0),
+            static=True,
+        )
+        log("command/slider_mm", rr.SeriesLines(names="command", widths=1.5), static=True)
+        log(
+            "command/slider_pos_mm",
+            rr.SeriesLines(names="position (SLIDER_STATUS)", widths=1.0),
+            static=True,
+        )
+        log("estimate/freq_hz", rr.SeriesLines(names="f (Hz)"), static=True)
+        log("estimate/amp_deg", rr.SeriesLines(names="A (deg)"), static=True)
+        log(
+            "mode",
+            rr.StateConfiguration(
+                values=list(MODE_LABELS.values()),
+                colors=[[214, 39, 40], [127, 127, 127], [44, 160, 44], [31, 119, 180]],
+            ),
+            static=True,
+        )
         circle = [(math.cos(i * math.pi / 64), math.sin(i * math.pi / 64)) for i in range(129)]
-        log("design/unit_circle", rr.LineStrips2D([circle]), static=True)
+        log("design/unit_circle", rr.LineStrips2D([circle], colors=[160, 160, 160]), static=True)
+        log(
+            "design/axes",
+            rr.LineStrips2D(
+                [[(-1.2, 0.0), (1.2, 0.0)], [(0.0, -1.2), (0.0, 1.2)]],
+                labels=["Re z", "Im z"],
+                colors=[200, 200, 200],
+            ),
+            static=True,
+        )
 
     # --- producer side (never blocks)
     def put(self, *item: Any) -> None:
@@ -110,7 +192,7 @@ class Recorder:
         self.put("tick", t_s, time.time(), pitch_rad, ref_rad, cmd_m, mode, f_est_hz, a_est_deg)
 
     def frame(self, t_s: float, name: str, signals: dict[str, float]) -> None:
-        self.put("frame", t_s, time.time(), name, signals)
+        self.put("frame", t_s, time.time(), name, {k: float(v) for k, v in signals.items()})
 
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
         self.put("event", t_s, time.time(), text, level)
@@ -122,31 +204,58 @@ class Recorder:
         self.put("poles", t_s, time.time(), [(z.real, z.imag) for z in poles])
 
     # --- consumer side
+    def counters(self, t_s: float, drops: dict[str, int]) -> None:
+        """Cumulative drop counts by reason (plotted), e.g. once a second."""
+        self.put("counters", t_s, time.time(), dict(drops))
+
     def _log_one(self, item: tuple[Any, ...]) -> None:
         kind, t_s, wall = item[0], item[1], item[2]
         rec = self.rec
-        rec.set_time("sim_time", duration=t_s)
+        rec.set_time(TIMELINE, duration=t_s)
         rec.set_time("wall", timestamp=wall)
         if kind == "tick":
             _, _, _, pitch, ref, cmd, mode, f_hz, a_deg = item
             rec.log("pitch/measured", rr.Scalars(math.degrees(pitch)))
             rec.log("pitch/reference", rr.Scalars(math.degrees(ref)))
             rec.log("command/slider_mm", rr.Scalars(cmd * 1e3))
-            rec.log("mode/custom_mode", rr.Scalars(float(mode)))
+            if mode != self._last_mode:  # a state timeline: one row per change
+                rec.log("mode", rr.StateChange(state=MODE_LABELS.get(mode, f"mode {mode}")))
+                self._last_mode = mode
             if math.isfinite(f_hz):
                 rec.log("estimate/freq_hz", rr.Scalars(f_hz))
                 rec.log("estimate/amp_deg", rr.Scalars(a_deg))
         elif kind == "frame":
             _, _, _, name, signals = item
-            for sig, v in signals.items():
-                rec.log(f"can/{name}/{sig}", rr.Scalars(float(v)))
+            rec.log(f"can/{name}", rr.AnyValues(**signals))
+            if name == "SLIDER_STATUS" and "pos_m" in signals:
+                rec.log("command/slider_pos_mm", rr.Scalars(signals["pos_m"] * 1e3))
+            if name.isupper():  # a frame of the DBC, not the bus's health
+                self._count_frame(t_s, name)
         elif kind == "event":
             rec.log("events", rr.TextLog(item[3], level=item[4]))
         elif kind == "mavlink":
             rec.log(f"mavlink/{item[3]}", rr.TextLog(item[4]))
         elif kind == "poles":
-            rec.log("design/poles", rr.Points2D(item[3], radii=0.01))
+            rec.log(
+                "design/poles",
+                rr.Points2D(item[3], radii=0.04, colors=[214, 39, 40], labels="pole"),
+            )
+        elif kind == "counters":
+            for why, n in item[3].items():
+                rec.log(f"traffic/drops/{why}", rr.Scalars(float(n)))
         self.stats.logged += 1
+
+    def _count_frame(self, t_s: float, name: str) -> None:
+        """Frames per second of loop time, per frame name, logged once a second."""
+        self._frame_counts[name] = self._frame_counts.get(name, 0) + 1
+        if self._rate_t0 is None:
+            self._rate_t0 = t_s
+        span = t_s - self._rate_t0
+        if span >= 1.0:
+            for n, c in self._frame_counts.items():
+                self.rec.log(f"traffic/rate_hz/{n}", rr.Scalars(c / span))
+            self._frame_counts = {}
+            self._rate_t0 = t_s
 
     def _consume(self) -> None:
         while True:
@@ -188,6 +297,7 @@ class Recorder:
         self.rec = rr.RecordingStream("petrel_hil", recording_id=self.recording_id)
         self.rec.save(nxt, default_blueprint=blueprint())
         self._static()
+        self._last_mode = None  # each file says the mode it starts in
         self.files.append(nxt)
         while len(self.files) > self.keep_files:
             old = self.files.pop(0)

@@ -248,6 +248,15 @@ class NodeStats:
     send_errors: int = 0
 
 
+def _channel_of(bus: can.BusABC) -> str | None:
+    """The channel a bus is on (socketcan: ``channel``; virtual: ``channel_id``)."""
+    for attr in ("channel", "channel_id"):
+        v = getattr(bus, attr, None)
+        if isinstance(v, str | int) and not isinstance(v, bool):
+            return str(v)
+    return None
+
+
 class BoardNode:
     """A :class:`BoardCore` on a python-can bus.
 
@@ -275,6 +284,7 @@ class BoardNode:
         self.bus, self.core, self.clock, self.speed = bus, core, clock, speed
         self.lockstep_timeout_s = lockstep_timeout_s
         self.listeners = listeners or []
+        self.channel = _channel_of(bus)  # named in the CAN log beside what is received
         self.sender = Sender()
         self.decoder = Decoder()
         self.stats = NodeStats()
@@ -298,6 +308,7 @@ class BoardNode:
             is_extended_id=False,
             is_error_frame=error,
             timestamp=time.time(),
+            channel=self.channel,
         )
         try:
             self.bus.send(msg)

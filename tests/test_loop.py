@@ -51,7 +51,9 @@ class Rig:
         self.channel = ch
         self.bb = can.Bus(interface="virtual", channel=ch)
         self.cb = can.Bus(interface="virtual", channel=ch)
-        self.core = BoardCore(self.cfg.glider, BoardConfig(period_s=period_s))
+        self.core = BoardCore(
+            self.cfg.glider, BoardConfig(period_s=period_s, watchdog_s=max(0.5, 3 * period_s))
+        )
         self.node = BoardNode(
             self.bb, self.core, clock=clock, lockstep_timeout_s=lockstep_timeout_s
         )
@@ -196,14 +198,110 @@ def test_demo_writes_its_run_folder(tmp_path: Path) -> None:
         "/pitch/measured",
         "/pitch/reference",
         "/command/slider_mm",
-        "/mode/custom_mode",
-        "/can/PITCH_STATE/pitch_rad",
-        "/can/SLIDER_SETPOINT/cmd_m",
-        "/can/SLIDER_STATUS/pos_m",
-        "/design/poles",
+        "/command/slider_pos_mm",
+        "/can/PITCH_STATE",
+        "/can/SLIDER_SETPOINT",
+        "/can/SLIDER_STATUS",
     ):
         assert rows[entity] >= n - 10, (entity, rows[entity])
+    assert rows["/design/poles"] >= n // 2 - 10  # once a second of loop time, at Ts = 1 s
+    assert rows["/traffic/rate_hz/PITCH_STATE"] >= n // 2 - 10
     assert rows["/estimate/freq_hz"] > 0  # once the adaptive controller runs
     assert rows["/mavlink/out"] > 10 and rows["/mavlink/in"] >= 1  # the switch came in
     assert rows["/events"] >= 1
-    assert rows["/can/bus_health/state"] >= 1
+    assert rows["/can/bus_health"] >= 1
+    assert 2 <= rows["/mode"] < 10  # a state timeline: one row per change (+ its styling)
+
+
+def test_a_refused_mode_is_one_line_with_the_vehicles_reason() -> None:
+    """The ground station hears why, once: one STATUSTEXT, not the supervisor's and the
+    link's both."""
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=10)
+        rig.core.set_fault("slider_stuck", True)  # a board fault: RS is refused
+        rig.loop.run(ticks=5)
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            rig.gcs.texts.clear()
+            result["rs"] = rig.gcs.set_mode(int(Mode.RS))
+            rig.gcs.pump(0.5)  # anything more the vehicle says about it
+            result["texts"] = [t for t in rig.gcs.texts if "refused" in t]
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=2)
+        ok, why = result["rs"]  # type: ignore[misc]
+        assert not ok
+        assert why == "RS refused: board fault (slider_fault)"
+        assert result["texts"] == [why]  # one refusal, one line
+    finally:
+        rig.close()
+
+
+def test_rs_tone_over_param_set_redesigns_and_refuses_at_nyquist() -> None:
+    rig = Rig(period_s=0.5)  # Nyquist 1 Hz
+    try:
+        rig.loop.run(ticks=4)
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["ok"] = rig.gcs.param_set("RS_TONE_HZ", 0.08)
+            result["nyq"] = rig.gcs.param_set("RS_TONE_HZ", 1.0)
+            result["above"] = rig.gcs.param_set("RS_TONE_HZ", 1.7)
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=2)
+        ok, got, _ = result["ok"]  # type: ignore[misc]
+        assert ok and math.isclose(got, 0.08, rel_tol=1e-6)
+        assert math.isclose(rig.loop.sup.cfg.rs_disturbance_hz, 0.08, rel_tol=1e-6)  # REAL32
+        w = 2 * math.pi * 0.08 * 0.5
+        assert math.isclose(rig.loop.sup.designed_tone_w(), w, rel_tol=1e-6)
+        for key in ("nyq", "above"):
+            ok, got, why = result[key]  # type: ignore[misc]
+            assert not ok and math.isclose(got, 0.08, rel_tol=1e-6)
+            assert "Nyquist 1 Hz" in why, why
+    finally:
+        rig.close()
+
+
+def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> None:
+    from hil.commands.run import status_line
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "nobody-here"\n'
+        '[loop]\nperiod_s = 0.1\nclock = "lockstep"\n'
+        '[mavlink]\nurl = "udpout:127.0.0.1:9"\n'
+    )
+    summary = tmp_path / "out" / "summary.json"
+    summary.parent.mkdir()
+    code = main(["run", "--config", str(cfg), "--duration-s", "0.3", "--quiet",
+                 "--summary", str(summary)])  # fmt: skip
+    err = capsys.readouterr().err  # type: ignore[attr-defined]
+    assert code == 1
+    assert "never received a PITCH_STATE on nobody-here" in err
+    data = json.loads(summary.read_text())
+    assert data["samples"] == 0 and data["ticks"] == 3 and data["mode"] == "FAILSAFE"
+    rig = Rig()
+    try:
+        rig.loop.sup.auto_mode = Mode.PID
+        rig.loop.run(ticks=20)
+        line = status_line(rig.loop, silent_s=0.0, channel="x")
+        assert "PID" in line and "samples 20/20" in line and "NO BOARD" not in line
+        assert "NO BOARD: no PITCH_STATE on x for 12 s" in status_line(
+            rig.loop, silent_s=12.0, channel="x"
+        )
+    finally:
+        rig.close()
+
+
+def test_the_demo_can_log_names_the_bus_for_both_sides(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert main(["demo", "--out", str(out), "--duration-s", "60", "--switch-at-s", "30"]) == 0
+    channels = {m.channel for m in can.LogReader(str(out / "can.log"))}
+    assert len(channels) == 1 and next(iter(channels)).startswith("demo-"), channels

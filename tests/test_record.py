@@ -50,7 +50,7 @@ def test_without_a_limit_the_recording_is_one_file(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["one.rrd"]
     _, rows = _read(tmp_path / "one.rrd")
     assert rows["/pitch/measured"] == 3000 + 1  # every tick, and the static series style
-    assert "/estimate/freq_hz" not in rows  # no estimate, nothing logged
+    assert rows["/estimate/freq_hz"] == 1  # no estimate: its styling only, no samples
 
 
 def test_record_limits_are_validated() -> None:
@@ -58,3 +58,55 @@ def test_record_limits_are_validated() -> None:
         RecordConfig(sink="rrd", max_file_mb=0)
     with pytest.raises(ConfigError, match=r"record\.keep_files"):
         RecordConfig(sink="rrd", keep_files=0)
+
+
+def _blueprint(path: Path) -> tuple[str, dict[tuple[str, str], str]]:
+    """(default timeline, {(view class, origin): name}) of the blueprint stored in ``path``."""
+    reader = rerun.chunk.RrdReader(path)
+    (bp,) = reader.blueprints()
+    timeline = ""
+    views: dict[tuple[str, str], str] = {}
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        cols = {f.name: rb.column(i) for i, f in enumerate(rb.schema) if "time" not in str(f.type)}
+        if chunk.entity_path == "/time_panel":
+            timeline = cols["TimePanelBlueprint:timeline"].to_pylist()[0][0]
+        elif "ViewBlueprint:class_identifier" in cols:
+            kind = cols["ViewBlueprint:class_identifier"].to_pylist()[0][0]
+            origin = cols["ViewBlueprint:space_origin"].to_pylist()[0][0]
+            views[(kind, origin)] = cols["ViewBlueprint:display_name"].to_pylist()[0][0]
+    return timeline, views
+
+
+def test_the_recording_opens_on_vehicle_time_with_control_and_traffic_views(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "bp.rrd"
+    rec = Recorder("rrd", str(path))
+    for k in range(50):
+        rec.tick(k * 1.0, -0.3, -0.29, 0.001, 1 if k < 25 else 3, 0.05, 0.5)
+        rec.frame(k * 1.0, "PITCH_STATE", {"pitch_rad": -0.3, "seq": float(k)})
+    rec.counters(10.0, {"can/bad_crc": 2})
+    rec.close()
+    timeline, views = _blueprint(path)
+    assert timeline == "sim_time"  # the loop's time, not the wall clock
+    for key in (
+        ("TimeSeries", "/pitch"),
+        ("TimeSeries", "/command"),
+        ("TimeSeries", "/estimate/freq_hz"),  # frequency and amplitude apart
+        ("TimeSeries", "/estimate/amp_deg"),
+        ("StateTimeline", "/mode"),  # named modes, not a number 0-3
+        ("2D", "/design"),
+        ("TextLog", "/events"),
+        ("Dataframe", "/can"),  # the traffic: CAN frames with their signals
+        ("TextLog", "/mavlink/in"),
+        ("TextLog", "/mavlink/out"),
+        ("TimeSeries", "/traffic/rate_hz"),
+        ("TimeSeries", "/traffic/drops"),
+    ):
+        assert key in views, (key, sorted(views))
+    _, rows = _read(path)
+    assert rows["/mode"] == 1 + 2  # its styling, then one row per change (PID, ADAPTIVE_RS)
+    assert rows["/can/PITCH_STATE"] == 50  # one row a frame, every signal a column
+    assert rows["/traffic/rate_hz/PITCH_STATE"] >= 40  # once a second of loop time
+    assert rows["/traffic/drops/can/bad_crc"] == 1

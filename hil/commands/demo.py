@@ -10,6 +10,7 @@ summary.json and demo.png.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -148,56 +149,70 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
     ts = cfg.loop.period_s
     dist = case2()
     channel = unique_virtual_channel("demo")
-    board_bus = can.Bus(interface="virtual", channel=channel)
-    ctrl_bus = can.Bus(interface="virtual", channel=channel)
-    can_log = can.Logger(str(out / "can.log"))
-    core = BoardCore(
-        cfg.glider,
-        BoardConfig(period_s=ts, watchdog_s=2.5 * ts),
-        disturbance=lambda t: float(dist.at(np.array([t]))[0]),
-    )
-    node = BoardNode(
-        board_bus, core, clock="lockstep", lockstep_timeout_s=10.0, listeners=[can_log]
-    )
-    gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
-    recorder = Recorder("rrd", str(out / "recording.rrd"))
     rows: list[tuple[float, float, float, float, int, float, float]] = []
-
-    def collect(t_s: float, ps: Any, res: Any) -> None:
-        tm = loop.telemetry
-        rows.append(
-            (
-                t_s,
-                tm.pitch_rad,
-                tm.reference_rad,
-                res.command_m,
-                int(res.mode),
-                tm.f_est_hz,
-                tm.a_est_deg,
-            )
-        )
-
-    loop = build_loop(
-        cfg,
-        ctrl_bus,
-        recorder=recorder,
-        mav_url=f"udpout:127.0.0.1:{gcs.link.local_port}",
-        tlog=str(out / "telemetry.tlog"),
-        on_tick=collect,
-    )
-    loop.sup.auto_mode = Mode.PID
-    ref0 = float(reference_rad(np.array([0.0]))[0])
-    loop.sup.set_reference(ref0)
-    done = threading.Event()
-
-    def board() -> None:
-        while not done.is_set():
-            node.step_lockstep()
-
-    thread = threading.Thread(target=board, daemon=True, name="board")
-    thread.start()
     switch_result: tuple[bool, str] = (False, "not sent")
-    try:
+    with contextlib.ExitStack() as stack:  # whatever was opened is closed, however it ends
+        board_bus = can.Bus(interface="virtual", channel=channel)
+        stack.callback(board_bus.shutdown)
+        ctrl_bus = can.Bus(interface="virtual", channel=channel)
+        stack.callback(ctrl_bus.shutdown)
+        can_log = can.Logger(str(out / "can.log"))
+        stack.callback(can_log.stop)
+        core = BoardCore(
+            cfg.glider,
+            BoardConfig(period_s=ts, watchdog_s=2.5 * ts),
+            disturbance=lambda t: float(dist.at(np.array([t]))[0]),
+        )
+        node = BoardNode(
+            board_bus, core, clock="lockstep", lockstep_timeout_s=10.0, listeners=[can_log]
+        )
+        gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
+        stack.callback(gcs.close)
+        recorder = Recorder("rrd", str(out / "recording.rrd"))
+        stack.callback(recorder.close)
+
+        def collect(t_s: float, ps: Any, res: Any) -> None:
+            tm = loop.telemetry
+            rows.append(
+                (
+                    t_s,
+                    tm.pitch_rad,
+                    tm.reference_rad,
+                    res.command_m,
+                    int(res.mode),
+                    tm.f_est_hz,
+                    tm.a_est_deg,
+                )
+            )
+
+        loop = build_loop(
+            cfg,
+            ctrl_bus,
+            recorder=recorder,
+            mav_url=f"udpout:127.0.0.1:{gcs.link.local_port}",
+            tlog=str(out / "telemetry.tlog"),
+            on_tick=collect,
+        )
+        if loop.ground is not None:
+            stack.callback(loop.ground.link.close)
+        stack.callback(loop.shutdown)
+        loop.sup.auto_mode = Mode.PID
+        loop.sup.set_reference(float(reference_rad(np.array([0.0]))[0]))
+        done = threading.Event()
+
+        def board() -> None:
+            while not done.is_set():
+                node.step_lockstep()
+
+        thread = threading.Thread(target=board, daemon=True, name="board")
+
+        def stop_board() -> None:
+            done.set()
+            node.stop_requested = True
+            thread.join(timeout=15.0)
+
+        thread.start()
+        stack.callback(stop_board)
         with Progress(console=console, transient=True) as prog:
             task = prog.add_task("Case 2 in lockstep", total=duration_s)
             chunk = 50.0
@@ -213,18 +228,6 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
                     gcs.connect(timeout_s=10.0)
                     switch_result = gcs.set_mode(int(Mode.ADAPTIVE_RS), timeout_s=10.0)
                 prog.update(task, completed=loop.t_s)
-    finally:
-        done.set()
-        node.stop_requested = True
-        thread.join(timeout=15.0)
-        loop.shutdown()
-        if loop.ground is not None:
-            loop.ground.link.close()
-        gcs.close()
-        can_log.stop()
-        board_bus.shutdown()
-        ctrl_bus.shutdown()
-        recorder.close()
 
     data = np.array(rows, dtype=float)
     t, y, r, u, mode, f_est, a_est = (data[:, i] for i in range(7))

@@ -88,8 +88,12 @@ def build_loop(
             if health != last_health[0]:  # the CAN bus state, when it changes
                 recorder.frame(t_s, "bus_health", {"state": health[0], "error_frames": health[1]})
                 last_health[0] = health
-            if t_s >= next_poles[0]:  # the designed poles, once a second
+            if t_s >= next_poles[0]:  # the designed poles and the drop counts, once a second
                 recorder.poles(t_s, sup.poles_z())
+                drops = {f"can/{k}": v for k, v in loop.link.decoder.drops.items()}
+                if loop.ground is not None:
+                    drops.update({f"mavlink/{k}": v for k, v in loop.ground.link.drops.items()})
+                recorder.counters(t_s, drops)
                 next_poles[0] = t_s + 1.0
         if on_tick is not None:
             on_tick(t_s, ps, res)

@@ -190,6 +190,16 @@ class ControlLoop:
             )
         )
         store.add(
+            Param(
+                "RS_TONE_HZ",
+                sup.cfg.rs_disturbance_hz,
+                1e-4,
+                100.0,
+                sup.set_rs_tone,
+                "mode RS's known tone (below Nyquist)",
+            )
+        )
+        store.add(
             Param("SIM_FAULT", 0.0, 0.0, float(len(FAULTS)), self.inject_fault, "simulator fault")
         )
         for name in ("PID_KP", "PID_KI", "PID_KD"):

@@ -297,6 +297,24 @@ class Supervisor:
         return tone_w(self.cfg.rs_disturbance_hz, self.setup.ts_s)
 
     # --- tunables (the ground station's parameters); all bumpless
+    def set_rs_tone(self, freq_hz: float) -> None:
+        """A new known tone for mode RS (redesigned; bumpless if RS is active).
+        Refused (ValueError) at or above Nyquist, or if no design can be made."""
+        ny = 0.5 / self.setup.ts_s
+        if not (math.isfinite(freq_hz) and 0 < freq_hz < ny):
+            raise ValueError(f"{freq_hz:g} Hz >= Nyquist {ny:g} Hz")
+        try:
+            ctrl = make_rs(self.setup, freq_hz=freq_hz, adaptive=False)
+        except (DesignError, ValueError) as exc:
+            raise ValueError(f"no RS design at {freq_hz:g} Hz: {exc}") from exc
+        ctrl.ctrl.reset(
+            y0=self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0,
+            u0=self.last_command_m,
+        )
+        self.cfg = dataclasses.replace(self.cfg, rs_disturbance_hz=freq_hz)
+        self._controllers[Mode.RS] = ctrl
+        self.design_errors.pop(Mode.RS, None)
+
     def set_stale_periods(self, n: float) -> None:
         self.cfg = dataclasses.replace(self.cfg, stale_periods=n)
 
