@@ -204,7 +204,9 @@ def _add_bench(sub: Any) -> None:
         description="Times one adaptive step (estimator + redesign + RST law) against a"
         " baseline without redesign, both in this run: median, p99 and max in microseconds.",
     )
-    c.add_argument("--samples", type=count(100), default=20000, help="samples timed")
+    c.add_argument(
+        "--samples", type=count(10000), default=20000, help="samples timed (at least 10000)"
+    )
     _json_flag(c, "median_us, p99_us, samples, ...")
     n = _cmd(
         bs,

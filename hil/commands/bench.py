@@ -7,6 +7,7 @@ over many samples, with a baseline measured in the same run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import math
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +42,16 @@ def _percentiles(ns: list[int]) -> dict[str, float]:
     }
 
 
-def bench_controller(*, samples: int = 20000, ts_s: float = 1.0) -> dict[str, Any]:
+Phase = Callable[[str], None]
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+def bench_controller(
+    *, samples: int = 20000, ts_s: float = 1.0, phase: Phase = _quiet
+) -> dict[str, Any]:
     """Per-sample cost of the adaptive RS step (estimator + redesign + RST law).
 
     The controller runs in closed loop with its own linear model and a tone
@@ -83,7 +94,9 @@ def bench_controller(*, samples: int = 20000, ts_s: float = 1.0) -> dict[str, An
         out["redesigns"] = ctrl.status.redesigns
         return out
 
+    phase(f"adaptive step, {samples} samples")
     adaptive = run(True)
+    phase(f"baseline (no redesign), {samples} samples")
     baseline = run(False)
     return {
         **adaptive,
@@ -169,14 +182,19 @@ def _udp_run(ns: str, cycles: int, workdir: Path) -> dict[str, Any]:
             board.kill()
 
 
-def bench_can(*, runs: int = 5, cycles: int = 2000, udp_runs: int = 3) -> dict[str, Any]:
+def bench_can(
+    *, runs: int = 5, cycles: int = 2000, udp_runs: int = 3, phase: Phase = _quiet
+) -> dict[str, Any]:
     """Lockstep control cycles per second over ``virtual`` and ``udp_multicast``.
 
     udp_multicast runs inside a private network namespace made for the purpose
     (multicast never leaves it); where that is impossible it is skipped, and
     the reason is reported.
     """
-    virt = [_virtual_run(cycles) for _ in range(runs)]
+    virt = []
+    for i in range(runs):
+        phase(f"virtual bus, run {i + 1} of {runs}")
+        virt.append(_virtual_run(cycles))
     rates = [r for r, _ in virt]
     fpc = float(np.median([f for _, f in virt]))
     out: dict[str, Any] = {
@@ -194,7 +212,10 @@ def bench_can(*, runs: int = 5, cycles: int = 2000, udp_runs: int = 3) -> dict[s
         out["udp_multicast_skipped"] = why
         return out
     with netns.private_namespace("petrel-bench") as ns, tempfile.TemporaryDirectory() as tmp:
-        udp = [_udp_run(ns, cycles, Path(tmp)) for _ in range(udp_runs)]
+        udp = []
+        for i in range(udp_runs):
+            phase(f"udp_multicast in a namespace, run {i + 1} of {udp_runs}")
+            udp.append(_udp_run(ns, cycles, Path(tmp)))
     out["udp_multicast_cycles_per_s"] = float(np.median([u.get("cycles_per_s", 0.0) for u in udp]))
     out["udp_multicast_runs"] = udp
     return out
@@ -260,13 +281,30 @@ def _loop_run(rate_hz: float, seconds: float) -> dict[str, Any]:
 
 
 def bench_loop(
-    *, seconds: float = 60.0, rates: tuple[float, ...] = (10.0, 100.0)
+    *, seconds: float = 60.0, rates: tuple[float, ...] = (10.0, 100.0), phase: Phase = _quiet
 ) -> list[dict[str, Any]]:
     """Wake-up lateness (sample sent -> loop awake), missed deadlines and the latency from a
     pitch frame's arrival to the answering setpoint's transmission, per loop rate."""
     if seconds < 1.0:
         raise ValueError("the loop bench needs at least 1 s a rate")
-    return [_loop_run(r, seconds) for r in rates]
+    rows = []
+    for r in rates:
+        phase(f"the loop at {r:g} Hz for {seconds:g} s of real time")
+        rows.append(_loop_run(r, seconds))
+    return rows
+
+
+@contextlib.contextmanager
+def _phases() -> Iterator[Phase]:
+    """A spinner that names the phase running and its elapsed time (on stderr's console)."""
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
+        console=console, transient=True,
+    ) as prog:  # fmt: skip
+        task = prog.add_task("starting", total=None)
+        yield lambda text: prog.update(task, description=text)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -274,7 +312,8 @@ def main(args: argparse.Namespace) -> int:
 
     check_output_file(args.json, "--json")
     if args.what == "loop":
-        rows = bench_loop(seconds=args.seconds)
+        with _phases() as phase:
+            rows = bench_loop(seconds=args.seconds, phase=phase)
         tab = Table(title=f"onboard loop in real time, {args.seconds:g} s a rate")
         for col in ("rate", "lateness med/p99/max (us)", "missed", "latency med/p99 (us)"):
             tab.add_column(col, justify="right")
@@ -295,7 +334,8 @@ def main(args: argparse.Namespace) -> int:
         return 0
 
     if args.what == "can":
-        res = bench_can(cycles=args.cycles)
+        with _phases() as phase:
+            res = bench_can(cycles=args.cycles, phase=phase)
         tab = Table(title="lockstep control cycles (RS at Ts = 0.1 s, board simulator)")
         for col in ("bus", "cycles/s (median)", "frames/s"):
             tab.add_column(col, justify="right")
@@ -314,7 +354,8 @@ def main(args: argparse.Namespace) -> int:
         if args.json:
             write_json(args.json, res)
         return 0
-    res = bench_controller(samples=args.samples)
+    with _phases() as phase:
+        res = bench_controller(samples=args.samples, phase=phase)
     tab = Table(title=f"adaptive RS step, {res['samples']} samples (every sample redesigns)")
     for col in ("", "median (us)", "p99 (us)"):
         tab.add_column(col, justify="right")

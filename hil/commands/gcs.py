@@ -81,7 +81,8 @@ def _act(gs: GroundStation, args: argparse.Namespace) -> int:
         return 0
     if args.action == "param":
         ok, got, why = gs.param_set(a[1], _param_value(a[2]), args.timeout_s)
-        print(f"{a[1]} = {got:g}" + ("" if ok else f"  (refused: {why or 'by the vehicle'})"))
+        why = why or "refused by the vehicle"
+        print(f"{a[1]} = {got:g}" + ("" if ok else f"  ({why})"))
         return 0 if ok else 1
     end = time.monotonic() + args.seconds
     while time.monotonic() < end:
