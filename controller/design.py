@@ -370,6 +370,46 @@ def modulus_margin(
     return float(1.0 / np.max(np.abs(output_sensitivity(plant, r, s, p, w))))
 
 
+def delay_margin_s(plant: Plant, r: ArrayLike, s: ArrayLike, *, n: int = 4096) -> float:
+    """The delay margin (s): the smallest extra loop delay that destabilises the loop.
+
+    The open loop is ``L = q^-d B R / (A S)``; at each gain crossover ``w_c``
+    (``|L| = 1``, rad/sample) the phase margin ``phi`` (rad) is used up by a
+    delay of ``phi / w_c`` samples; the margin is the smallest over the
+    crossovers, times ``Ts``: the clockwise turn ``(arg L(w_c) + pi) mod 2 pi``
+    that a delay of ``tau`` samples (``e^{-j w tau}``) needs to put ``L`` on -1,
+    divided by ``w_c``. It assumes the closed loop is stable without the extra
+    delay (every design here is). inf if ``|L|`` never crosses 1.
+
+    References
+    ----------
+    Landau, I. D., Zito, G. (2006). *Digital Control Systems*, Sec. 2.6.
+    """
+    w = np.linspace(1e-6, math.pi, n)
+    num = evaluate(mul(delay(plant.d), plant.b, r), w)
+    den = evaluate(mul(plant.a, s), w)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        loop = num / den
+    mag = np.abs(loop)
+    above = mag >= 1.0
+    cross = set(np.flatnonzero(above[:-1] != above[1:]).tolist())
+    # |L| may just touch 1 (a double crossover the grid can step over): its extrema near 1
+    slope = np.sign(np.diff(mag))
+    turns = np.flatnonzero(slope[:-1] != slope[1:]) + 1
+    cross |= {int(k) for k in turns if abs(mag[k] - 1.0) < 1e-3 and k + 1 < n}
+    best = math.inf
+    for k in sorted(cross):
+        # interpolate the crossover in log magnitude, then the phase there
+        m0, m1 = math.log(max(mag[k], 1e-300)), math.log(max(mag[k + 1], 1e-300))
+        f = m0 / (m0 - m1) if m0 != m1 else 0.0
+        wc = float(w[k] + f * (w[k + 1] - w[k]))
+        lc = loop[k] + f * (loop[k + 1] - loop[k])
+        # an extra delay turns L clockwise: the rotation that brings it onto -1
+        turn = (cmath.phase(lc) + math.pi) % (2 * math.pi)
+        best = min(best, turn / wc)
+    return best * plant.ts_s
+
+
 class SensitivityGrid:
     """|Syp| of ``S = S0 - q^-d B Q`` on a fixed frequency grid, for many Q cheaply.
 

@@ -229,6 +229,16 @@ def _add_bench(sub: Any) -> None:
         "--seconds", type=at_least(1.0), default=60.0, help="seconds of real time at each rate"
     )
     _json_flag(lo, "one row per rate")
+    sw = _cmd(
+        bs,
+        "sweep",
+        help="scenario-runs per second of hil sweep, one job against all cores",
+        description="Times a fixed sweep (tones at Ts = 1 s over 4000 s, PID and adaptive) with"
+        " --jobs 1 and with every core, and prints the scenario-runs per second of each and"
+        " their ratio.",
+    )
+    sw.add_argument("--scenarios", type=count(2), default=16, help="scenarios per timing")
+    _json_flag(sw, "runs_per_s_1, runs_per_s_all, ratio")
     b.set_defaults(command_module="bench")
 
 
@@ -397,6 +407,34 @@ def _add_gcs(sub: Any) -> None:
     g.set_defaults(command_module="gcs")
 
 
+def _add_sweep(sub: Any) -> None:
+    w = _cmd(
+        sub,
+        "sweep",
+        help="the controllers over many scenarios (rates, tones, noise, delay, hull, seas)",
+        description="Runs PID, the adaptive RS and the known-tone RS on every scenario of a TOML"
+        " file (offline closed loop on the nonlinear plant), prints a table by group that marks"
+        " every scenario where the adaptive controller is worse than PID or unstable, and"
+        " writes the JSON and a report. See docs/robustness.md and configs/sweeps/.",
+    )
+    w.add_argument("scenarios", metavar="SCENARIOS.toml", help="the scenario file")
+    _json_flag(w, "every scenario's results and the summary")
+    w.add_argument(
+        "--jobs", type=count(1), default=None, help="worker processes here (default: all cores)"
+    )
+    w.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="a running Dask scheduler (tcp://HOST:8786) to run on instead; needs the"
+        " [cluster] extra",
+    )
+    w.add_argument(
+        "--report", metavar="DIR", default=None, help="write sweep.json, PNGs and index.html here"
+    )
+    w.set_defaults(command_module="sweep")
+
+
 def build_parser() -> Parser:
     ap = Parser(
         prog="hil",
@@ -412,6 +450,7 @@ def build_parser() -> Parser:
         _add_lockstep,
         _add_paper,
         _add_design,
+        _add_sweep,
         _add_bench,
     ):
         add(sub)

@@ -294,6 +294,36 @@ def bench_loop(
     return rows
 
 
+def bench_sweep(*, scenarios: int = 16, phase: Phase = _quiet) -> dict[str, Any]:
+    """Scenario-runs per second of the sweep engine, one process against every core."""
+    import os
+
+    from hil.study import sweep
+
+    specs = sweep.parse(
+        {
+            "defaults": {"controllers": ["pid", "adaptive"]},
+            "scenario": [
+                {"name": f"tone {i}", "tones": [{"hz": 0.01 + 0.01 * i, "deg": 1.0}], "seed": i}
+                for i in range(scenarios)
+            ],
+        }
+    )
+    cores = os.cpu_count() or 1
+    out: dict[str, Any] = {"scenarios": scenarios, "cores": cores, "ts_s": 1.0}
+    for label, jobs in (("1", 1), ("all", cores)):
+        phase(f"{scenarios} scenarios with --jobs {jobs}")
+        t0 = time.perf_counter()
+        done = sweep.execute(specs, jobs=jobs)
+        wall = time.perf_counter() - t0
+        runs = sum(len(d["results"]) for d in done)
+        out[f"runs_per_s_{label}"] = runs / wall
+        out[f"wall_s_{label}"] = wall
+    out["ratio"] = out["runs_per_s_all"] / out["runs_per_s_1"]
+    out["target_runs_per_s_per_core"] = 20.0
+    return out
+
+
 @contextlib.contextmanager
 def _phases() -> Iterator[Phase]:
     """A spinner that names the phase running and its elapsed time (on stderr's console)."""
@@ -333,6 +363,22 @@ def main(args: argparse.Namespace) -> int:
             write_json(args.json, rows)
         return 0
 
+    if args.what == "sweep":
+        with _phases() as phase:
+            res = bench_sweep(scenarios=args.scenarios, phase=phase)
+        tab = Table(title=f"hil sweep engine: {res['scenarios']} scenarios, Ts = 1 s, 4000 s")
+        for col in ("jobs", "scenario-runs/s", "wall (s)"):
+            tab.add_column(col, justify="right")
+        tab.add_row("1", f"{res['runs_per_s_1']:.2f}", f"{res['wall_s_1']:.1f}")
+        tab.add_row(str(res["cores"]), f"{res['runs_per_s_all']:.2f}", f"{res['wall_s_all']:.1f}")
+        console.print(tab)
+        console.print(
+            f"ratio {res['ratio']:.2f} on {res['cores']} cores;"
+            f" target {res['target_runs_per_s_per_core']:g} runs/s per core"
+        )
+        if args.json:
+            write_json(args.json, res)
+        return 0
     if args.what == "can":
         with _phases() as phase:
             res = bench_can(cycles=args.cycles, phase=phase)

@@ -45,6 +45,11 @@ class SimResult:
     extra: dict[str, float] = field(default_factory=dict)
 
 
+def _divides(d: float, h: float) -> bool:
+    q = d / h
+    return abs(q - round(q)) < 1e-9 * max(1.0, q)
+
+
 def substeps_for(ts_s: float) -> int:
     """Internal RK4 steps per control period (step <= MAX_INTERNAL_STEP_S)."""
     return max(1, math.ceil(ts_s / MAX_INTERNAL_STEP_S - 1e-9))
@@ -61,15 +66,28 @@ def simulate(
     x0: State,
     measure: Callable[[float], float] | None = None,
     actuate: Callable[[float], float] | None = None,
+    input_delay_s: float = 0.0,
 ) -> SimResult:
     """Run the sampled loop from ``x0`` for ``t_end_s`` seconds.
 
     ``measure`` may transform each measurement and ``actuate`` each command on
     its way to the plant (a codec round trip: the CAN wire's quantisation).
+    ``input_delay_s`` delays every command on its way to the plant (a transport
+    delay the controller does not know about); before the first delayed command
+    arrives the plant holds ``x0``'s slider setpoint. The internal step is made
+    a divisor of the delay where one of at most 1000 steps a period exists.
     """
+    if not (math.isfinite(input_delay_s) and input_delay_s >= 0):
+        raise ValueError("input_delay_s must be a finite number >= 0")
     n = round(t_end_s / ts_s)
     m = substeps_for(ts_s)
+    if input_delay_s > 0:
+        m = next(
+            (k for k in range(m, 1001) if _divides(input_delay_s, ts_s / k)),
+            m,
+        )
     h = ts_s / m
+    lag = round(input_delay_s / h)  # fine steps between a command and its effect
     t_fine = np.arange(n * m + 1, dtype=float) * h
     dist = disturbance(t_fine)
     ref = reference(t_fine)
@@ -80,8 +98,13 @@ def simulate(
     f_est = np.full(n, np.nan)
     a_est = np.full(n, np.nan)
     x = x0
+    u_hold = x0[2]
+    applied = np.empty(n)  # what reached the wire (after ``actuate``)
     th[0], sl[0] = x[0], x[2]
-    est_of = controller.ctrl.estimator if isinstance(controller, ScheduledRS) else None
+    inner = controller
+    while hasattr(inner, "inner"):  # a wrapper (the sweep's margin tracker)
+        inner = inner.inner
+    est_of = inner.ctrl.estimator if isinstance(inner, ScheduledRS) else None
     dist_l = dist.tolist()
     ref_l = ref.tolist()
     for k in range(n):
@@ -93,12 +116,15 @@ def simulate(
         y_out[k], u_out[k] = y, u
         if actuate is not None:
             u = actuate(u)
+        applied[k] = u
         if est_of is not None and est_of.valid:
             est = est_of.estimate()
             f_est[k] = est.freq_hz
             a_est[k] = math.degrees(est.amplitude)
         for i in range(1, m + 1):
-            x = rk4_step(params, x, u, h)
+            src = j + i - 1 - lag  # the fine step whose command reaches the plant now
+            u_in = u if lag == 0 else (applied[src // m] if src >= 0 else u_hold)
+            x = rk4_step(params, x, u_in, h)
             th[j + i], sl[j + i] = x[0], x[2]
     return SimResult(
         t_fine=t_fine,

@@ -1,0 +1,109 @@
+"""``hil sweep SCENARIOS.toml``: the controllers over many scenarios, with a table and a report."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from hil.commands.common import check_output_dir, check_output_file, console, fmt, jsonable
+from hil.commands.common import write_json as _write_json
+from hil.study import sweep
+
+#: How many marked scenarios the printed table lists (the JSON has them all).
+MAX_MARKED_ROWS = 60
+
+
+def run(
+    specs: list[sweep.ScenarioSpec], *, jobs: int, scheduler: str | None, show: bool = True
+) -> dict[str, Any]:
+    """Execute with a progress bar; the JSON document (scenarios, summary)."""
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=console, transient=True, disable=not show,
+    ) as prog:  # fmt: skip
+        task = prog.add_task("scenarios", total=len(specs))
+        scenarios = sweep.execute(
+            specs,
+            jobs=jobs,
+            scheduler=scheduler,
+            progress=lambda i, n: prog.update(task, completed=i),
+        )
+    wall = time.perf_counter() - t0
+    summary = sweep.summarise(scenarios)
+    runs = sum(len(sc["results"]) for sc in scenarios)
+    summary.update(
+        wall_s=wall,
+        scenario_runs=runs,
+        runs_per_s=runs / wall if wall > 0 else None,
+        jobs=jobs,
+        scheduler=scheduler,
+    )
+    return jsonable({"scenarios": scenarios, "summary": summary})
+
+
+def print_table(doc: dict[str, Any]) -> None:
+    summary = doc["summary"]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for sc in doc["scenarios"]:
+        groups.setdefault(sc["group"], []).append(sc)
+    tab = Table(title="hil sweep: by group (median Es in deg; stable runs of all)")
+    for col in ("group", "scenarios", "PID", "adaptive", "RS", "adaptive worse/unstable"):
+        tab.add_column(col, justify="right")
+    for group, scs in groups.items():
+        cells = []
+        for kind in ("pid", "adaptive", "rs"):
+            rs = [sc["results"][kind] for sc in scs if kind in sc["results"]]
+            ok = [r for r in rs if "failed" not in r]
+            if not rs:
+                cells.append("-")
+                continue
+            es = sorted(r["es_deg"] for r in ok)
+            med = es[len(es) // 2] if es else None
+            stable = sum(bool(r["stable"]) for r in ok)
+            cells.append(f"{fmt(med, 3)} ({stable}/{len(rs)})")
+        marked = sum(bool(sweep.verdict(sc["results"])) for sc in scs)
+        tab.add_row(group, str(len(scs)), *cells, str(marked) if marked else "-")
+    console.print(tab)
+    marked = summary["adaptive_worse_or_unstable"]
+    if marked:
+        mt = Table(
+            title=f"where the adaptive controller is worse than PID or unstable: {len(marked)}"
+        )
+        mt.add_column("scenario")
+        mt.add_column("why")
+        for m in marked[:MAX_MARKED_ROWS]:
+            mt.add_row(m["name"], m["why"])
+        console.print(mt)
+        if len(marked) > MAX_MARKED_ROWS:
+            console.print(f"... and {len(marked) - MAX_MARKED_ROWS} more (all in the JSON)")
+    where = "the cluster" if summary["scheduler"] else f"{summary['jobs']} job(s)"
+    console.print(
+        f"{summary['scenarios']} scenarios, {summary['scenario_runs']} scenario-runs,"
+        f" {summary['failed_runs']} failed; {fmt(summary['runs_per_s'], 1)} runs/s"
+        f" with {where}; wall {summary['wall_s']:.1f} s"
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    check_output_file(args.json, "--json")
+    check_output_dir(args.report, "--report")
+    specs = sweep.load(args.scenarios)
+    jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
+    doc = run(specs, jobs=jobs, scheduler=args.scheduler)
+    print_table(doc)
+    if args.json:
+        _write_json(args.json, doc)
+        console.print(f"wrote {args.json}")
+    if args.report:
+        from hil.study import sweep_report
+
+        files = sweep_report.write(Path(args.report), doc)
+        console.print(f"wrote {len(files)} files to {args.report} (open index.html)")
+    return 0

@@ -1,0 +1,339 @@
+"""hil sweep: the scenario parser, the runs against independent computations, the executors."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.design import PoleSpec, central_poles, delay_margin_s, design_rs, tone_w
+from hil.cli import main
+from hil.config import ConfigError
+from hil.controllers import LoopSetup, make_pid
+from hil.study import metrics, sweep
+from hil.study.paper import Job, run_job
+from hil.study.sim import simulate, substeps_for
+from plant_sim.glider import GliderParams, trim
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _one(**raw: Any) -> sweep.ScenarioSpec:
+    (spec,) = sweep.parse({"scenario": [{"name": "s", **raw}]})
+    return spec
+
+
+# --- the parser -------------------------------------------------------------------------
+
+
+def test_every_key_is_parsed() -> None:
+    spec = _one(
+        ts_s=0.1,
+        duration_s=1000.0,
+        seed=4,
+        tones=[{"hz": 0.07, "deg": 1.0}, {"hz": 0.2, "deg": 0.3, "t0_s": 100.0, "t1_s": 300.0}],
+        chirp={"from_hz": 0.02, "to_hz": 0.08, "deg": 1.0},
+        sea={"peak_period_s": 8.0, "hs_deg": 2.0, "seed": 3},
+        noise_deg=0.05,
+        quantise=True,
+        delay_s=0.1,
+        perturb={"j2_kg_m2": 0.8, "k_q_kg_s": 1.2},
+        controllers=["pid", "adaptive"],
+    )
+    assert spec.ts_s == 0.1 and spec.duration_s == 1000.0 and spec.seed == 4
+    assert spec.tones[1].t0_s == 100.0 and spec.tones[1].t1_s == 300.0
+    assert math.isinf(spec.tones[0].t1_s)
+    assert spec.chirp == sweep.Chirp(0.02, 0.08, 1.0)
+    assert spec.sea == sweep.Sea(8.0, 2.0, 3)
+    assert spec.noise_deg == 0.05 and spec.quantise and spec.delay_s == 0.1
+    assert dict(spec.perturb) == {"j2_kg_m2": 0.8, "k_q_kg_s": 1.2}
+    assert spec.runs() == ("pid", "adaptive")
+    true = sweep.true_params(spec)
+    assert true.j2_kg_m2 == pytest.approx(0.8 * GliderParams().j2_kg_m2)
+    assert true.k_q_kg_s == pytest.approx(1.2 * GliderParams().k_q_kg_s)
+
+
+def test_defaults_apply_and_rs_only_with_one_tone() -> None:
+    specs = sweep.parse(
+        {
+            "defaults": {"ts_s": 0.5, "noise_deg": 0.02},
+            "scenario": [
+                {"name": "one", "tones": [{"hz": 0.05, "deg": 1.0}]},
+                {"name": "two", "tones": [{"hz": 0.05, "deg": 1}, {"hz": 0.1, "deg": 1}]},
+                {"name": "none", "ts_s": 1.0},
+            ],
+        }
+    )
+    assert [s.ts_s for s in specs] == [0.5, 0.5, 1.0]
+    assert all(s.noise_deg == 0.02 for s in specs)
+    assert specs[0].runs() == ("pid", "adaptive", "rs")
+    assert specs[1].runs() == ("pid", "adaptive") and specs[2].runs() == ("pid", "adaptive")
+
+
+def test_grid_crosses_its_lists_into_named_scenarios() -> None:
+    specs = sweep.parse({"grid": {"name": "g", "ts_s": [0.1, 0.5, 1.0], "noise_deg": [0.0, 0.05]}})
+    assert len(specs) == 6
+    assert specs[0].name == "g: ts_s=0.1 noise_deg=0.0" and specs[0].group == "g"
+    assert {(s.ts_s, s.noise_deg) for s in specs} == {
+        (t, n) for t in (0.1, 0.5, 1.0) for n in (0.0, 0.05)
+    }
+
+
+def test_monte_carlo_draws_seeded_perturbations_of_every_parameter() -> None:
+    doc = {"monte_carlo": {"n": 5, "perturb_pct": 20, "seed": 9}}
+    a, b = sweep.parse(doc), sweep.parse(doc)
+    assert [s.perturb for s in a] == [s.perturb for s in b]  # seeded
+    assert len({s.perturb for s in a}) == 5
+    for s in a:
+        factors = dict(s.perturb)
+        assert set(factors) == set(sweep.PERTURBABLE)
+        assert all(0.8 <= f <= 1.2 for f in factors.values())
+
+
+@pytest.mark.parametrize(
+    ("raw", "needle"),
+    [
+        ({"bogus": 1}, "bogus is not a known key"),
+        ({"ts_s": 0}, "ts_s must be > 0"),
+        ({"ts_s": "fast"}, "ts_s must be a finite number"),
+        ({"ts_s": True}, "ts_s must be a finite number"),
+        ({"duration_s": float("inf")}, "duration_s must be a finite number"),
+        ({"duration_s": 10.0}, "shorter than 20 periods"),
+        ({"seed": -1}, "seed must be a whole number"),
+        ({"tones": {"hz": 1}}, "tones must be a list"),
+        ({"tones": [{"hz": 0.05}]}, "tones[0] needs deg"),
+        ({"tones": [{"hz": 0.05, "deg": 1, "phase": 2}]}, "tones[0].phase is not a known key"),
+        ({"tones": [{"hz": 0.6, "deg": 1}]}, "Nyquist frequency 0.5 Hz"),
+        ({"tones": [{"hz": 0.05, "deg": 1, "t0_s": 5, "t1_s": 5}]}, "t1_s must be after t0_s"),
+        ({"tones": [{"hz": 0.01 * i, "deg": 1} for i in range(1, 5)]}, "at most three"),
+        ({"chirp": {"from_hz": 0.02, "to_hz": 0.8, "deg": 1}}, "chirp reaches the Nyquist"),
+        ({"chirp": {"from_hz": 0.02, "deg": 1}}, "chirp needs to_hz"),
+        ({"sea": {"peak_period_s": -8}}, "sea.peak_period_s must be > 0"),
+        ({"sea": {"swell": 1}}, "sea.swell is not a known key"),
+        ({"noise_deg": -0.1}, "noise_deg must be >= 0"),
+        ({"noise_deg": float("nan")}, "noise_deg must be a finite number"),
+        ({"quantise": "yes"}, "quantise must be true or false"),
+        ({"delay_s": -1}, "delay_s must be >= 0"),
+        ({"perturb": {"hull_colour": 1.1}}, "perturb.hull_colour is not a known key"),
+        ({"perturb": {"j2_kg_m2": 0}}, "perturb.j2_kg_m2 must be > 0"),
+        ({"controllers": ["lqr"]}, "controllers must be a list drawn from"),
+        ({"controllers": ["pid", "pid"]}, "twice"),
+        ({"controllers": ["rs"]}, "rs (the RS told the true tone) needs exactly one tone"),
+    ],
+)
+def test_bad_scenarios_are_refused_naming_the_scenario_and_key(
+    raw: dict[str, Any], needle: str
+) -> None:
+    with pytest.raises(ConfigError) as err:
+        _one(**raw)
+    assert "scenario 's'" in str(err.value)
+    assert needle in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("doc", "needle"),
+    [
+        ({}, "no scenario"),
+        ({"scenarios": []}, "[scenarios] is not a known section"),
+        ({"scenario": [{"ts_s": 1.0}]}, "needs a name"),
+        ({"scenario": [{"name": "a"}, {"name": "a"}]}, "named twice"),
+        ({"defaults": {"name": "x"}}, "cannot set a name"),
+        ({"defaults": {"colour": 1}}, "colour is not a known key"),
+        ({"grid": {"ts_s": 1.0}}, "ts_s must be a non-empty list"),
+        ({"grid": {"speed": [1]}}, "speed is not a known key"),
+        ({"grid": {"name": "g", "ts_s": [0, 1]}}, "ts_s must be > 0"),
+        ({"monte_carlo": {"n": 0}}, "n must be a whole number"),
+        ({"monte_carlo": {"n": 3, "perturb_pct": 120}}, "perturb_pct must lie in"),
+        ({"monte_carlo": {"n": 3, "perturb": {}}}, "perturb is drawn"),
+    ],
+)
+def test_bad_files_are_refused(doc: dict[str, Any], needle: str) -> None:
+    with pytest.raises(ConfigError, match=None) as err:
+        sweep.parse(doc)
+    assert needle in str(err.value)
+
+
+def test_the_command_refuses_a_bad_file_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text('[[scenario]]\nname = "fast one"\nts_s = -1\n')
+    assert main(["sweep", str(f)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "scenario 'fast one': ts_s must be > 0" in err[0]
+    assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
+
+
+# --- the runs, against independent computations ---------------------------------------------
+
+
+def test_a_tone_scenario_reproduces_the_paper_case_1_numbers_exactly() -> None:
+    spec = _one(tones=[{"hz": 0.05, "deg": 1.0}])
+    for kind in ("pid", "rs"):
+        ours = sweep.run_one(spec, kind)
+        paper = run_job(Job("1", kind, 1.0, 0.05, "k"))
+        assert ours["es_deg"] == paper["es_deg"], kind
+        assert ours["settling_s"] == paper["settling_s"], kind
+
+
+def test_no_disturbance_and_no_noise_gives_the_step_response_alone() -> None:
+    spec = _one(ts_s=1.0, duration_s=600.0, controllers=["pid"])
+    ours = sweep.run_one(spec, "pid")
+    setup = LoopSetup(GliderParams(), 1.0, math.radians(-17.0))
+    res = simulate(
+        setup.params,
+        make_pid(setup),
+        ts_s=1.0,
+        t_end_s=600.0,
+        reference=lambda t: np.where(t <= 300.0, math.radians(-17), math.radians(17)),
+        disturbance=np.zeros_like,
+        x0=setup.x0(),
+    )
+    err = res.pitch_fine - res.ref_fine
+    es = max(
+        metrics.steady_error_deg(res.t_fine, err, t0_s=0.0, t1_s=300.0),
+        metrics.steady_error_deg(res.t_fine, err, t0_s=300.0, t1_s=600.0 + 1e-9),
+    )
+    assert ours["es_deg"] == es
+    assert ours["transient_events"] == 0 and ours["transient_s"] is None
+    assert ours["stable"] and ours["settling_s"] is not None
+
+
+def test_a_delay_shifts_the_command_by_exactly_that_many_samples() -> None:
+    """Open loop: a command sequence delayed by 2 samples moves the slider 2 samples late."""
+    p = GliderParams()
+    x0 = trim(p, math.radians(-17.0))
+
+    class Steps:
+        def __init__(self) -> None:
+            self.k = 0
+
+        def step(self, r: float, y: float) -> float:
+            self.k += 1
+            return x0[2] + (0.01 if self.k > 10 else 0.0)
+
+    runs = [
+        simulate(
+            p, Steps(), ts_s=1.0, t_end_s=60.0, reference=np.zeros_like,
+            disturbance=np.zeros_like, x0=x0, input_delay_s=d,
+        )
+        for d in (0.0, 2.0)
+    ]  # fmt: skip
+    m = substeps_for(1.0)
+    np.testing.assert_allclose(runs[1].slider_fine[2 * m :], runs[0].slider_fine[: -2 * m])
+    with pytest.raises(ValueError, match="input_delay_s"):
+        simulate(p, Steps(), ts_s=1.0, t_end_s=5.0, reference=np.zeros_like,
+                 disturbance=np.zeros_like, x0=x0, input_delay_s=-1.0)  # fmt: skip
+
+
+@pytest.mark.parametrize(("ts_s", "tone_hz"), [(1.0, 0.01), (1.0, 0.05), (0.5, 0.05), (1.0, 0.1)])
+def test_delay_margin_against_python_control(ts_s: float, tone_hz: float) -> None:
+    """The delay margin against python-control's crossovers and phase margins (all of
+    them): the smallest clockwise turn onto -1 over its crossover frequency."""
+    control = pytest.importorskip("control")
+    setup = LoopSetup(GliderParams(), ts_s, math.radians(-17.0))
+    plant = setup.plant()
+    d = design_rs(plant, central_poles(plant, PoleSpec()), w_rad=tone_w(tone_hz, ts_s))
+    num = np.convolve(np.concatenate([np.zeros(plant.d), plant.b]), d.r)
+    den = np.convolve(plant.a, d.s)
+    n = max(num.size, den.size)
+    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
+    loop = control.tf(num, den, ts_s)  # coefficients in z^-1 = in z of the same degree
+    _, pm_deg, _, _, wc_rad_s, _ = control.stability_margins(loop, returnall=True)
+    # python-control finds |L| = 1 as polynomial roots; near the slider servo's poles (kept
+    # in P, so nearly cancelled in L) it reports crossovers where |L| is 0.9: keep the real ones
+    real = [
+        (p, w)
+        for p, w in zip(pm_deg, wc_rad_s, strict=True)
+        if abs(abs(loop(np.exp(1j * w * ts_s))) - 1.0) < 1e-6
+    ]
+    assert real
+    oracle = min(math.radians(p % 360.0) / w for p, w in real)
+    assert delay_margin_s(plant, d.r, d.s) == pytest.approx(oracle, rel=1e-4)
+
+
+def test_stability_marks_divergence_and_limit_cycles() -> None:
+    spec = _one(tones=[{"hz": 0.05, "deg": 1.0}], controllers=["pid"])
+    ok = sweep.run_one(spec, "pid")
+    assert ok["stable"] and ok["unstable_because"] == ""
+    # a hull far from the model, and a long unmodelled delay: the PID loop cannot hold it
+    wild = _one(delay_s=30.0, perturb={"k_q_kg_s": 0.2}, controllers=["pid"])
+    bad = sweep.run_one(wild, "pid")
+    assert not bad["stable"] and bad["unstable_because"]
+
+
+# --- executors ------------------------------------------------------------------------------
+
+
+def _small_file(tmp_path: Path) -> Path:
+    f = tmp_path / "small.toml"
+    f.write_text(
+        "[defaults]\nduration_s = 300.0\n"
+        '[[scenario]]\nname = "tone"\ntones = [{ hz = 0.05, deg = 1.0 }]\n'
+        '[[scenario]]\nname = "noisy"\nnoise_deg = 0.05\nquantise = true\nseed = 3\n'
+        '[[scenario]]\nname = "sea"\nsea = { peak_period_s = 12.0, hs_deg = 1.0 }\n'
+        "delay_s = 0.5\n"
+    )
+    return f
+
+
+def _results(path: Path) -> list[dict[str, Any]]:
+    return json.loads(path.read_text())["scenarios"]
+
+
+def test_local_jobs_and_a_dask_cluster_give_identical_results(tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    f = _small_file(tmp_path)
+    one, two, dask = tmp_path / "1.json", tmp_path / "2.json", tmp_path / "dask.json"
+    assert main(["sweep", str(f), "--jobs", "1", "--json", str(one)]) == 0
+    assert main(["sweep", str(f), "--jobs", "2", "--json", str(two)]) == 0
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+        dashboard_address=None,
+    ) as cluster:  # fmt: skip
+        assert main(["sweep", str(f), "--scheduler", cluster.scheduler_address,
+                     "--json", str(dask)]) == 0  # fmt: skip
+    assert _results(one) == _results(two) == _results(dask)
+    assert json.loads(dask.read_text())["summary"]["scheduler"].startswith("tcp://127.0.0.1")
+
+
+def test_a_scenario_that_raises_is_reported_and_the_others_finish(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    specs = sweep.parse(
+        {
+            "defaults": {"duration_s": 200.0, "controllers": ["pid"]},
+            "scenario": [{"name": "fine"}, {"name": "boom"}, {"name": "after"}],
+        }
+    )
+    real = sweep._controller
+
+    def exploding(kind: str, spec: sweep.ScenarioSpec, setup: LoopSetup) -> Any:
+        if spec.name == "boom":
+            raise RuntimeError("the hull fell off")
+        return real(kind, spec, setup)
+
+    monkeypatch.setattr(sweep, "_controller", exploding)
+    done = sweep.execute(specs, jobs=1)
+    assert [d["name"] for d in done] == ["fine", "boom", "after"]
+    assert done[1]["results"]["pid"] == {"failed": "RuntimeError: the hull fell off"}
+    assert "es_deg" in done[0]["results"]["pid"] and "es_deg" in done[2]["results"]["pid"]
+    summary = sweep.summarise(done)
+    assert summary["failed_runs"] == 1 and summary["pid"]["stable"] == 2
+
+
+def test_the_report_has_a_figure_per_group_and_an_index(tmp_path: Path) -> None:
+    f = tmp_path / "g.toml"
+    f.write_text(
+        '[defaults]\nduration_s = 200.0\n[grid]\nname = "noise"\nnoise_deg = [0.0, 0.1]\n'
+        '[[scenario]]\nname = "plain"\n'
+    )
+    out = tmp_path / "report"
+    assert main(["sweep", str(f), "--jobs", "1", "--report", str(out)]) == 0
+    assert sorted(p.suffix for p in out.iterdir()) == [".html", ".json", ".png", ".png"]
+    index = (out / "index.html").read_text()
+    assert "noise: noise_deg=0.1" in index and "<img" in index
