@@ -129,6 +129,9 @@ class MavlinkConfig:
     key_file: str | None = None
     tlog: str | None = None
     attitude_rate_hz: float = 10.0
+    #: where the outgoing signing timestamp is kept across restarts (default: beside
+    #: persist.path, when both signing and persistence are on)
+    signing_timestamp_file: str | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -155,10 +158,19 @@ class RecordConfig:
     path: str = "runs/recording.rrd"
     max_file_mb: float | None = None
     keep_files: int = 24
+    #: where ``serve`` listens; Rerun 0.41 can only listen on every interface, so
+    #: ``serve`` needs this set to "0.0.0.0" to say that this is wanted
+    serve_bind: str = "127.0.0.1"
 
     def __post_init__(self) -> None:
         if self.sink not in ("none", "rrd", "spawn", "serve"):
             raise ConfigError("record.sink must be none, rrd, spawn or serve")
+        if self.sink == "serve" and self.serve_bind != "0.0.0.0":
+            raise ConfigError(
+                f"record.sink = serve would listen on every interface (Rerun 0.41 cannot bind"
+                f" to record.serve_bind = {self.serve_bind}): set record.serve_bind ="
+                ' "0.0.0.0" to accept that, or record to a file (sink = "rrd")'
+            )
         if self.max_file_mb is not None and not self.max_file_mb > 0:
             raise ConfigError("record.max_file_mb must be > 0 (or absent)")
         if not (isinstance(self.keep_files, int) and self.keep_files >= 1):

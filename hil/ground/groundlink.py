@@ -15,6 +15,7 @@ import contextlib
 import math
 import threading
 import time
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -104,8 +105,41 @@ class Telemetry:
     can_errors: int = 0
 
 
+#: What the link ignored or refused, by reason (``GroundLink.counts``).
+COUNT_CATEGORIES = (
+    "handled",
+    "not_for_us",  # addressed to another system or component
+    "own_system_id",  # a packet claiming to come from this vehicle's system id
+    "unsupported_command",
+    "refused_value",  # NaN, inf, out of range, wrong flag
+    "handler_error",  # an exception in a handler: counted, reported once, the link goes on
+    "param_list_in_flight",  # a PARAM_REQUEST_LIST while that requester's list is streaming
+)
+
+#: Messages whose targets say who must act on them.
+_TARGETED = {
+    "SET_MODE",
+    "COMMAND_LONG",
+    "COMMAND_INT",
+    "PARAM_SET",
+    "PARAM_REQUEST_LIST",
+    "PARAM_REQUEST_READ",
+    "FILE_TRANSFER_PROTOCOL",
+}
+
+
 class GroundLink:
-    """Runs the vehicle's MAVLink protocol; call :meth:`service` often (off the control path)."""
+    """Runs the vehicle's MAVLink protocol; call :meth:`service` often (off the control path).
+
+    Routing follows the MAVLink routing rules: a message is acted on only when its
+    target system (and component, where it has one) is this vehicle's or 0 (broadcast);
+    a packet claiming this vehicle's own system id is never obeyed. Every value is
+    checked before use. Nothing a packet carries can raise out of :meth:`service`: a
+    handler's exception is counted, reported once per kind, and the link goes on.
+    """
+
+    #: PARAM_VALUEs sent per second while lists are streaming (telemetry goes first).
+    PARAM_RATE_HZ = 50.0
 
     def __init__(
         self,
@@ -120,14 +154,27 @@ class GroundLink:
         self.request_mode = request_mode
         self.params = params
         self.telemetry = telemetry
+        self.system_id = int(link.tx.srcSystem)
+        self.component_id = int(link.tx.srcComponent)
         self.attitude_period_s = 1.0 / min(max(attitude_rate_hz, 0.1), 10.0)
         self._next_hb = 0.0
         self._next_att = 0.0
         self._next_nv = 0.0
-        self.handled: list[str] = []
+        self.counts: Counter[str] = Counter()
+        self.handled: Counter[str] = Counter()  # by message type (bounded: one key a type)
+        self.errors_reported: set[str] = set()
+        self._texts: deque[tuple[str, str]] = deque(maxlen=64)  # sent first, in order
+        self._lists: dict[tuple[int, int], deque[int]] = {}  # requester -> indexes to send
+        self._param_credit = 0.0
+        self._last_service = time.monotonic()
         self.last_rx = time.monotonic()
 
     def statustext(self, severity: str, text: str) -> None:
+        """Queue a STATUSTEXT (from any thread); :meth:`service` sends it before anything
+        else but the HEARTBEAT. A full queue drops the oldest."""
+        self._texts.append((severity, text))
+
+    def _send_text(self, severity: str, text: str) -> None:
         self.link.send(
             mavlink.MAVLink_statustext_message(
                 SEVERITY.get(severity, mavlink.MAV_SEVERITY_INFO), text[:50].encode(), 0, 0
@@ -152,6 +199,8 @@ class GroundLink:
         if now >= self._next_hb:
             self._heartbeat(tm)
             self._next_hb = now + 1.0
+        while self._texts:
+            self._send_text(*self._texts.popleft())
         if now >= self._next_att:
             self.link.send(
                 mavlink.MAVLink_attitude_message(
@@ -185,27 +234,88 @@ class GroundLink:
             )
         )
 
-    def _ack(self, command: int, result: int) -> None:
-        self.link.send(mavlink.MAVLink_command_ack_message(command, result))
+    def _stream_params(self, dt_s: float) -> None:
+        """Send queued PARAM_VALUEs at :attr:`PARAM_RATE_HZ`, round robin over requesters."""
+        if not self._lists:
+            self._param_credit = 0.0
+            return
+        self._param_credit = min(self._param_credit + dt_s * self.PARAM_RATE_HZ, 10.0)
+        while self._param_credit >= 1.0 and self._lists:
+            for who in list(self._lists):
+                queue = self._lists[who]
+                if queue:
+                    self._param_value(queue.popleft())
+                    self._param_credit -= 1.0
+                if not queue:
+                    del self._lists[who]
+                if self._param_credit < 1.0:
+                    break
+
+    def _ack(self, msg: Any, command: int, result: int) -> None:
+        self.link.send(
+            mavlink.MAVLink_command_ack_message(
+                command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+
+    def _for_us(self, msg: Any) -> bool:
+        """The routing rules: our system id and component id, or broadcast (0)."""
+        if msg.get_srcSystem() == self.system_id:
+            self.counts["own_system_id"] += 1
+            return False
+        kind = msg.get_type()
+        if kind not in _TARGETED:
+            return True
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.system_id) or tc not in (0, self.component_id):
+            self.counts["not_for_us"] += 1
+            return False
+        return True
+
+    def _refuse(self, msg: Any, command: int, result: int, text: str) -> None:
+        self.counts["refused_value"] += 1
+        self.statustext("warning", text)
+        self._ack(msg, command, result)
+
+    def _set_mode(self, msg: Any, command: int, flags: float, mode: float) -> None:
+        """DO_SET_MODE or SET_MODE: custom mode ``mode`` with ``flags`` (base mode)."""
+        name = "SET_MODE" if command == mavlink.MAVLINK_MSG_ID_SET_MODE else "DO_SET_MODE"
+        if not (math.isfinite(flags) and math.isfinite(mode)):
+            self._refuse(msg, command, mavlink.MAV_RESULT_DENIED, f"{name} refused: not a number")
+            return
+        if not int(flags) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self._refuse(
+                msg, command, mavlink.MAV_RESULT_DENIED, f"{name} refused: custom mode flag unset"
+            )
+            return
+        if mode != int(mode) or not 0 <= mode <= 255:
+            self._refuse(
+                msg, command, mavlink.MAV_RESULT_DENIED, f"{name} refused: mode {mode:g} invalid"
+            )
+            return
+        ok, why = self.request_mode(int(mode))
+        if not ok:  # the reason first, so it is in when the ACK is read
+            self.statustext("warning", f"{_mode_name(int(mode))} {why}")
+        self._ack(msg, command, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
 
     def handle(self, msg: Any) -> None:
+        """Act on one message (routing and value checks first)."""
+        if not self._for_us(msg):
+            return
         kind = msg.get_type()
-        self.handled.append(kind)
+        self.handled[kind] += 1
+        self.counts["handled"] += 1
         if kind == "SET_MODE":
-            ok, why = self.request_mode(int(msg.custom_mode))
-            if not ok:
-                self.statustext("warning", f"{_mode_name(int(msg.custom_mode))} {why}")
+            self._set_mode(
+                msg, mavlink.MAVLINK_MSG_ID_SET_MODE, float(msg.base_mode), float(msg.custom_mode)
+            )
         elif kind == "COMMAND_LONG":
             if int(msg.command) == mavlink.MAV_CMD_DO_SET_MODE:
-                ok, why = self.request_mode(int(msg.param2))
-                if not ok:  # the reason first, so it is in when the ACK is read
-                    self.statustext("warning", f"{_mode_name(int(msg.param2))} {why}")
-                self._ack(
-                    msg.command, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
-                )
+                self._set_mode(msg, int(msg.command), float(msg.param1), float(msg.param2))
             else:
-                self._ack(msg.command, mavlink.MAV_RESULT_UNSUPPORTED)
-                self.statustext("info", f"command {int(msg.command)} unsupported")
+                self.counts["unsupported_command"] += 1
+                self._ack(msg, int(msg.command), mavlink.MAV_RESULT_UNSUPPORTED)
         elif kind == "FILE_TRANSFER_PROTOCOL":
             # no MAVLink FTP here: NAK (opcode 129) with "unknown command" (9), so a
             # ground station falls back to the parameter protocol at once
@@ -220,30 +330,60 @@ class GroundLink:
                 )
             )
         elif kind == "PARAM_REQUEST_LIST":
-            for i in range(len(self.params.params)):
-                self._param_value(i)
+            who = (msg.get_srcSystem(), msg.get_srcComponent())
+            if who in self._lists:
+                self.counts["param_list_in_flight"] += 1  # one list in flight per requester
+            else:
+                self._lists[who] = deque(range(len(self.params.params)))
         elif kind == "PARAM_REQUEST_READ":
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            name = _text(msg.param_id)
             idx = int(msg.param_index)
             if idx < 0:
-                p = self.params.get(name.rstrip("\x00"))
+                p = self.params.get(name)
                 idx = self.params.params.index(p) if p is not None else -1
             if 0 <= idx < len(self.params.params):
                 self._param_value(idx)
         elif kind == "PARAM_SET":
-            name = (
-                msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            ).rstrip("\x00")
+            name = _text(msg.param_id)
             p = self.params.get(name)
-            ok, why = self.params.set(name, float(msg.param_value))
+            value = float(msg.param_value)
+            ok, why = self.params.set(name, value)
             if not ok:
+                self.counts["refused_value"] += 1
                 self.statustext("warning", f"refused {why}")
             if p is not None:
                 self._param_value(self.params.params.index(p))
 
+    def _handler_failed(self, where: str, exc: Exception) -> None:
+        self.counts["handler_error"] += 1
+        key = f"{where}:{type(exc).__name__}"
+        if key not in self.errors_reported:  # reported once per kind, then only counted
+            self.errors_reported.add(key)
+            self.statustext("critical", f"MAVLink {where} error: {type(exc).__name__}")
+
     def service(self, now: float) -> None:
-        """Handle everything that arrived, then send what is due."""
-        for msg in self.link.poll():
+        """Handle everything that arrived, then send what is due. Never raises."""
+        try:
+            msgs = self.link.poll()
+        except Exception as exc:
+            msgs = []
+            self._handler_failed("receive", exc)
+        for msg in msgs:
             self.last_rx = time.monotonic()
-            self.handle(msg)
-        self._periodic(now)
+            try:
+                self.handle(msg)
+            except Exception as exc:
+                self._handler_failed(msg.get_type(), exc)
+        try:
+            self._periodic(now)
+            mono = time.monotonic()
+            self._stream_params(mono - self._last_service)
+            self._last_service = mono
+        except Exception as exc:
+            self._handler_failed("send", exc)
+
+
+def _text(raw: Any) -> str:
+    """A char[] field as text (pymavlink gives str or bytes)."""
+    text = raw if isinstance(raw, str) else bytes(raw).decode("utf-8", errors="replace")
+    return text.rstrip("\x00")

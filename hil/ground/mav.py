@@ -14,18 +14,21 @@ caller.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import select
 import socket
 import struct
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from hil.atomic import write_atomic
 from hil.mavurl import BAUD_RATES, URL_FORMS, MavError, parse_url
 
 __all__ = ["BAUD_RATES", "URL_FORMS", "MavError", "MavLink", "load_key", "parse_url"]
@@ -35,11 +38,14 @@ SIGNED_FLAG = 0x01
 SIGNATURE_LEN = 13
 #: 2015-01-01T00:00:00Z, MAVLink's signing epoch.
 SIGNING_EPOCH_S = 1420070400
+#: How often the signing timestamp is persisted while packets are sent (s of the clock).
+TIMESTAMP_SAVE_PERIOD_S = 10.0
 
 MAV_DROP_CATEGORIES = (
     "garbage",
     "truncated",
     "bad_crc",
+    "unknown_incompat_flag",  # MAVLink 2: a flag we do not implement (the spec: drop it)
     "unknown_message",
     "unsigned",
     "bad_signature",
@@ -158,7 +164,14 @@ class MavLink:
         key: bytes | None = None,
         link_id: int = 0,
         tlog: str | Path | None = None,
+        clock: Callable[[], float] = time.time,
+        timestamp_file: str | Path | None = None,
     ) -> None:
+        self.clock = clock
+        self.timestamp_file = Path(timestamp_file) if timestamp_file is not None else None
+        self._timestamp_saved_at = -math.inf
+        self.timestamp_errors = 0
+        self.tlog_errors = 0
         kind, host, port = parse_url(url)
         self.kind = kind
         self.serial_fd: int | None = None
@@ -189,7 +202,9 @@ class MavLink:
             self.tx.signing.secret_key = key
             self.tx.signing.sign_outgoing = True
             self.tx.signing.link_id = link_id
-            self.tx.signing.timestamp = signing_timestamp()
+            self.tx.signing.timestamp = max(
+                signing_timestamp(self.clock()), self._saved_timestamp() + 1
+            )
         self.stream_timestamps: dict[tuple[int, int, int], int] = {}
         self.drops: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
@@ -232,17 +247,51 @@ class MavLink:
             return
         self._log(buf)
 
+    def _saved_timestamp(self) -> int:
+        """The last signing timestamp persisted (0: none, or unreadable)."""
+        if self.timestamp_file is None:
+            return 0
+        try:
+            return max(0, int(self.timestamp_file.read_text().strip()))
+        except (OSError, ValueError):
+            return 0
+
+    def save_timestamp(self) -> None:
+        """Persist the signing timestamp, so a restart never goes back in time (the
+        MAVLink 2 signing specification). Failures are counted, never raised."""
+        if self.timestamp_file is None or self.key is None:
+            return
+        self._timestamp_saved_at = self.clock()
+        try:
+            write_atomic(self.timestamp_file, f"{int(self.tx.signing.timestamp)}\n".encode())
+        except OSError:
+            self.timestamp_errors += 1
+
     def send(self, msg: Any) -> None:
-        """Pack (and sign) ``msg`` and send it."""
+        """Pack (and sign) ``msg`` and send it.
+
+        Signed packets carry the clock's time (10 us units since 2015-01-01), strictly
+        increasing: pymavlink adds one per packet, and the clock takes over whenever it
+        is ahead, so the stream never falls behind real time."""
+        if self.key is not None:
+            now = self.clock()
+            sg = self.tx.signing
+            sg.timestamp = max(sg.timestamp, signing_timestamp(now) - 1)
+            if now - self._timestamp_saved_at >= TIMESTAMP_SAVE_PERIOD_S:
+                self.save_timestamp()
         self.tx.send(msg)
         self.sent[msg.get_type()] += 1
         if self.on_message is not None:
             self.on_message("out", msg)
 
     def _log(self, buf: bytes) -> None:
+        """Append to the tlog; a full disk or a failing file is counted, never raised."""
         if self._tlog is not None:
             usec = int(time.time() * 1e6) & ~3
-            self._tlog.write(struct.pack(">Q", usec) + buf)
+            try:
+                self._tlog.write(struct.pack(">Q", usec) + buf)
+            except (OSError, ValueError):
+                self.tlog_errors += 1
 
     # --- in
     def _verify(self, pkt: bytes) -> bool:
@@ -264,13 +313,16 @@ class MavLink:
         if last is not None and ts <= last:
             self.drops["replay"] += 1
             return False
-        if last is None and ts + 6_000_000 < signing_timestamp():
+        if last is None and ts + 6_000_000 < signing_timestamp(self.clock()):
             self.drops["replay"] += 1  # a new stream more than a minute in the past
             return False
         self.stream_timestamps[stream] = ts
         return True
 
     def _parse(self, pkt: bytes) -> Any | None:
+        if pkt[0] == STX_V2 and pkt[2] & ~SIGNED_FLAG:
+            self.drops["unknown_incompat_flag"] += 1
+            return None
         try:
             msg = self.rx.parse_char(bytearray(pkt))
         except Exception:  # pymavlink raises assorted errors on hostile bytes
@@ -279,9 +331,13 @@ class MavLink:
         if msg is None:
             self.drops["truncated"] += 1
             return None
-        if msg.get_type() == "BAD_DATA":
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
             reason = str(getattr(msg, "reason", ""))
             self.drops["unknown_message" if "unknown" in reason.lower() else "bad_crc"] += 1
+            return None
+        if kind.startswith("UNKNOWN_"):  # pymavlink passes ids it has no definition for
+            self.drops["unknown_message"] += 1
             return None
         return msg
 
@@ -326,19 +382,31 @@ class MavLink:
         out: list[Any] = []
         reads = self._read_serial() if self.serial_fd is not None else self._read_udp()
         for packets, addr in reads:
-            for pkt in packets:
-                if not self._verify(pkt):
-                    continue
-                msg = self._parse(pkt)
-                if msg is None:
-                    continue
-                if self.kind == "udpin":
-                    self.remote = addr  # reply to whoever spoke last
-                self._log(pkt)
-                self.received[msg.get_type()] += 1
-                if self.on_message is not None:
-                    self.on_message("in", msg)
-                out.append(msg)
+            out += self._accept(packets, addr)
+        return out
+
+    def receive_datagram(self, data: bytes, addr: Any = None) -> list[Any]:
+        """The messages in one datagram, as :meth:`poll` would take them (for tests and
+        bridges): every packet is either counted in one drop category or returned."""
+        packets, bad = split_packets(data)
+        self.drops.update(bad)
+        return self._accept(packets, addr)
+
+    def _accept(self, packets: list[bytes], addr: Any) -> list[Any]:
+        out: list[Any] = []
+        for pkt in packets:
+            if not self._verify(pkt):
+                continue
+            msg = self._parse(pkt)
+            if msg is None:
+                continue
+            if self.kind == "udpin" and addr is not None:
+                self.remote = addr  # reply to whoever spoke last
+            self._log(pkt)
+            self.received[msg.get_type()] += 1
+            if self.on_message is not None:
+                self.on_message("in", msg)
+            out.append(msg)
         return out
 
     def wait(self, timeout_s: float) -> list[Any]:
@@ -360,6 +428,8 @@ class MavLink:
         return bool(r)
 
     def close(self) -> None:
+        if getattr(self, "key", None) is not None:
+            self.save_timestamp()
         if self.serial_fd is not None:
             os.close(self.serial_fd)
             self.serial_fd = None

@@ -50,6 +50,9 @@ def build_loop(
     except (OSError, MavError) as exc:
         raise ConfigError(f"mavlink.key_file: {exc}") from exc
     url = mav_url or cfg.mavlink.url
+    stamp_file = cfg.mavlink.signing_timestamp_file
+    if stamp_file is None and key is not None and cfg.persist.path:
+        stamp_file = str(Path(cfg.persist.path).parent / "mavlink-signing.timestamp")
 
     def ground(loop: ControlLoop) -> GroundLink:
         link = MavLink(
@@ -58,6 +61,7 @@ def build_loop(
             component_id=cfg.mavlink.component_id,
             key=key,
             tlog=tlog or cfg.mavlink.tlog,
+            timestamp_file=stamp_file,
         )
         if recorder is not None:
             link.on_message = lambda d, m: recorder.mavlink(loop.t_s, d, str(m))

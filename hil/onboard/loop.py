@@ -111,6 +111,8 @@ class ControlLoop:
         self.startup_notes: list[str] = []  # reported once the loop runs
         self._next_can_heartbeat = 0.0
         self._persist_errors_seen = 0
+        self._dead_reported = False
+        self.ground_errors = 0
         # an accepted PARAM_SET is on disk before its PARAM_VALUE answer goes out (this runs
         # in the MAVLink thread; mode changes from the loop are written asynchronously)
         self.params.on_change = lambda name, _v: (
@@ -252,10 +254,11 @@ class ControlLoop:
         if self.persister is not None:
             if self._mode_to_persist() != self._persisted_mode:
                 self.persist()
-            errors = self.persister.errors
-            if len(errors) > self._persist_errors_seen:  # a failed write: said once each
-                self._persist_errors_seen = len(errors)
-                self.sup.report(self.t_s, "warning", f"state not saved: {errors[-1]}")
+            if self.persister.error_count > self._persist_errors_seen:  # said once each
+                self._persist_errors_seen = self.persister.error_count
+                self.sup.report(
+                    self.t_s, "warning", f"state not saved: {self.persister.errors[-1]}"
+                )
         seq = ps.seq if ps is not None else 0
         self.link.mode = int(res.mode)
         if self.link.send_setpoint(res.command_m, seq, arrival_ns):
@@ -271,6 +274,27 @@ class ControlLoop:
         # systemd: ready after the first whole tick; the watchdog fed from here only
         if not self.notifier.ready_sent:
             self.notifier.ready(f"{self.clock} loop, mode {res.mode.name}")
+        self._feed_watchdog()
+
+    def threads_alive(self) -> list[str]:
+        """The threads the loop depends on that have died (empty: all alive)."""
+        dead = []
+        if self._ground_thread is not None and not self._ground_thread.is_alive():
+            if not self.stop_requested:
+                dead.append("mavlink")
+        if self.persister is not None and not self.persister.alive():
+            dead.append("persist")
+        return dead
+
+    def _feed_watchdog(self) -> None:
+        """WATCHDOG=1 only while every thread the loop depends on lives: a dead thread
+        stops the feeding, and systemd restarts the service."""
+        dead = self.threads_alive()
+        if dead:
+            if not self._dead_reported:
+                self._dead_reported = True
+                self.sup.report(self.t_s, "critical", f"thread died: {', '.join(dead)}")
+            return
         self.notifier.watchdog()
 
     def _can_heartbeat(self, mode: int) -> None:
@@ -282,10 +306,22 @@ class ControlLoop:
             self.stats.send_errors += 1
 
     def _ground_loop(self) -> None:
+        """The MAVLink thread. GroundLink.service never raises; anything else (a closed
+        socket, a full disk under the tlog) is counted, reported once, and the thread
+        goes on."""
         assert self.ground is not None
         while not self.stop_requested:
-            self.ground.service(time.monotonic())
-            self.ground.link.readable(0.02)
+            try:
+                self.ground.service(time.monotonic())
+                self.ground.link.readable(0.02)
+            except Exception as exc:
+                self.ground_errors += 1
+                if self.ground_errors == 1:
+                    with self.lock:
+                        self.sup.report(
+                            self.t_s, "warning", f"MAVLink thread: {type(exc).__name__}"
+                        )
+                time.sleep(0.02)  # not a tight loop if the error persists
 
     def start_ground(self) -> None:
         if self.ground is not None and self._ground_thread is None:

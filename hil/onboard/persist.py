@@ -16,11 +16,14 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import threading
-from collections.abc import Callable
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from hil.atomic import write_atomic
+
+__all__ = ["PersistError", "Persister", "Saved", "load", "write_atomic"]
 
 FORMAT = "petrel-hil/params"
 VERSION = 1
@@ -35,53 +38,6 @@ class PersistError(ValueError):
 class Saved:
     mode: int
     params: dict[str, float] = field(default_factory=dict)
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(
-    path: str | Path, data: bytes, *, _between: Callable[[int], None] | None = None
-) -> None:
-    """Replace ``path`` by ``data`` atomically and durably.
-
-    ``_between`` (tests only) is called after each chunk of the temporary file is
-    written, with the number of bytes written so far: raising there is a crash
-    mid-write.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
-    try:
-        view = memoryview(data)
-        done = 0
-        while done < len(data):
-            done += os.write(fd, view[done : done + 4096])
-            if _between is not None:
-                _between(done)
-        os.fsync(fd)
-    except BaseException:
-        os.close(fd)
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    os.close(fd)
-    try:
-        os.replace(tmp, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
 
 
 def encode(saved: Saved) -> bytes:
@@ -130,7 +86,8 @@ class Persister:
         self._cv = threading.Condition()
         self._closing = False
         self.writes = 0
-        self.errors: list[str] = []
+        self.errors: deque[str] = deque(maxlen=16)  # the latest reasons (bounded)
+        self.error_count = 0
         self._thread = threading.Thread(target=self._run, daemon=True, name="persist")
         self._thread.start()
 
@@ -150,11 +107,15 @@ class Persister:
             try:
                 write_atomic(self.path, encode(item))
                 self.writes += 1
-            except OSError as exc:
+            except Exception as exc:  # a full disk, a bad state: counted, the thread goes on
                 self.errors.append(str(exc))
+                self.error_count += 1
             with self._cv:
                 self._written = item
                 self._cv.notify_all()
+
+    def alive(self) -> bool:
+        return self._thread.is_alive()
 
     def flush(self, timeout_s: float = 5.0) -> bool:
         """Wait until the latest state is on disk."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -56,7 +57,7 @@ class Supervisor:
     cfg: SupervisorConfig = field(default_factory=SupervisorConfig)
     mode: Mode = Mode.FAILSAFE
     reference_rad: float = math.radians(-17.0)
-    events: list[Event] = field(default_factory=list)
+    events: deque[Event] = field(default_factory=lambda: deque(maxlen=256))  # the latest
     failsafe_reason: str = "start-up"
     last_command_m: float = 0.0
     last_sample_t_s: float = -math.inf
