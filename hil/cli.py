@@ -390,7 +390,9 @@ def _add_gcs(sub: Any) -> None:
         "  hil gcs mode NAME           " + MODE_HELP + "\n"
         "  hil gcs param get NAME\n"
         "  hil gcs param set NAME VALUE\n"
-        "  hil gcs watch               print what the vehicle says",
+        "  hil gcs watch               print what the vehicle says\n"
+        "  hil gcs can-monitor         the vehicle's CAN bus, forwarded over MAVLink"
+        " (mavlink.can_forward on), decoded with protocols/petrel.dbc",
     )
     g.add_argument(
         "--url",
@@ -401,8 +403,20 @@ def _add_gcs(sub: Any) -> None:
         "--key-file", default=None, help="MAVLink 2 signing key (32 bytes or 64 hex digits)"
     )
     g.add_argument("--timeout-s", type=positive, default=5.0, help="wait for an answer (s)")
-    g.add_argument("--seconds", type=positive, default=10.0, help="how long 'watch' listens (s)")
-    g.add_argument("action", choices=["status", "mode", "param", "watch"], help="what to do")
+    g.add_argument(
+        "--seconds", type=positive, default=10.0, help="how long watch or can-monitor listens (s)"
+    )
+    g.add_argument(
+        "--can-id",
+        action="append",
+        type=count(0),
+        default=[],
+        metavar="ID",
+        help="can-monitor: only these arbitration ids (repeatable; default: all)",
+    )
+    g.add_argument(
+        "action", choices=["status", "mode", "param", "watch", "can-monitor"], help="what to do"
+    )
     g.add_argument("args", nargs="*", help="mode NAME | param get NAME | param set NAME VALUE")
     g.set_defaults(command_module="gcs")
 

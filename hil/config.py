@@ -132,6 +132,8 @@ class MavlinkConfig:
     #: where the outgoing signing timestamp is kept across restarts (default: beside
     #: persist.path, when both signing and persistence are on)
     signing_timestamp_file: str | None = None
+    #: CAN over MAVLink (MAV_CMD_CAN_FORWARD): a ground-station tool may watch the bus
+    can_forward: bool = False
 
     def __post_init__(self) -> None:
         try:

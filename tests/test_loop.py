@@ -37,6 +37,7 @@ class Rig:
         clock: str = "lockstep",
         period_s: float = 0.1,
         lockstep_timeout_s: float = 2.0,
+        mavlink: dict[str, object] | None = None,
         **supervisor: object,
     ) -> None:
         import dataclasses
@@ -46,6 +47,7 @@ class Rig:
             cfg,
             loop=dataclasses.replace(cfg.loop, clock=clock, period_s=period_s),
             supervisor=dataclasses.replace(cfg.supervisor, **supervisor),  # type: ignore[arg-type]
+            mavlink=dataclasses.replace(cfg.mavlink, **(mavlink or {})),  # type: ignore[arg-type]
         )
         ch = unique_virtual_channel("loop")
         self.channel = ch
@@ -305,3 +307,121 @@ def test_the_demo_can_log_names_the_bus_for_both_sides(tmp_path: Path) -> None:
     assert main(["demo", "--out", str(out), "--duration-s", "60", "--switch-at-s", "30"]) == 0
     channels = {m.channel for m in can.LogReader(str(out / "can.log"))}
     assert len(channels) == 1 and next(iter(channels)).startswith("demo-"), channels
+
+
+def test_the_watchdog_is_fed_only_while_the_mavlink_thread_lives() -> None:
+    """A dead MAVLink thread stops the systemd watchdog (so systemd restarts the service),
+    and the loop says so once."""
+    rig = Rig()
+    pings: list[float] = []
+    rig.loop.notifier.watchdog = lambda: pings.append(rig.loop.t_s)  # type: ignore[method-assign]
+    try:
+        rig.loop.run(ticks=10)
+        assert len(pings) == 10
+        thread = rig.loop._ground_thread
+        assert thread is not None and thread.is_alive()
+        dead = threading.Thread(target=lambda: None)
+        dead.start()
+        dead.join()
+        rig.loop._ground_thread = dead  # the MAVLink thread has died
+        rig.loop.run(ticks=10)
+        assert len(pings) == 10  # not fed since
+        texts = [e.text for e in rig.loop.sup.events]
+        assert texts.count("thread died: mavlink") == 1
+        rig.loop._ground_thread = thread
+        rig.loop.run(ticks=3)
+        assert len(pings) == 13  # alive again: fed again
+    finally:
+        rig.close()
+
+
+def _operate(rig: Rig, fn: object) -> dict[str, object]:
+    """Run ``fn(result)`` in an operator thread while the loop ticks in this one."""
+    result: dict[str, object] = {}
+    op = threading.Thread(target=fn, args=(result,))  # type: ignore[arg-type]
+    op.start()
+    while op.is_alive():
+        rig.loop.run(ticks=2)
+    return result
+
+
+def test_standard_modes_are_published_for_the_all_dialect() -> None:
+    """AVAILABLE_MODES (435) on request, CURRENT_MODE (436) on change and at 1 Hz,
+    AVAILABLE_MODES_MONITOR (437), read with pymavlink's all dialect."""
+    from pymavlink.dialects.v20 import all as dialect
+
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=10)
+
+        def operator(result: dict[str, object]) -> None:
+            gs = rig.gcs
+            gs.connect(5.0)
+            gs.link.send(
+                dialect.MAVLink_command_long_message(
+                    1, 1, dialect.MAV_CMD_REQUEST_MESSAGE, 0,
+                    dialect.MAVLINK_MSG_ID_AVAILABLE_MODES, 0, 0, 0, 0, 0, 0,
+                )
+            )  # fmt: skip
+            modes = []
+            while len(modes) < 4:
+                m = gs.pump(5.0, lambda m: m.get_type() == "AVAILABLE_MODES")
+                if m is None:
+                    break
+                modes.append(m)
+            result["modes"] = modes
+            result["mode_ok"] = gs.set_mode(int(Mode.PID))
+            current = None
+            for _ in range(20):
+                current = gs.pump(2.0, lambda m: m.get_type() == "CURRENT_MODE")
+                if current is not None and current.custom_mode == int(Mode.PID):
+                    break
+            result["current"] = current
+            result["monitor"] = gs.pump(3.0, lambda m: m.get_type() == "AVAILABLE_MODES_MONITOR")
+
+        result = _operate(rig, operator)
+        modes = result["modes"]
+        assert isinstance(modes, list) and len(modes) == 4
+        names = {m.custom_mode: m.mode_name for m in modes}  # type: ignore[attr-defined]
+        assert names == {0: "FAILSAFE", 1: "PID", 2: "RS", 3: "ADAPTIVE_RS"}
+        assert all(m.number_modes == 4 and m.properties == 0 for m in modes)  # type: ignore[attr-defined]
+        assert result["mode_ok"] == (True, "ACCEPTED")
+        current = result["current"]
+        assert current is not None and current.custom_mode == 1  # type: ignore[attr-defined]
+        assert result["monitor"] is not None
+    finally:
+        rig.close()
+
+
+def test_can_over_mavlink_is_off_by_default_and_forwards_filtered_frames_when_on() -> None:
+    from protocols.codec import PitchState, frame_id
+
+    off = Rig()
+    try:
+        off.loop.run(ticks=5)
+
+        def refused(result: dict[str, object]) -> None:
+            try:
+                off.gcs.can_monitor(1.0, lambda a, d: None)
+            except Exception as exc:
+                result["why"] = str(exc)
+
+        assert "CAN forward off" in str(_operate(off, refused)["why"])
+    finally:
+        off.close()
+    on = Rig(mavlink={"can_forward": True})
+    pitch_id = frame_id(PitchState)
+    try:
+        on.loop.run(ticks=5)
+
+        def monitor(result: dict[str, object]) -> None:
+            frames: list[tuple[int, bytes]] = []
+            on.gcs.can_monitor(1.5, lambda a, d: frames.append((a, d)), ids=[pitch_id])
+            result["frames"] = frames
+
+        frames = _operate(on, monitor)["frames"]
+        assert isinstance(frames, list) and len(frames) >= 5
+        assert {a for a, _ in frames} == {pitch_id}  # the filter held
+        assert all(len(d) == 8 for _, d in frames)
+    finally:
+        on.close()

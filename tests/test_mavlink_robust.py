@@ -125,7 +125,7 @@ def test_unknown_ids_and_incompat_flags_are_counted_apart() -> None:
     try:
         pkt = bytearray(_packed(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)))
         unknown = bytearray(pkt)
-        unknown[7:10] = (60000).to_bytes(3, "little")
+        unknown[7:10] = (0xFFFF00).to_bytes(3, "little")  # no dialect defines it
         flagged = bytearray(pkt)
         flagged[2] = 0x02
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

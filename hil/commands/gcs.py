@@ -13,13 +13,13 @@ from hil.ground.gcs import GcsError, GroundStation
 from hil.ground.mav import MavError
 from protocols.modes import parse_mode
 
-USAGE = "hil gcs status | mode NAME | param get NAME | param set NAME VALUE | watch"
+USAGE = "hil gcs status | mode NAME | param get NAME | param set NAME VALUE | watch | can-monitor"
 
 
 def _check_usage(args: argparse.Namespace) -> None:
     """Refuse malformed actions before any socket is opened."""
     a = args.args
-    if args.action in ("status", "watch") and a:
+    if args.action in ("status", "watch", "can-monitor") and a:
         raise ConfigError(f"{args.action} takes no arguments ({USAGE})")
     if args.action == "mode":
         if len(a) != 1:
@@ -84,9 +84,33 @@ def _act(gs: GroundStation, args: argparse.Namespace) -> int:
         why = why or "refused by the vehicle"
         print(f"{a[1]} = {got:g}" + ("" if ok else f"  ({why})"))
         return 0 if ok else 1
+    if args.action == "can-monitor":
+        return _can_monitor(gs, args)
     end = time.monotonic() + args.seconds
     while time.monotonic() < end:
         for msg in gs.link.wait(min(0.5, end - time.monotonic())):
             gs._absorb(msg)
             print(msg)
+    return 0
+
+
+def _can_monitor(gs: GroundStation, args: argparse.Namespace) -> int:
+    """Print the vehicle's CAN frames as they come, decoded with the project's DBC."""
+    from protocols.codec import database
+
+    db = database()
+    t0 = time.monotonic()
+
+    def show(arb: int, data: bytes) -> None:
+        try:
+            msg = db.get_message_by_frame_id(arb)
+            sig = msg.decode(data, decode_choices=False)
+            assert isinstance(sig, dict)
+            text = " ".join(f"{k}={v:g}" for k, v in sig.items() if isinstance(v, int | float))
+            print(f"{time.monotonic() - t0:8.3f}  0x{arb:03X} {msg.name:<20} {text}", flush=True)
+        except Exception:  # an id or payload the DBC does not know: shown raw
+            print(f"{time.monotonic() - t0:8.3f}  0x{arb:03X} {'?':<20} {data.hex()}", flush=True)
+
+    n = gs.can_monitor(args.seconds, show, ids=args.can_id or None)
+    print(f"{n} frames in {args.seconds:g} s")
     return 0

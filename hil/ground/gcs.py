@@ -14,7 +14,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import all as mavlink
 
 from hil.ground.mav import MavLink, load_key
 from protocols.modes import MODE_NAMES
@@ -161,6 +161,49 @@ class GroundStation:
         if not ok:
             self.pump(0.3)
         return ok, got, "; ".join(self.texts)
+
+    def can_monitor(self, seconds: float, on_frame: Any, *, ids: list[int] | None = None) -> int:
+        """Ask the vehicle to forward its CAN bus (MAV_CMD_CAN_FORWARD, renewed every 2 s,
+        as ArduPilot's forwarding lapses after 5 s), optionally filtered to ``ids``;
+        call ``on_frame(arbitration_id, data)`` for each CAN_FRAME; the frames seen."""
+        if self.heartbeat is None:
+            self.connect(5.0)
+        if ids:
+            self.link.send(
+                mavlink.MAVLink_can_filter_modify_message(
+                    self.target_system, self.target_component, 0,
+                    mavlink.CAN_FILTER_REPLACE, len(ids[:16]), (ids[:16] + [0] * 16)[:16],
+                )
+            )  # fmt: skip
+        ack = self._command(mavlink.MAV_CMD_CAN_FORWARD, 1.0)
+        if ack is None or int(ack.result) != mavlink.MAV_RESULT_ACCEPTED:
+            why = self.texts[-1] if self.texts else "no answer"
+            raise GcsError(f"CAN forwarding refused: {why}")
+        seen, end, renew = 0, time.monotonic() + seconds, time.monotonic() + 2.0
+        try:
+            while (left := end - time.monotonic()) > 0:
+                if time.monotonic() >= renew:
+                    self.link.send(self._command_msg(mavlink.MAV_CMD_CAN_FORWARD, 1.0))
+                    renew = time.monotonic() + 2.0
+                msg = self.pump(min(left, 0.5), lambda m: m.get_type() == "CAN_FRAME")
+                if msg is not None:
+                    seen += 1
+                    on_frame(int(msg.id), bytes(msg.data[: int(msg.len)]))
+        finally:
+            self.link.send(self._command_msg(mavlink.MAV_CMD_CAN_FORWARD, 0.0))
+        return seen
+
+    def _command_msg(self, command: int, p1: float) -> Any:
+        return mavlink.MAVLink_command_long_message(
+            self.target_system, self.target_component, command, 0, p1, 0, 0, 0, 0, 0, 0
+        )
+
+    def _command(self, command: int, p1: float, timeout_s: float = 5.0) -> Any:
+        self.texts.clear()
+        self.link.send(self._command_msg(command, p1))
+        return self.pump(
+            timeout_s, lambda m: m.get_type() == "COMMAND_ACK" and int(m.command) == command
+        )
 
     def close(self) -> None:
         self.link.close()

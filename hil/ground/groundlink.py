@@ -20,10 +20,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import all as mavlink
 
 from hil.ground.mav import MavLink
-from protocols.modes import MODE_NAMES
+from protocols.modes import MODE_NAMES, Mode
 
 SEVERITY = {
     "critical": mavlink.MAV_SEVERITY_CRITICAL,
@@ -103,6 +103,7 @@ class Telemetry:
     a_est_deg: float = math.nan
     can_state: int = 0  # protocols.canerr.STATES index: active, warning, passive, bus_off
     can_errors: int = 0
+    intended_mode: int = 0  # the mode a pending switch is taking it to (else the mode)
 
 
 #: What the link ignored or refused, by reason (``GroundLink.counts``).
@@ -114,11 +115,22 @@ COUNT_CATEGORIES = (
     "refused_value",  # NaN, inf, out of range, wrong flag
     "handler_error",  # an exception in a handler: counted, reported once, the link goes on
     "param_list_in_flight",  # a PARAM_REQUEST_LIST while that requester's list is streaming
+    "can_forward_dropped",  # CAN frames not forwarded: the rate limit or a full queue
 )
+
+#: A mode as AVAILABLE_MODES describes it: (custom_mode number, name, user-selectable).
+ModeInfo = tuple[int, str, bool]
+
+
+def all_modes() -> list[ModeInfo]:
+    """Every mode of protocols.modes, all selectable (FAILSAFE too: an operator may park)."""
+    return [(int(m), m.name, True) for m in Mode]
+
 
 #: Messages whose targets say who must act on them.
 _TARGETED = {
     "SET_MODE",
+    "CAN_FILTER_MODIFY",
     "COMMAND_LONG",
     "COMMAND_INT",
     "PARAM_SET",
@@ -140,6 +152,9 @@ class GroundLink:
 
     #: PARAM_VALUEs sent per second while lists are streaming (telemetry goes first).
     PARAM_RATE_HZ = 50.0
+    #: CAN_FRAMEs forwarded per second at most, and how long one MAV_CMD_CAN_FORWARD lasts.
+    CAN_FORWARD_RATE_HZ = 100.0
+    CAN_FORWARD_KEEPALIVE_S = 5.0
 
     def __init__(
         self,
@@ -149,8 +164,20 @@ class GroundLink:
         params: ParamStore,
         telemetry: Callable[[], Telemetry],
         attitude_rate_hz: float = 10.0,
+        modes: Callable[[], list[ModeInfo]] = all_modes,
+        can_forward: bool = False,
     ) -> None:
         self.link = link
+        self.modes = modes
+        self.can_forward_allowed = can_forward
+        self._can_until = -math.inf  # forwarding runs this long after each MAV_CMD_CAN_FORWARD
+        self._can_to: tuple[int, int] = (0, 0)
+        self._can_filter: set[int] = set()
+        self._can_queue: deque[tuple[int, bytes]] = deque(maxlen=256)
+        self._can_credit = 0.0
+        self._last_mode_sent: int | None = None
+        self._modes_seen: list[ModeInfo] | None = None
+        self.modes_seq = 0
         self.request_mode = request_mode
         self.params = params
         self.telemetry = telemetry
@@ -208,7 +235,11 @@ class GroundLink:
                 )
             )
             self._next_att = now + self.attitude_period_s
+        if tm.mode != self._last_mode_sent:  # CURRENT_MODE on every change, and at 1 Hz
+            self._current_mode(tm)
         if now >= self._next_nv:
+            self._current_mode(tm)
+            self._modes_monitor()
             for name, v in (
                 ("dist_f_hz", tm.f_est_hz),
                 ("dist_a_deg", tm.a_est_deg),
@@ -221,6 +252,124 @@ class GroundLink:
                     mavlink.MAVLink_named_value_float_message(tm.boot_ms % 2**32, name.encode(), v)
                 )
             self._next_nv = now + 1.0
+
+    def _current_mode(self, tm: Telemetry) -> None:
+        self.link.send(
+            mavlink.MAVLink_current_mode_message(
+                mavlink.MAV_STANDARD_MODE_NON_STANDARD, tm.mode, tm.intended_mode
+            )
+        )
+        self._last_mode_sent = tm.mode
+
+    def _modes_monitor(self) -> None:
+        modes = self.modes()
+        if modes != self._modes_seen:  # the set changed (a design became unavailable)
+            if self._modes_seen is not None:
+                self.modes_seq = (self.modes_seq + 1) % 256
+            self._modes_seen = modes
+        self.link.send(mavlink.MAVLink_available_modes_monitor_message(self.modes_seq))
+
+    def _available_modes(self, index: int) -> bool:
+        """AVAILABLE_MODES for mode ``index`` (1-based), or all of them for 0."""
+        modes = self.modes()
+        if not 0 <= index <= len(modes):
+            return False
+        for i, (number, name, selectable) in enumerate(modes, start=1):
+            if index in (0, i):
+                props = 0 if selectable else mavlink.MAV_MODE_PROPERTY_NOT_USER_SELECTABLE
+                self.link.send(
+                    mavlink.MAVLink_available_modes_message(
+                        len(modes),
+                        i,
+                        mavlink.MAV_STANDARD_MODE_NON_STANDARD,
+                        number,
+                        props,
+                        name.encode(),
+                    )
+                )
+        return True
+
+    def _request_message(self, msg: Any) -> None:
+        """MAV_CMD_REQUEST_MESSAGE: the standard-mode messages; anything else unsupported."""
+        want, arg = float(msg.param1), float(msg.param2)
+        if not (math.isfinite(want) and math.isfinite(arg)):
+            self._refuse(msg, int(msg.command), mavlink.MAV_RESULT_DENIED, "REQUEST_MESSAGE: NaN")
+            return
+        cmd = int(msg.command)
+        if want == mavlink.MAVLINK_MSG_ID_AVAILABLE_MODES:
+            ok = arg == int(arg) and self._available_modes(int(arg)) if arg >= 0 else False
+            self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
+        elif want == mavlink.MAVLINK_MSG_ID_CURRENT_MODE:
+            self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
+            self._current_mode(self.telemetry())
+        elif want == mavlink.MAVLINK_MSG_ID_AVAILABLE_MODES_MONITOR:
+            self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
+            self._modes_monitor()
+        else:
+            self.counts["unsupported_command"] += 1
+            self._ack(msg, cmd, mavlink.MAV_RESULT_UNSUPPORTED)
+
+    # --- CAN over MAVLink (MAV_CMD_CAN_FORWARD, CAN_FRAME, CAN_FILTER_MODIFY)
+    def _can_forward(self, msg: Any) -> None:
+        cmd, bus = int(msg.command), float(msg.param1)
+        if not self.can_forward_allowed:
+            self._refuse(
+                msg, cmd, mavlink.MAV_RESULT_DENIED, "CAN forward off (mavlink.can_forward)"
+            )
+            return
+        if not math.isfinite(bus) or bus not in (0.0, 1.0):
+            self._refuse(msg, cmd, mavlink.MAV_RESULT_DENIED, "CAN forward: bus must be 0 or 1")
+            return
+        if bus == 0.0:
+            self._can_until = -math.inf
+            self._can_queue.clear()
+        else:
+            self._can_until = time.monotonic() + self.CAN_FORWARD_KEEPALIVE_S
+            self._can_to = (msg.get_srcSystem(), msg.get_srcComponent())
+        self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
+
+    def _can_filter_modify(self, msg: Any) -> None:
+        n = int(msg.num_ids)
+        ids = {int(i) for i in list(msg.ids)[: max(0, min(n, 16))]}
+        op = int(msg.operation)
+        if op == mavlink.CAN_FILTER_REPLACE:
+            self._can_filter = ids
+        elif op == mavlink.CAN_FILTER_ADD:
+            self._can_filter |= ids
+        elif op == mavlink.CAN_FILTER_REMOVE:
+            self._can_filter -= ids
+        else:
+            self.counts["refused_value"] += 1
+        if self._can_filter:
+            kept = [f for f in self._can_queue if f[0] in self._can_filter]
+            self._can_queue.clear()
+            self._can_queue.extend(kept)
+
+    def forward_can(self, arbitration_id: int, data: bytes) -> None:
+        """A frame seen on the vehicle's bus (called from the control loop: never blocks).
+        Queued for forwarding while a ground station asked for it and its id passes the
+        filter (an empty filter passes every id)."""
+        if time.monotonic() > self._can_until:
+            return
+        if self._can_filter and arbitration_id not in self._can_filter:
+            return
+        if len(self._can_queue) == self._can_queue.maxlen:
+            self.counts["can_forward_dropped"] += 1
+        self._can_queue.append((arbitration_id, bytes(data[:8])))
+
+    def _stream_can(self, dt_s: float) -> None:
+        if not self._can_queue:
+            self._can_credit = 0.0
+            return
+        self._can_credit = min(self._can_credit + dt_s * self.CAN_FORWARD_RATE_HZ, 20.0)
+        while self._can_queue and self._can_credit >= 1.0:
+            arb, data = self._can_queue.popleft()
+            self.link.send(
+                mavlink.MAVLink_can_frame_message(
+                    *self._can_to, 0, len(data), arb, list(data.ljust(8, b"\x00"))
+                )
+            )
+            self._can_credit -= 1.0
 
     def _param_value(self, index: int) -> None:
         p = self.params.params[index]
@@ -275,7 +424,7 @@ class GroundLink:
 
     def _refuse(self, msg: Any, command: int, result: int, text: str) -> None:
         self.counts["refused_value"] += 1
-        self.statustext("warning", text)
+        self._send_text("warning", text)  # the reason first, so it is in when the ACK is read
         self._ack(msg, command, result)
 
     def _set_mode(self, msg: Any, command: int, flags: float, mode: float) -> None:
@@ -296,7 +445,7 @@ class GroundLink:
             return
         ok, why = self.request_mode(int(mode))
         if not ok:  # the reason first, so it is in when the ACK is read
-            self.statustext("warning", f"{_mode_name(int(mode))} {why}")
+            self._send_text("warning", f"{_mode_name(int(mode))} {why}")
         self._ack(msg, command, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
 
     def handle(self, msg: Any) -> None:
@@ -311,8 +460,13 @@ class GroundLink:
                 msg, mavlink.MAVLINK_MSG_ID_SET_MODE, float(msg.base_mode), float(msg.custom_mode)
             )
         elif kind == "COMMAND_LONG":
-            if int(msg.command) == mavlink.MAV_CMD_DO_SET_MODE:
-                self._set_mode(msg, int(msg.command), float(msg.param1), float(msg.param2))
+            command = int(msg.command)
+            if command == mavlink.MAV_CMD_DO_SET_MODE:
+                self._set_mode(msg, command, float(msg.param1), float(msg.param2))
+            elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+                self._request_message(msg)
+            elif command == mavlink.MAV_CMD_CAN_FORWARD:
+                self._can_forward(msg)
             else:
                 self.counts["unsupported_command"] += 1
                 self._ack(msg, int(msg.command), mavlink.MAV_RESULT_UNSUPPORTED)
@@ -329,6 +483,8 @@ class GroundLink:
                     0, msg.get_srcSystem(), msg.get_srcComponent(), list(nak)
                 )
             )
+        elif kind == "CAN_FILTER_MODIFY":
+            self._can_filter_modify(msg)
         elif kind == "PARAM_REQUEST_LIST":
             who = (msg.get_srcSystem(), msg.get_srcComponent())
             if who in self._lists:
@@ -350,7 +506,7 @@ class GroundLink:
             ok, why = self.params.set(name, value)
             if not ok:
                 self.counts["refused_value"] += 1
-                self.statustext("warning", f"refused {why}")
+                self._send_text("warning", f"refused {why}")
             if p is not None:
                 self._param_value(self.params.params.index(p))
 
@@ -378,6 +534,7 @@ class GroundLink:
             self._periodic(now)
             mono = time.monotonic()
             self._stream_params(mono - self._last_service)
+            self._stream_can(mono - self._last_service)
             self._last_service = mono
         except Exception as exc:
             self._handler_failed("send", exc)

@@ -1,6 +1,9 @@
 """The MAVLink link: UDP or serial transport, MAVLink 2 framing, signing gate, telemetry log.
 
-pymavlink is kept behind this module (dialect chosen explicitly: ``common``).
+pymavlink is kept behind this module (dialect chosen explicitly: ``all``, which is
+``common`` plus the messages still in development there, among them the standard-mode
+messages AVAILABLE_MODES, CURRENT_MODE and AVAILABLE_MODES_MONITOR; on the wire the common
+messages are the same).
 Incoming datagrams are split into packets here, and when signing is on each
 packet is verified *before* pymavlink sees it: the signature first, then the
 timestamp against the stream's last one, and only a packet that passes both
@@ -26,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import all as mavlink
 
 from hil.atomic import write_atomic
 from hil.mavurl import BAUD_RATES, URL_FORMS, MavError, parse_url

@@ -71,6 +71,8 @@ def build_loop(
             params=loop.params,
             telemetry=loop.snapshot,
             attitude_rate_hz=min(cfg.mavlink.attitude_rate_hz, 1.0 / cfg.loop.period_s),
+            modes=loop.available_modes,
+            can_forward=cfg.mavlink.can_forward,
         )
 
     next_poles = [0.0]
@@ -121,6 +123,9 @@ def build_loop(
         notifier=notifier,
         persister=persister,
     )
+    if cfg.mavlink.can_forward and loop.ground is not None:
+        ground_link = loop.ground
+        loop.link.on_raw = lambda m: ground_link.forward_can(m.arbitration_id, bytes(m.data))
     if recorder is not None:
 
         def on_frame(f: Any) -> None:

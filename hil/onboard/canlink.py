@@ -58,6 +58,7 @@ class ControllerLink:
         self.last_status: SliderStatus | None = None
         self._last_seq: int | None = None
         self.on_frame: Callable[[object], None] | None = None  # every decoded frame
+        self.on_raw: Callable[[can.Message], None] | None = None  # every frame, as received
         self.health = BusHealth()  # from the kernel's error frames (SocketCAN)
 
     def receive_sample(self, timeout_s: float) -> tuple[PitchState, int] | None:
@@ -71,6 +72,8 @@ class ControllerLink:
             if msg is None:
                 return None
             t_ns = time.monotonic_ns()
+            if self.on_raw is not None:
+                self.on_raw(msg)
             if msg.is_error_frame:
                 self.health.on_error_frame(msg.arbitration_id, bytes(msg.data))
                 continue
@@ -116,6 +119,8 @@ class ControllerLink:
             return False
         if self.on_frame is not None:
             self.on_frame(sp)
+        if self.on_raw is not None:
+            self.on_raw(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
         self.stats.setpoints += 1
         self.stats.latencies_us.append(float(latency_us))
         return True

@@ -168,6 +168,13 @@ class ControlLoop:
             except can.CanError as exc:
                 raise ValueError(f"the bus refused the frame: {exc}") from exc
 
+    def available_modes(self) -> list[tuple[int, str, bool]]:
+        """The modes and whether an operator may select them now (a mode whose design
+        cannot be made at this period is not)."""
+        with self.lock:
+            broken = set(self.sup.design_errors)
+        return [(int(m), m.name, m not in broken) for m in Mode]
+
     def _params(self) -> ParamStore:
         sup = self.sup
         store = ParamStore(lock=self.lock)
@@ -240,6 +247,8 @@ class ControlLoop:
             res = self.sup.tick(self.t_s, ps)
             tm = self.telemetry
             tm.mode = int(res.mode)
+            pending = self.sup.pending if self.sup.pending is not None else self.sup.auto_mode
+            tm.intended_mode = int(pending) if pending is not None else tm.mode
             tm.failsafe = res.mode == Mode.FAILSAFE
             tm.boot_ms = int((time.monotonic_ns() - self._t0_ns) / 1e6)
             if ps is not None:
