@@ -14,6 +14,7 @@ board arrives again (the bus demonstrably carries traffic).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 # error classes: the bits of the CAN id (linux/can/error.h)
@@ -100,11 +101,20 @@ class BusHealth:
     error_frames: int = 0
     by_class: dict[str, int] = field(default_factory=dict)
     bus_off_count: int = 0
-    transitions: list[tuple[str, str]] = field(default_factory=list)
+    transitions: deque[tuple[str, str]] = field(default_factory=lambda: deque(maxlen=64))
+
+    worst: str = "active"  # the worst state since the last take_worst()
 
     @property
     def severity(self) -> int:
         return STATES.index(self.state)
+
+    def take_worst(self) -> str:
+        """The worst state seen since the last call (a bus-off that came and went
+        between two reads is still reported), and start a new interval."""
+        out = self.worst if STATES.index(self.worst) > self.severity else self.state
+        self.worst = self.state
+        return out
 
     def _go(self, new: str) -> bool:
         if new == self.state:
@@ -112,6 +122,8 @@ class BusHealth:
         self.transitions.append((self.state, new))
         if new == "bus_off":
             self.bus_off_count += 1
+        if STATES.index(new) > STATES.index(self.worst):
+            self.worst = new
         self.state = new
         return True
 

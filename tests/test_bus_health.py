@@ -84,7 +84,7 @@ def _bus_off_then_clear(rig: Rig) -> None:
     ok, why = rig.loop.request_mode(int(Mode.RS))
     assert not ok and "bus-off" in why
     rig.core.set_fault("bus_off", False)
-    rig.loop.run(ticks=5)
+    rig.loop.run(ticks=12)  # bus notices go out at most once a second of loop time
     assert rig.loop.link.health.state == "active"
 
 
@@ -159,4 +159,48 @@ def test_a_timed_bus_off_ends_by_itself_like_the_kernels_restart_ms() -> None:
         assert h.state == "active"
         assert rig.loop.sup.mode == Mode.FAILSAFE  # latched until an operator selects a mode
     finally:
+        rig.close()
+
+
+def _inject_error(spy: can.BusABC, state: str) -> None:
+    arb, data = error_frame(state)
+    spy.send(can.Message(arbitration_id=arb, data=data, is_error_frame=True, is_extended_id=False))
+
+
+def test_a_bus_off_that_comes_and_goes_between_two_ticks_is_still_a_failsafe() -> None:
+    rig = Rig(lockstep_timeout_s=0.2)
+    spy = can.Bus(interface="virtual", channel=rig.channel)
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        # the kernel says bus-off, then the board's next frame proves the bus is back:
+        # both arrive before the tick reads the bus state
+        _inject_error(spy, "bus_off")
+        rig.loop.run(ticks=1)
+        assert rig.loop.link.health.state == "active"
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        assert any("CAN bus-off" in e.text for e in rig.loop.sup.events)
+    finally:
+        spy.shutdown()
+        rig.close()
+
+
+def test_a_flapping_bus_is_summarised_not_announced_change_by_change() -> None:
+    rig = Rig(lockstep_timeout_s=0.2)
+    spy = can.Bus(interface="virtual", channel=rig.channel)
+    try:
+        rig.loop.run(ticks=5)
+        before = len(rig.loop.sup.events)
+        for k in range(40):  # 4 s of loop time, the state changing every other tick
+            if k % 4 in (0, 2):
+                _inject_error(spy, "passive" if k % 4 == 0 else "active")
+            rig.loop.run(ticks=1)
+        changes = [t for t in rig.loop.link.health.transitions if "passive" in t]
+        assert len(changes) == 20
+        notices = [e.text for e in list(rig.loop.sup.events)[before:] if "CAN bus" in e.text]
+        assert 3 <= len(notices) <= 5  # about one a second, not 40
+        assert any("changes" in t for t in notices)
+    finally:
+        spy.shutdown()
         rig.close()

@@ -316,7 +316,7 @@ def test_error_frames_on_socketcan_reach_the_link_as_bus_health(tmp_path: Path) 
         h = link.health
         assert h.error_frames == 2 and h.bus_off_count == 1
         assert h.by_class.get("bus_off") == 1 and h.by_class.get("controller") == 1
-        assert h.transitions == [
+        assert list(h.transitions) == [
             ("active", "passive"),
             ("passive", "bus_off"),
             ("bus_off", "active"),

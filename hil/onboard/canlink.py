@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -25,14 +26,18 @@ from protocols.codec import (
     signal_range,
 )
 
+#: How many of the latest samples a timing statistic keeps.
+STATS_RING = 16384
+
 
 @dataclass(slots=True)
 class LinkStats:
     samples: int = 0
     setpoints: int = 0
     missed_samples: int = 0  # gaps in the PITCH_STATE sequence numbers
-    transit_us: list[float] = field(default_factory=list)  # sender's timestamp to our wake-up
-    latencies_us: list[float] = field(default_factory=list)
+    # the latest samples only (rings): the statistics of a day at sea stay flat in memory
+    transit_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_RING))
+    latencies_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_RING))
     send_errors: int = 0
     nonfinite_commands: int = 0
 

@@ -19,13 +19,14 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
 
 from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
-from hil.onboard.canlink import ControllerLink
+from hil.onboard.canlink import STATS_RING, ControllerLink
 from hil.onboard.persist import Persister, Saved
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Event, Mode, Supervisor
@@ -48,8 +49,8 @@ class LoopStats:
     samples: int = 0
     missed_ticks: int = 0
     overruns: int = 0
-    lateness_us: list[float] = field(default_factory=list)
-    latency_us: list[float] = field(default_factory=list)
+    lateness_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_RING))
+    latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_RING))
     realtime: str = "not requested"
     send_errors: int = 0
 
@@ -241,7 +242,7 @@ class ControlLoop:
             if self.link.last_status is not None:
                 self.sup.on_status(self.link.last_status)
             health = self.link.health
-            self.sup.on_bus_state(self.t_s, health.state)
+            self.sup.on_bus_state(self.t_s, health.take_worst())
             if self.ground is not None:
                 self.sup.ground_station_lost(self.t_s, time.monotonic() - self.ground.last_rx)
             res = self.sup.tick(self.t_s, ps)

@@ -67,6 +67,10 @@ class Supervisor:
     auto_mode: Mode | None = None  # entered by itself at the first fresh sample after start-up
     bus_state: str = "active"
     _mode_before_bus_off: Mode | None = None
+    _bus_changes: int = 0
+    _bus_recovered: bool = False
+    _bus_resume: Mode | None = None
+    _last_bus_notice_t: float = -math.inf
     on_event: Callable[[Event], None] | None = None
     _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
     design_errors: dict[Mode, str] = field(default_factory=dict)
@@ -163,27 +167,50 @@ class Supervisor:
     def on_status(self, status: SliderStatus) -> None:
         self.last_status = status
 
+    #: Bus-state notices go out at most this often (s); changes between are summarised.
+    BUS_NOTICE_PERIOD_S = 1.0
+
     def on_bus_state(self, t_s: float, state: str) -> None:
-        """The CAN link's state (protocols.canerr.STATES): bus-off is a failsafe."""
+        """The CAN link's state (protocols.canerr.STATES): bus-off is a failsafe.
+
+        Each tick passes the worst state seen since the last one. Entering the failsafe
+        is always said at once; the other changes (warning, passive, recovery) at most
+        once a second, a flapping bus summarised in one line."""
         old, self.bus_state = self.bus_state, state
-        if state == old:
-            return
-        if state == "bus_off":
-            self._mode_before_bus_off = self.mode if self.mode != Mode.FAILSAFE else None
-            self._enter_failsafe(t_s, "CAN bus-off, board unreachable")
-        elif old == "bus_off":
-            back = self._mode_before_bus_off if self.cfg.resume_after_bus_recovery else None
-            self._emit(
-                t_s,
-                "notice",
-                f"CAN bus recovered ({state})"
-                + (f": resuming {back.name}" if back is not None else "; FAILSAFE latched"),
+        if state != old:
+            self._bus_changes += 1
+            if state == "bus_off":
+                self._mode_before_bus_off = self.mode if self.mode != Mode.FAILSAFE else None
+                was = self.mode
+                self._enter_failsafe(t_s, "CAN bus-off, board unreachable")
+                if was != Mode.FAILSAFE:  # the failsafe's own message said it, at once
+                    self._bus_changes, self._last_bus_notice_t = 0, t_s
+            elif old == "bus_off":
+                back = self._mode_before_bus_off if self.cfg.resume_after_bus_recovery else None
+                self._bus_recovered = True
+                self._bus_resume = back
+                if back is not None:
+                    self.auto_mode = back
+                self._mode_before_bus_off = None
+        if self._bus_changes and t_s - self._last_bus_notice_t >= self.BUS_NOTICE_PERIOD_S:
+            self._bus_notice(t_s)
+
+    def _bus_notice(self, t_s: float) -> None:
+        state, n = self.bus_state, self._bus_changes
+        if self._bus_recovered and state != "bus_off":
+            r = self._bus_resume
+            text = f"CAN bus recovered ({state}); " + (
+                f"resuming {r.name}" if r is not None else "FAILSAFE latched"
             )
-            if back is not None:
-                self.auto_mode = back
-            self._mode_before_bus_off = None
         else:
-            self._emit(t_s, "warning" if state != "active" else "info", f"CAN bus {state}")
+            text = f"CAN bus {state}"
+        if n > 1:
+            text += f" ({n} changes)"
+        severity = "notice" if self._bus_recovered else ("info" if state == "active" else "warning")
+        self._emit(t_s, severity, text)
+        self._bus_changes = 0
+        self._bus_recovered = False
+        self._last_bus_notice_t = t_s
 
     def ground_station_lost(self, t_s: float, silent_s: float) -> None:
         """The loop reports how long the ground station has been silent."""
