@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import queue
 import threading
 import time
@@ -90,6 +91,8 @@ def blueprint() -> rrb.Blueprint:
 class RecorderStats:
     logged: int = 0
     dropped: int = 0
+    errors: int = 0  # disk full, a failing writer: counted, never raised
+    pauses: int = 0  # times the recording stopped for want of disk, and resumed later
 
 
 class Recorder:
@@ -112,10 +115,22 @@ class Recorder:
         self.files: list[Path] = []
         self.removed = 0
         bp = blueprint()
+        self.sink = sink
+        self.paused = False
+        self.last_error = ""
+        self.stats = RecorderStats()
         if sink == "rrd":
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(self.path, default_blueprint=bp)
-            self.files.append(self.path)
+            free = self._free_bytes()
+            if free is not None and free < self.RESUME_FREE_BYTES:
+                # Rerun's save() can block for good on a disk that fills under it: start
+                # paused, and begin a file once there is room (see _check_disk)
+                self.paused = True
+                self.stats.pauses += 1
+                self._error(f"recording paused: disk full ({free} bytes free)")
+            else:
+                self.rec.save(self.path, default_blueprint=bp)
+                self.files.append(self.path)
         elif sink == "spawn":
             self.rec.spawn(default_blueprint=bp)
         elif sink == "serve":
@@ -123,7 +138,7 @@ class Recorder:
         else:
             raise ValueError(f"unknown recording sink {sink!r}")
         self.q: queue.Queue[tuple[Any, ...] | None] = queue.Queue(maxsize=maxsize)
-        self.stats = RecorderStats()
+        self._next_disk_check = 0.0
         self._last_mode: int | None = None
         self._frame_counts: dict[str, int] = {}
         self._rate_t0: float | None = None
@@ -257,6 +272,11 @@ class Recorder:
             self._frame_counts = {}
             self._rate_t0 = t_s
 
+    #: Below this much free disk the recording pauses; above RESUME_FREE_BYTES it resumes.
+    MIN_FREE_BYTES = 1 << 20
+    RESUME_FREE_BYTES = 8 << 20
+    DISK_CHECK_S = 2.0
+
     def _consume(self) -> None:
         while True:
             item = self.q.get()
@@ -269,13 +289,57 @@ class Recorder:
                 except queue.Empty:
                     break
                 if nxt is None:
-                    for it in batch:
-                        self._log_one(it)
+                    self._log_batch(batch)
                     return
                 batch.append(nxt)
+            self._log_batch(batch)
+
+    def _log_batch(self, batch: list[tuple[Any, ...]]) -> None:
+        """Log, unless the disk is full (then drop and count); never raises: the thread
+        that the recording runs on must outlive any error."""
+        self._check_disk()
+        if self.paused:
+            self.stats.dropped += len(batch)
+            return
+        try:
             for it in batch:
                 self._log_one(it)
             self._maybe_rotate()
+        except Exception as exc:
+            self._error(f"recording: {type(exc).__name__}: {exc}")
+
+    def _error(self, text: str) -> None:
+        self.stats.errors += 1
+        self.last_error = text
+
+    def _free_bytes(self) -> int | None:
+        if self.sink != "rrd":
+            return None
+        try:
+            st = os.statvfs(self.path.parent)
+        except OSError:
+            return None
+        return int(st.f_bavail * st.f_frsize)
+
+    def _check_disk(self) -> None:
+        now = time.monotonic()
+        if now < self._next_disk_check:
+            return
+        self._next_disk_check = now + self.DISK_CHECK_S
+        free = self._free_bytes()
+        if free is None:
+            return
+        if not self.paused and free < self.MIN_FREE_BYTES:
+            self.paused = True
+            self.stats.pauses += 1
+            self._error(f"recording paused: disk full ({free} bytes free)")
+        elif self.paused and free >= self.RESUME_FREE_BYTES:
+            try:
+                self._new_file()  # the old file may be damaged at its end: a new one
+                self.paused = False
+                self.last_error = "recording resumed"
+            except Exception as exc:
+                self._error(f"recording: cannot resume: {exc}")
 
     def _maybe_rotate(self) -> None:
         """With max_file_mb: continue in a new file, same recording id, and keep only
@@ -289,8 +353,18 @@ class Recorder:
             return
         if size < self.max_file_bytes:
             return
-        self.rec.flush()
-        self.rec.disconnect()
+        self._new_file()
+        while len(self.files) > self.keep_files:
+            old = self.files.pop(0)
+            self.removed += 1
+            with contextlib.suppress(OSError):
+                old.unlink()
+
+    def _new_file(self) -> None:
+        """Continue in the next file of the rotation (same recording id)."""
+        with contextlib.suppress(Exception):
+            self.rec.flush()
+            self.rec.disconnect()
         nxt = self.path.with_name(
             f"{self.path.stem}-{len(self.files) + self.removed:04d}{self.path.suffix}"
         )
@@ -299,14 +373,13 @@ class Recorder:
         self._static()
         self._last_mode = None  # each file says the mode it starts in
         self.files.append(nxt)
-        while len(self.files) > self.keep_files:
-            old = self.files.pop(0)
-            self.removed += 1
-            with contextlib.suppress(OSError):
-                old.unlink()
 
     def close(self) -> None:
+        """Stop the thread and flush; a failing writer is counted, never raised."""
         self.q.put(None)
         self._thread.join(timeout=30.0)
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        except Exception as exc:
+            self._error(f"recording: closing: {type(exc).__name__}: {exc}")

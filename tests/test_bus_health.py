@@ -204,3 +204,52 @@ def test_a_flapping_bus_is_summarised_not_announced_change_by_change() -> None:
     finally:
         spy.shutdown()
         rig.close()
+
+
+def test_a_recv_that_raises_is_counted_failsafe_follows_and_the_bus_is_reopened() -> None:
+    """What socketcan raises when can0 goes down (ENETDOWN): the loop goes on, the vehicle
+    fails safe as samples stop, the link reopens the bus, and the operator can resume."""
+    rig = Rig(lockstep_timeout_s=0.2)
+    reopened: list[can.BusABC] = []
+
+    def reopen() -> can.BusABC:
+        bus = can.Bus(interface="virtual", channel=rig.channel)
+        reopened.append(bus)
+        return bus
+
+    rig.loop.link.reopen = reopen
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        failures = {"n": 0}
+
+        def down(timeout: float | None = None) -> can.Message | None:
+            failures["n"] += 1
+            raise can.CanOperationError("Network is down [Error Code 100]", error_code=100)
+
+        rig.cb.recv = down  # type: ignore[method-assign]
+        reopen_calls = []
+
+        def not_yet() -> can.BusABC:
+            reopen_calls.append(1)
+            raise OSError("No such device")
+
+        rig.loop.link.reopen = not_yet
+        rig.loop.run(ticks=6)  # no samples: stale, FAILSAFE; the link tries to reopen
+        assert failures["n"] >= 1 and rig.loop.link.stats.recv_errors >= 1
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        assert reopen_calls  # it tried, the interface was not back yet
+        texts = [e.text for e in rig.loop.sup.events]
+        assert sum("CAN receive failing" in t for t in texts) == 1
+        rig.loop.link.reopen = reopen  # the interface is back: the next retry reopens it
+        rig.loop.link._retry_at = 0.0
+        rig.loop.run(ticks=8)
+        assert reopened and rig.loop.link.bus is reopened[0]
+        assert rig.loop.link.stats.reopens == 1
+        assert rig.loop.telemetry.mode == Mode.FAILSAFE  # latched
+        assert any("CAN receive back" in e.text for e in rig.loop.sup.events)
+    finally:
+        for b in reopened:
+            b.shutdown()
+        rig.close()

@@ -6,6 +6,8 @@ from __future__ import annotations
 import configparser
 import dataclasses
 import itertools
+import json
+import os
 import shutil
 import signal
 import socket
@@ -267,3 +269,56 @@ def test_install_script_stages_the_service(tmp_path: Path) -> None:
     )
     assert again.returncode == 0 and "keeping the existing" in again.stdout
     assert (tmp_path / "etc/petrel-hil/vehicle.toml").read_text() == "# mine\n"
+
+
+def test_hil_run_on_a_full_disk_keeps_its_loop_and_exits_with_its_summary(tmp_path: Path) -> None:
+    """The tlog on a 4 kB tmpfs and the recording on a 512 kB one (private mount namespace
+    made by the test): both run out of room; the loop goes on, each failure is said over
+    MAVLink once, and hil run still ends with its summary."""
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("a private mount namespace needs root and unshare(1)")
+    from hil.ground.gcs import GroundStation
+    from hil.ground.mav import MavLink
+
+    tlog_dir, rec_dir = tmp_path / "tlog", tmp_path / "rec"
+    tlog_dir.mkdir()
+    rec_dir.mkdir()
+    gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "full-disk"\n'
+        '[loop]\nperiod_s = 0.05\nclock = "realtime"\n'
+        f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
+        f'tlog = "{tlog_dir}/telemetry.tlog"\n'
+        f'[record]\nsink = "rrd"\npath = "{rec_dir}/recording.rrd"\n'
+    )
+    script = (
+        f"mount -t tmpfs -o size=4k tmpfs {tlog_dir} && mount -t tmpfs -o size=512k tmpfs"
+        f" {rec_dir} && exec {' '.join(HIL)} run --config {cfg} --quiet --duration-s 10"
+        f" --summary {tmp_path}/summary.json"
+    )
+    proc = subprocess.Popen(
+        ["unshare", "-m", "sh", "-c", script],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    out = ""
+    try:
+        gcs.connect(timeout_s=60.0)
+        deadline = time.monotonic() + 40.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            gcs.pump(0.5)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            out = proc.communicate()[0]
+        gcs.close()
+    texts = list(gcs.texts)
+    assert "Traceback" not in out, out
+    assert proc.returncode == 1, out  # no board on this bus; but not a crash
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["ticks"] >= 150  # 10 s at 20 Hz, give or take: the loop went on
+    assert sum("tlog not written" in t for t in texts) == 1, texts
+    assert any("recording paused" in t for t in texts), texts

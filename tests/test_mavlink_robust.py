@@ -389,3 +389,35 @@ def test_the_real_process_survives_a_nan_packet_and_ignores_foreign_targets(
         out, _ = proc.communicate(timeout=30)
         gcs.close()
     assert "Traceback" not in out
+
+
+def test_a_full_disk_under_the_tlog_is_counted_and_the_log_resumes_in_a_new_file(
+    tmp_path: Path,
+) -> None:
+    import errno
+
+    class Full:
+        def write(self, b: bytes) -> int:
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self) -> None:
+            pass
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    link = MavLink(f"udpout:127.0.0.1:{sink.getsockname()[1]}", tlog=tmp_path / "t.tlog")
+    try:
+        hb = mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3)
+        link.send(hb)
+        link._tlog = Full()  # type: ignore[assignment]  # the disk fills
+        link.send(hb)
+        link.send(hb)  # backing off: not even tried
+        assert link.tlog_errors == 1 and link.tlog_last_error == "No space left on device"
+        assert link.sent["HEARTBEAT"] == 3  # the link itself went on
+        link._tlog_retry_at = 0.0  # the backoff has passed and the disk has room again
+        link.send(hb)
+        assert (tmp_path / "t-0001.tlog").stat().st_size > 0
+        assert (tmp_path / "t.tlog").stat().st_size > 0
+    finally:
+        link.close()
+        sink.close()

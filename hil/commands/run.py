@@ -90,6 +90,33 @@ class StatusPrinter:
         self._thread.join(timeout=2.0)
 
 
+def _close_all(
+    loop: ControlLoop, notifier: Notifier, recorder: Recorder | None, printer: Any
+) -> list[str]:
+    """Stop everything, each step on its own: one that fails (a full disk under the
+    recording, a bus already gone) is said and the others still run, so the summary is
+    always written."""
+    steps: list[tuple[str, Any]] = [
+        ("status", printer.stop if printer is not None else None),
+        ("notify", notifier.stopping),
+        ("loop", loop.shutdown),
+        ("persist", loop.persister.close if loop.persister is not None else None),
+        ("bus", loop.link.bus.shutdown),
+        ("mavlink", loop.ground.link.close if loop.ground is not None else None),
+        ("recording", recorder.close if recorder is not None else None),
+    ]
+    errors = []
+    for name, step in steps:
+        if step is None:
+            continue
+        try:
+            step()
+        except Exception as exc:
+            errors.append(f"{name}: {type(exc).__name__}: {' '.join(str(exc).split())}")
+            console.print(f"hil run: closing {name} failed: {errors[-1]}")
+    return errors
+
+
 def _summary(loop: ControlLoop, notifier: Notifier, wall_s: float) -> dict[str, Any]:
     stats = loop.stats
     lat = np.asarray(stats.latency_us or [0.0])
@@ -133,7 +160,13 @@ def main(args: argparse.Namespace) -> int:
                 keep_files=cfg.record.keep_files,
             )
         notifier = Notifier()
-        loop = build_loop(cfg, bus, recorder=recorder, notifier=notifier)
+        loop = build_loop(
+            cfg,
+            bus,
+            recorder=recorder,
+            notifier=notifier,
+            reopen_bus=lambda: open_bus(args, cfg.can),
+        )
     except BaseException:
         bus.shutdown()
         if recorder is not None:
@@ -164,18 +197,9 @@ def main(args: argparse.Namespace) -> int:
     try:
         loop.run(duration_s=args.duration_s)
     finally:
-        if printer is not None:
-            printer.stop()
-        notifier.stopping()
-        loop.shutdown()
-        if loop.persister is not None:
-            loop.persister.close()
-        bus.shutdown()
-        if loop.ground is not None:
-            loop.ground.link.close()
-        if recorder is not None:
-            recorder.close()
+        closing_errors = _close_all(loop, notifier, recorder, printer)
     summary = _summary(loop, notifier, time.perf_counter() - t0)
+    summary["closing_errors"] = closing_errors
     print(json.dumps(jsonable(summary)), flush=True)
     if summary_file is not None:
         try:

@@ -178,6 +178,7 @@ class GroundLink:
         self._last_mode_sent: int | None = None
         self._modes_seen: list[ModeInfo] | None = None
         self.modes_seq = 0
+        self._tlog_failing = False
         self.request_mode = request_mode
         self.params = params
         self.telemetry = telemetry
@@ -221,6 +222,17 @@ class GroundLink:
             )
         )
 
+    def _tlog_health(self) -> None:
+        """A failing telemetry log is said once, and once more when it resumes."""
+        link = self.link
+        failing = link.tlog_path is not None and link._tlog is None
+        if failing and not self._tlog_failing:
+            self._tlog_failing = True
+            self._send_text("warning", f"tlog not written: {link.tlog_last_error}")
+        elif self._tlog_failing and not failing:
+            self._tlog_failing = False
+            self._send_text("notice", f"tlog resumed ({link.tlog_errors} errors)")
+
     def _periodic(self, now: float) -> None:
         tm = self.telemetry()
         if now >= self._next_hb:
@@ -228,6 +240,7 @@ class GroundLink:
             self._next_hb = now + 1.0
         while self._texts:
             self._send_text(*self._texts.popleft())
+        self._tlog_health()
         if now >= self._next_att:
             self.link.send(
                 mavlink.MAVLink_attitude_message(

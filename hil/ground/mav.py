@@ -16,6 +16,7 @@ caller.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
@@ -214,10 +215,15 @@ class MavLink:
         self.sent: Counter[str] = Counter()
         self.on_message: Any = None  # called with ("in"|"out", message) off the control path
         self._tlog: BinaryIO | None = None
+        self.tlog_path = Path(tlog) if tlog is not None else None
+        self.tlog_files = 0  # files opened again after a failure
+        self.tlog_last_error = ""
+        self._tlog_retry_s = 0.0
+        self._tlog_retry_at = math.inf
         if tlog is not None:
             try:
                 Path(tlog).parent.mkdir(parents=True, exist_ok=True)
-                self._tlog = open(tlog, "ab")
+                self._tlog = open(tlog, "ab", buffering=0)  # each packet on disk at once
             except OSError as exc:
                 self.close()
                 raise MavError(f"telemetry log {tlog}: {exc.strerror}") from exc
@@ -288,13 +294,41 @@ class MavLink:
             self.on_message("out", msg)
 
     def _log(self, buf: bytes) -> None:
-        """Append to the tlog; a full disk or a failing file is counted, never raised."""
-        if self._tlog is not None:
-            usec = int(time.time() * 1e6) & ~3
-            try:
-                self._tlog.write(struct.pack(">Q", usec) + buf)
-            except (OSError, ValueError):
-                self.tlog_errors += 1
+        """Append to the tlog. A full disk or a failing file is counted, never raised: the
+        file is closed and a new one (``NAME-0001.tlog``, ...) is tried after a backoff
+        that doubles from 1 s to 60 s, so a disk that frees up resumes the log."""
+        if self._tlog is None:
+            if time.monotonic() < self._tlog_retry_at:
+                return
+            self._reopen_tlog()
+            if self._tlog is None:
+                return
+        usec = int(time.time() * 1e6) & ~3
+        try:
+            self._tlog.write(struct.pack(">Q", usec) + buf)
+        except (OSError, ValueError) as exc:
+            self._tlog_failed(exc)
+
+    def _tlog_failed(self, exc: Exception) -> None:
+        self.tlog_errors += 1
+        self.tlog_last_error = getattr(exc, "strerror", None) or str(exc)
+        with contextlib.suppress(OSError, ValueError):
+            if self._tlog is not None:
+                self._tlog.close()
+        self._tlog = None
+        self._tlog_retry_s = min(max(1.0, 2 * self._tlog_retry_s), 60.0)
+        self._tlog_retry_at = time.monotonic() + self._tlog_retry_s
+
+    def _reopen_tlog(self) -> None:
+        assert self.tlog_path is not None
+        self.tlog_files += 1
+        p = self.tlog_path
+        nxt = p.with_name(f"{p.stem}-{self.tlog_files:04d}{p.suffix}")
+        try:
+            self._tlog = open(nxt, "ab", buffering=0)
+            self._tlog_retry_s = 0.0
+        except OSError as exc:
+            self._tlog_failed(exc)
 
     # --- in
     def _verify(self, pkt: bytes) -> bool:
@@ -439,5 +473,6 @@ class MavLink:
         if self.sock is not None:
             self.sock.close()
         if self._tlog is not None:
-            self._tlog.close()
+            with contextlib.suppress(OSError, ValueError):
+                self._tlog.close()
             self._tlog = None

@@ -39,6 +39,7 @@ def build_loop(
     tlog: str | None = None,
     on_tick: Callable[[float, Any, Any], None] | None = None,
     notifier: Notifier | None = None,
+    reopen_bus: Callable[[], can.BusABC] | None = None,
 ) -> ControlLoop:
     """The onboard composition: supervisor, CAN link, ground link, recorder, and the
     persisted operator state (restored here, before the first tick)."""
@@ -78,7 +79,12 @@ def build_loop(
     next_poles = [0.0]
     last_health: list[tuple[int, int] | None] = [None]
 
+    said = {"recording": ""}
+
     def tick_hook(t_s: float, ps: Any, res: Any) -> None:
+        if recorder is not None and recorder.last_error != said["recording"]:
+            said["recording"] = recorder.last_error  # each new trouble (or its end), once
+            sup.report(t_s, "warning", recorder.last_error)
         if recorder is not None:
             tm = loop.telemetry
             recorder.tick(
@@ -122,6 +128,7 @@ def build_loop(
         on_tick=tick_hook,
         notifier=notifier,
         persister=persister,
+        reopen_bus=reopen_bus,
     )
     if cfg.mavlink.can_forward and loop.ground is not None:
         ground_link = loop.ground

@@ -7,6 +7,7 @@ answers them (echoing the sample's sequence number and the measured latency).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import deque
@@ -40,15 +41,26 @@ class LinkStats:
     latencies_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_RING))
     send_errors: int = 0
     nonfinite_commands: int = 0
+    recv_errors: int = 0
+    reopens: int = 0
 
 
 class ControllerLink:
     """Measurements in, setpoints out, over one bus."""
 
     def __init__(
-        self, bus: can.BusABC, *, mode: int = 3, limits_m: tuple[float, float] | None = None
+        self,
+        bus: can.BusABC,
+        *,
+        mode: int = 3,
+        limits_m: tuple[float, float] | None = None,
+        reopen: Callable[[], can.BusABC] | None = None,
     ) -> None:
         self.bus = bus
+        self.reopen = reopen  # how to open the bus again after it failed (None: never)
+        self.last_error = ""
+        self._retry_s = 0.0
+        self._retry_at = -math.inf
         self.mode = mode
         # the slider travel a setpoint is clipped to: the configured limits within the DBC's
         lo, hi = signal_range(SliderSetpoint, "cmd_m")
@@ -66,14 +78,52 @@ class ControllerLink:
         self.on_raw: Callable[[can.Message], None] | None = None  # every frame, as received
         self.health = BusHealth()  # from the kernel's error frames (SocketCAN)
 
+    #: After a receive error, wait this long before trying again (s), doubling to the max.
+    RETRY_S, RETRY_MAX_S = 0.05, 2.0
+
+    def _recv(self, timeout_s: float) -> can.Message | None:
+        """bus.recv that never raises: an error (interface down, ENETDOWN, a closed
+        socket) is counted, and the bus is reopened with backoff when a way is known."""
+        now = time.monotonic()
+        if now < self._retry_at:  # still backing off: behave as a quiet bus
+            time.sleep(min(timeout_s, self._retry_at - now))
+            return None
+        try:
+            msg = self.bus.recv(timeout=timeout_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.stats.recv_errors += 1
+            self.last_error = " ".join(str(exc).split()) or type(exc).__name__
+            self._retry_s = (
+                min(self._retry_s * 2, self.RETRY_MAX_S) if self._retry_s else self.RETRY_S
+            )
+            self._retry_at = time.monotonic() + self._retry_s
+            self._reopen_bus()
+            return None
+        self._retry_s = 0.0
+        return msg
+
+    def _reopen_bus(self) -> None:
+        if self.reopen is None:
+            return
+        try:
+            fresh = self.reopen()
+        except Exception as exc:  # not back yet: tried again after the next backoff
+            self.last_error = f"reopen failed: {' '.join(str(exc).split())}"
+            return
+        with contextlib.suppress(Exception):
+            self.bus.shutdown()
+        self.bus = fresh
+        self.stats.reopens += 1
+
     def receive_sample(self, timeout_s: float) -> tuple[PitchState, int] | None:
-        """The next PITCH_STATE and its arrival time (ns), or None on timeout."""
+        """The next PITCH_STATE and its arrival time (ns), or None on timeout (or while
+        the bus cannot be read: see :meth:`_recv`)."""
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
-            msg = self.bus.recv(timeout=remaining)
+            msg = self._recv(remaining)
             if msg is None:
                 return None
             t_ns = time.monotonic_ns()
@@ -119,8 +169,9 @@ class ControllerLink:
         arb, data = self.sender.encode(sp)
         try:
             self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
-        except can.CanError:  # bus-off, queue full, interface down: counted, never raised
+        except (can.CanError, OSError, ValueError) as exc:  # bus-off, queue full, down
             self.stats.send_errors += 1
+            self.last_error = " ".join(str(exc).split()) or type(exc).__name__
             return False
         if self.on_frame is not None:
             self.on_frame(sp)

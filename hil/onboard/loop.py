@@ -11,6 +11,7 @@ run off this path (the link in its own thread, the recorder from a queue).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import dataclasses
@@ -53,6 +54,7 @@ class LoopStats:
     latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_RING))
     realtime: str = "not requested"
     send_errors: int = 0
+    tick_errors: int = 0
 
 
 def try_realtime(priority: int) -> str:
@@ -89,14 +91,16 @@ class ControlLoop:
         on_tick: Callable[[float, object, object], None] | None = None,
         notifier: Notifier | None = None,
         persister: Persister | None = None,
+        reopen_bus: Callable[[], can.BusABC] | None = None,
     ) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ValueError("loop.clock must be 'realtime' or 'lockstep'")
-        self.bus = bus
         self.sup = supervisor
         self.clock = clock
         lim = supervisor.setup.params.slider  # setpoints clipped to the configured travel
-        self.link = ControllerLink(bus, limits_m=(lim.travel_min_m, lim.travel_max_m))
+        self.link = ControllerLink(
+            bus, limits_m=(lim.travel_min_m, lim.travel_max_m), reopen=reopen_bus
+        )
         self.stats = LoopStats()
         self.lock = threading.Lock()
         self.stop_requested = False
@@ -114,6 +118,9 @@ class ControlLoop:
         self._persist_errors_seen = 0
         self._dead_reported = False
         self.ground_errors = 0
+        self._recv_errors_seen = 0
+        self._recv_failing = False
+        self._tick_errors_said: set[str] = set()
         # an accepted PARAM_SET is on disk before its PARAM_VALUE answer goes out (this runs
         # in the MAVLink thread; mode changes from the loop are written asynchronously)
         self.params.on_change = lambda name, _v: (
@@ -122,6 +129,11 @@ class ControlLoop:
         self.ground = ground(self) if ground is not None else None
         self._ground_thread: threading.Thread | None = None
         supervisor.on_event = self._event
+
+    @property
+    def bus(self) -> can.BusABC:
+        """The bus in use now (the link may have reopened it)."""
+        return self.link.bus
 
     # --- shared with the ground link (under the lock)
     def request_mode(self, mode: int) -> tuple[bool, str]:
@@ -165,8 +177,8 @@ class ControlLoop:
         for f in targets:
             arb, data = self.tool.encode(FaultInject(fault=f, enable=c != 0))
             try:
-                self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
-            except can.CanError as exc:
+                self.link.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+            except (can.CanError, OSError, ValueError) as exc:
                 raise ValueError(f"the bus refused the frame: {exc}") from exc
 
     def available_modes(self) -> list[tuple[int, str, bool]]:
@@ -234,6 +246,20 @@ class ControlLoop:
         return store
 
     # --- the loop
+    def _safe_tick(self, sample: object | None, arrival_ns: int) -> None:
+        """A tick that cannot end the loop: an exception (a hook, a disk, a bus) is
+        counted and said once per kind; that tick feeds no watchdog, so a tick that
+        always fails ends in a restart by systemd, not in a dead process."""
+        try:
+            self._tick(sample, arrival_ns)
+        except Exception as exc:
+            self.stats.tick_errors += 1
+            kind = type(exc).__name__
+            if kind not in self._tick_errors_said:
+                self._tick_errors_said.add(kind)
+                with contextlib.suppress(Exception):
+                    self.sup.report(self.t_s, "critical", f"tick error: {kind}: {exc}")
+
     def _tick(self, sample: object | None, arrival_ns: int) -> None:
         from protocols.codec import PitchState
 
@@ -269,6 +295,7 @@ class ControlLoop:
                 self.sup.report(
                     self.t_s, "warning", f"state not saved: {self.persister.errors[-1]}"
                 )
+        self._report_bus_errors(ps is not None)
         seq = ps.seq if ps is not None else 0
         self.link.mode = int(res.mode)
         if self.link.send_setpoint(res.command_m, seq, arrival_ns):
@@ -285,6 +312,17 @@ class ControlLoop:
         if not self.notifier.ready_sent:
             self.notifier.ready(f"{self.clock} loop, mode {res.mode.name}")
         self._feed_watchdog()
+
+    def _report_bus_errors(self, sampled: bool) -> None:
+        """A failing bus is said once when it starts failing, once when it is back."""
+        errors = self.link.stats.recv_errors
+        if errors > self._recv_errors_seen and not self._recv_failing:
+            self._recv_failing = True
+            self.sup.report(self.t_s, "warning", f"CAN receive failing: {self.link.last_error}")
+        self._recv_errors_seen = errors
+        if self._recv_failing and sampled:
+            self._recv_failing = False
+            self.sup.report(self.t_s, "notice", f"CAN receive back ({errors} errors)")
 
     def threads_alive(self) -> list[str]:
         """The threads the loop depends on that have died (empty: all alive)."""
@@ -311,8 +349,8 @@ class ControlLoop:
         uptime = min((time.monotonic_ns() - self._t0_ns) / 1e9, 4294967.0)
         arb, data = self.tool.encode(ControllerHeartbeat(state=mode, uptime_s=uptime))
         try:
-            self.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
-        except can.CanError:
+            self.link.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        except (can.CanError, OSError, ValueError):
             self.stats.send_errors += 1
 
     def _ground_loop(self) -> None:
@@ -360,9 +398,9 @@ class ControlLoop:
                 if self.clock == "lockstep":
                     got = self.link.receive_sample(timeout_s=max(0.5, 3 * period))
                     if got is None:
-                        self._tick(None, time.monotonic_ns())
+                        self._safe_tick(None, time.monotonic_ns())
                     else:
-                        self._tick(got[0], got[1])
+                        self._safe_tick(got[0], got[1])
                     self.t_s += period
                     continue
                 # real time: wait for the sample of this tick until its deadline
@@ -373,9 +411,9 @@ class ControlLoop:
                 woke = time.monotonic_ns()
                 if got is None:
                     self.stats.lateness_us.append(max(0.0, (woke - deadline) / 1e3))
-                    self._tick(None, woke)
+                    self._safe_tick(None, woke)
                 else:
-                    self._tick(got[0], got[1])
+                    self._safe_tick(got[0], got[1])
                 done = time.monotonic_ns()
                 if done - woke > period_ns:
                     self.stats.overruns += 1
