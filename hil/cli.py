@@ -80,6 +80,14 @@ def finite(text: str) -> float:
     return _number(text)
 
 
+def period(text: str) -> float:
+    """A control period (s), 1 ms to 60 s (as the configuration's)."""
+    v = _number(text)
+    if not 1e-3 <= v <= 60.0:
+        raise argparse.ArgumentTypeError(f"must be a period in [0.001, 60] s, got {text}")
+    return v
+
+
 def count(minimum: int) -> Callable[[str], int]:
     """A whole number >= ``minimum``."""
 
@@ -156,7 +164,7 @@ def _add_paper(sub: Any) -> None:
         " nonlinear plant) and prints our numbers beside the paper's.",
     )
     p.add_argument("--case", choices=["1", "2", "3", "all"], default="all", help="which case")
-    p.add_argument("--ts", type=positive, default=None, help="sampling period (s); default 1")
+    p.add_argument("--ts", type=period, default=None, help="sampling period (s); default 1")
     _json_flag(p, "the report")
     p.add_argument(
         "--plots", metavar="DIR", default=None, help="write the analogues of Figures 4-11 here"
@@ -176,7 +184,7 @@ def _add_design(sub: Any) -> None:
         description="Designs the RS controller (pole placement, Youla-Kucera internal model)"
         " for a tone below Nyquist and prints A, B, d, P, R, S, T and the closed-loop poles.",
     )
-    d.add_argument("--ts", type=positive, default=None, help="sampling period (s); default 1")
+    d.add_argument("--ts", type=period, default=None, help="sampling period (s); default 1")
     d.add_argument(
         "--disturbance-hz",
         type=positive,

@@ -24,6 +24,12 @@ class ConfigError(ValueError):
     """Invalid configuration; the message names the field."""
 
 
+#: Control periods a design is made for (s): 1 kHz to one a minute.
+MIN_PERIOD_S, MAX_PERIOD_S = 1e-3, 60.0
+#: The longest input delay a design takes, in periods (its polynomials grow with it).
+MAX_DELAY_SAMPLES = 20
+
+
 def nyquist_hz(ts_s: float) -> float:
     return 0.5 / ts_s
 
@@ -87,14 +93,22 @@ class DesignConfig:
     notch_rate_rad_s: float | None = None
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.ts_s) and self.ts_s > 0):
-            raise ConfigError("design.ts_s must be a positive number of seconds")
+        if not (math.isfinite(self.ts_s) and MIN_PERIOD_S <= self.ts_s <= MAX_PERIOD_S):
+            raise ConfigError(
+                f"design.ts_s must be a period in [{MIN_PERIOD_S:g}, {MAX_PERIOD_S:g}] s"
+            )
         if not (math.isfinite(self.disturbance_hz) and self.disturbance_hz > 0):
             raise ConfigError("design.disturbance_hz must be > 0")
         if not abs(self.theta_trim_deg) < 80:
             raise ConfigError("design.theta_trim_deg must lie within (-80, 80)")
-        if not self.delay_s >= 0:
+        if not (math.isfinite(self.delay_s) and self.delay_s >= 0):
             raise ConfigError("design.delay_s must be >= 0")
+        if self.delay_s > MAX_DELAY_SAMPLES * self.ts_s:
+            # the design's polynomials grow with the delay in samples: bound them
+            raise ConfigError(
+                f"design.delay_s {self.delay_s:g} s is more than {MAX_DELAY_SAMPLES} periods"
+                f" of design.ts_s {self.ts_s:g} s"
+            )
         if self.notch_rate_rad_s is not None and not self.notch_rate_rad_s > 0:
             raise ConfigError("design.notch_rate_rad_s must be > 0 (or absent for the FIR Q)")
 
@@ -109,8 +123,10 @@ class LoopConfig:
     initial_mode: str = "FAILSAFE"
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.period_s) and self.period_s > 0):
-            raise ConfigError("loop.period_s must be a positive number of seconds")
+        if not (math.isfinite(self.period_s) and MIN_PERIOD_S <= self.period_s <= MAX_PERIOD_S):
+            raise ConfigError(
+                f"loop.period_s must be a period in [{MIN_PERIOD_S:g}, {MAX_PERIOD_S:g}] s"
+            )
         if self.clock not in ("realtime", "lockstep"):
             raise ConfigError("loop.clock must be 'realtime' or 'lockstep'")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:

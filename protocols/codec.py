@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from importlib import resources
 from typing import Any, ClassVar
@@ -35,6 +36,7 @@ DROP_CATEGORIES = (
     "repeated_counter",
     "skipped_counter",
     "out_of_range",
+    "implausible",
 )
 
 
@@ -284,21 +286,47 @@ class Sender:
 # --- decoding -------------------------------------------------------------------------
 
 
-class Decoder:
-    """Stateful, never-raising decoder with named drop counters.
+#: ``plausible(previous, new)``: may ``new`` follow the last accepted frame of its type?
+Plausibility = Callable[[Any, Any], bool]
 
-    ``max_counter_delta`` is how many counter steps between two accepted frames
-    of one id still count as in sequence (1: every lost frame makes the next
-    one a ``skipped_counter`` drop, after which the sequence resynchronises).
+
+class Decoder:
+    """Stateful, never-raising decoder with named drop counters: an AUTOSAR E2E
+    receiver that a babbling node cannot steer.
+
+    A frame whose CRC and ranges are good is accepted only if its counter follows
+    the last *accepted* frame of its id by 1..``max_counter_delta`` steps and, where
+    a plausibility check is given for its type, the check passes against the last
+    accepted frame. A frame that fails either is dropped (``repeated_counter``,
+    ``skipped_counter``, ``implausible``) and changes nothing: a valid-CRC frame with
+    a wrong counter no longer resynchronises the receiver, so it costs the genuine
+    stream nothing. The receiver re-synchronises only on ``resync_after``
+    consecutive dropped frames that are consistent with each other (each counter
+    one step on, each plausible after the one before), with no accepted frame
+    between them: a stream that really moved on (frames lost, a restart) is taken
+    back after ``resync_after`` frames; random babble never forms such a chain.
     """
 
-    def __init__(self, *, max_counter_delta: int = 1) -> None:
+    def __init__(
+        self,
+        *,
+        max_counter_delta: int = 1,
+        resync_after: int = 2,
+        plausible: dict[str, Plausibility] | None = None,
+    ) -> None:
         if not 1 <= max_counter_delta <= 14:
             raise ValueError("max_counter_delta must lie in 1..14")
+        if not resync_after >= 1:
+            raise ValueError("resync_after must be >= 1")
         self.max_counter_delta = max_counter_delta
+        self.resync_after = resync_after
+        self.plausible = dict(plausible or {})
         self.drops: Counter[str] = Counter()
         self.accepted: Counter[str] = Counter()
+        self.resyncs = 0
         self._last_counter: dict[int, int] = {}
+        self._last_frame: dict[int, Any] = {}
+        self._chain: dict[int, tuple[int, Any, int]] = {}  # id -> (counter, frame, length)
         self._by_id = {m.frame_id: m for m in database().messages}
 
     def _drop(self, why: str) -> None:
@@ -335,16 +363,6 @@ class Decoder:
             self._drop("bad_crc")
             return None
         counter = payload[1] & 0x0F
-        last = self._last_counter.get(arbitration_id)
-        self._last_counter[arbitration_id] = counter
-        if last is not None:
-            delta = (counter - last) % 16
-            if delta == 0:
-                self._drop("repeated_counter")
-                return None
-            if delta > self.max_counter_delta:
-                self._drop("skipped_counter")
-                return None
         try:
             values = msg.decode(payload, decode_choices=False, scaling=True)
         except Exception:  # cantools fails only on a short payload; none may escape
@@ -365,8 +383,46 @@ class Decoder:
                 self._drop("out_of_range")
                 return None
             args[field_name] = v
-        self.accepted[msg.name] += 1
-        return _build(kind, args)
+        frame = _build(kind, args)
+        return self._sequence(arbitration_id, msg.name, counter, frame)
+
+    def _sequence(self, arb: int, name: str, counter: int, frame: Frame) -> Frame | None:
+        """The E2E state machine: accept, drop, or re-synchronise (see the class)."""
+        check = self.plausible.get(name)
+        last = self._last_counter.get(arb)
+        prev = self._last_frame.get(arb)
+        why = ""
+        if last is not None:
+            delta = (counter - last) % 16
+            if delta == 0:
+                why = "repeated_counter"
+            elif delta > self.max_counter_delta:
+                why = "skipped_counter"
+        if not why and check is not None and prev is not None and not check(prev, frame):
+            why = "implausible"
+        if why:
+            self._drop(why)
+            chain = self._chain.get(arb)
+            if (
+                chain is not None
+                and (counter - chain[0]) % 16 == 1
+                and (check is None or check(chain[1], frame))
+            ):
+                chain = (counter, frame, chain[2] + 1)
+            else:
+                chain = (counter, frame, 1)
+            self._chain[arb] = chain
+            if chain[2] < self.resync_after:
+                return None
+            self.drops[why] -= 1  # taken back: this frame is accepted after all
+            if self.drops[why] == 0:
+                del self.drops[why]
+            self.resyncs += 1
+        self._chain.pop(arb, None)
+        self._last_counter[arb] = counter
+        self._last_frame[arb] = frame
+        self.accepted[name] += 1
+        return frame
 
 
 def _build(kind: type[Any], args: dict[str, Any]) -> Frame:

@@ -253,3 +253,40 @@ def test_a_recv_that_raises_is_counted_failsafe_follows_and_the_bus_is_reopened(
         for b in reopened:
             b.shutdown()
         rig.close()
+
+
+def test_a_valid_crc_babbler_at_ten_times_the_rate_costs_no_genuine_frame() -> None:
+    """A node sends ten PITCH_STATE frames with random payloads and valid CRCs for every
+    genuine one (the old receiver resynchronised on them and lost the next genuine
+    sample): every genuine sample is still used, and none of the babble is."""
+    import random
+
+    from protocols.codec import database, e2e_crc
+
+    msg = database().get_message_by_name("PITCH_STATE")
+    did = int(msg.dbc.attributes["E2EDataId"].value)  # type: ignore[union-attr]
+    rng = random.Random(11)
+    rig = Rig(lockstep_timeout_s=0.2)
+    spy = can.Bus(interface="virtual", channel=rig.channel)
+    try:
+        rig.loop.sup.auto_mode = Mode.PID
+        rig.loop.run(ticks=5)
+        used_before = rig.loop.stats.samples
+        pitches: list[float] = []
+        for _ in range(300):
+            for _ in range(10):
+                payload = bytearray(rng.getrandbits(8) for _ in range(8))
+                payload[0] = e2e_crc(payload, did)
+                spy.send(can.Message(arbitration_id=msg.frame_id, data=payload,
+                                     is_extended_id=False))  # fmt: skip
+            rig.loop.run(ticks=1)
+            pitches.append(rig.loop.telemetry.pitch_rad)
+        assert rig.loop.stats.samples - used_before == 300  # every genuine sample used
+        assert rig.loop.link.stats.missed_samples == 0
+        assert rig.loop.sup.mode == Mode.PID  # never stale
+        drops = rig.loop.link.decoder.drops
+        assert sum(drops.values()) >= 2900  # the babble, dropped and counted
+        assert max(abs(p - (-0.2967)) for p in pitches) < 0.05  # near -17 deg throughout
+    finally:
+        spy.shutdown()
+        rig.close()

@@ -204,6 +204,10 @@ def test_each_malformed_category_is_dropped_and_counted() -> None:
     assert d.decode(*_valid(7)) is None  # two frames lost
     assert d.decode(*_valid(8)) is not None  # resynchronised
     cases["skipped_counter"] = d
+    d = Decoder(plausible={"PITCH_STATE": lambda prev, new: new.seq != prev.seq})
+    assert d.decode(*_valid(4)) is not None
+    assert d.decode(*_valid(5)) is None  # the same sample again: not plausible
+    cases["implausible"] = d
     # out of range on the wire: a raw value the DBC's range excludes, with a valid CRC
     msg = database().get_message_by_name("SLIDER_SETPOINT")
     raw = bytearray(_pack([(8, 4, 0), (12, 16, 32767), (28, 8, 0), (36, 4, 0)]))
@@ -233,3 +237,41 @@ def test_docs_can_md_is_generated_from_the_dbc() -> None:
     assert (ROOT / "docs" / "can.md").read_text() == candoc.render(), (
         "docs/can.md is stale: run `python -m protocols.candoc > docs/can.md`"
     )
+
+
+def _pitch(counter: int, seq: int, pitch: float = 0.1) -> tuple[int, bytes]:
+    return encode(PitchState(pitch, 0.0, seq % 256, seq * 100 % 65536), counter % 16)
+
+
+def test_a_valid_crc_frame_with_a_wrong_counter_costs_the_genuine_stream_nothing() -> None:
+    """The old receiver resynchronised on any valid-CRC frame, so one injected frame cost
+    the next genuine one; this one keeps its place in the genuine sequence."""
+    d = Decoder()
+    for k in range(5):
+        assert d.decode(*_pitch(k, k)) is not None
+    assert d.decode(*_pitch(11, 99)) is None  # injected, counter far off
+    assert d.decode(*_pitch(5, 5)) is not None  # the genuine next frame is still taken
+    assert d.drops == {"skipped_counter": 1}
+
+
+def test_the_receiver_resynchronises_on_a_consistent_stream_only() -> None:
+    d = Decoder(resync_after=2)
+    assert d.decode(*_pitch(0, 0)) is not None
+    # a stream that really moved on (frames lost): two consistent frames take it back
+    assert d.decode(*_pitch(9, 9)) is None
+    assert d.decode(*_pitch(10, 10)) is not None
+    assert d.resyncs == 1
+    # random babble never forms a chain: 200 frames with random counters, none taken
+    import random
+
+    rng = random.Random(5)
+    d2 = Decoder(max_counter_delta=1, resync_after=2)
+    assert d2.decode(*_pitch(0, 0)) is not None
+    taken = 0
+    for k in range(1, 201):
+        if d2.decode(
+            *_pitch(rng.choice([c for c in range(16) if c not in (k % 16, (k + 1) % 16)]), k)
+        ):
+            taken += 1
+        assert d2.decode(*_pitch(k, k)) is not None  # every genuine frame still taken
+    assert taken == 0

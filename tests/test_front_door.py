@@ -110,6 +110,9 @@ BAD_CONFIGS: list[tuple[str, str]] = [
     ("[design]\ndisturbance_hz = 0.6\n", "Nyquist frequency 0.5 Hz"),
     ("[loop]\nperiod_s = 0.1\n[supervisor]\nrs_disturbance_hz = 5.0\n", "rs_disturbance_hz"),
     ("[poles]\nzeta = 0\n", "poles.zeta"),
+    ("[design]\ndelay_s = 1000000.0\n", "design.delay_s"),  # not a 1e6-degree polynomial
+    ("[loop]\nperiod_s = 1e-9\n", "loop.period_s"),
+    ("[design]\nts_s = 1e9\n", "design.ts_s"),
     ("[poles]\nwn_rad_s = -1\n", "poles.wn_rad_s"),
     ("[poles]\ndirect = [1, 2]\n", "poles.direct"),
     ("[glider]\nj2_kg_m2 = [1, 2]\n", "glider.j2_kg_m2"),

@@ -11,7 +11,7 @@ from hil.commands.common import (
     console,
     write_json,
 )
-from hil.config import check_tone, load
+from hil.config import MAX_DELAY_SAMPLES, ConfigError, check_tone, load
 
 
 def main(args: argparse.Namespace) -> int:
@@ -25,6 +25,11 @@ def main(args: argparse.Namespace) -> int:
     cfg = load(args.config)
     ts = args.ts if args.ts is not None else cfg.design.ts_s
     f = args.disturbance_hz if args.disturbance_hz is not None else cfg.design.disturbance_hz
+    if cfg.design.delay_s > MAX_DELAY_SAMPLES * ts:
+        raise ConfigError(
+            f"design.delay_s {cfg.design.delay_s:g} s is more than {MAX_DELAY_SAMPLES} periods"
+            f" of --ts {ts:g} s"
+        )
     check_tone(
         f,
         ts,

@@ -27,6 +27,26 @@ from protocols.codec import (
     signal_range,
 )
 
+#: The largest pitch change one sample step may show (rad): a glider pitches a few degrees a
+#: second; 0.2 rad in one step at any rate is a frame that did not come from the sensor.
+MAX_PITCH_STEP_RAD = 0.2
+
+
+def pitch_plausible(prev: PitchState, new: PitchState, *, max_step_ms: int = 5000) -> bool:
+    """May ``new`` follow ``prev`` from the same sensor? Its sequence number moves on by
+    1..4 (a few frames may be lost, never repeated), its sample time by 1 ms to
+    ``max_step_ms`` a step, and the pitch by no more than :data:`MAX_PITCH_STEP_RAD` a
+    step."""
+    steps = (new.seq - prev.seq) % 256
+    if not 1 <= steps <= 4:
+        return False
+    dt_ms = (new.sample_time_ms - prev.sample_time_ms) % 65536
+    return (
+        1 <= dt_ms <= max_step_ms * steps
+        and abs(new.pitch_rad - prev.pitch_rad) <= MAX_PITCH_STEP_RAD * steps
+    )
+
+
 #: How many of the latest samples a timing statistic keeps.
 STATS_RING = 16384
 
@@ -55,6 +75,7 @@ class ControllerLink:
         mode: int = 3,
         limits_m: tuple[float, float] | None = None,
         reopen: Callable[[], can.BusABC] | None = None,
+        period_s: float | None = None,
     ) -> None:
         self.bus = bus
         self.reopen = reopen  # how to open the bus again after it failed (None: never)
@@ -70,7 +91,15 @@ class ControllerLink:
             raise ValueError(f"slider limits {limits_m} leave no travel within the DBC's range")
         self.limits_m = (lo, hi)
         self.sender = Sender()
-        self.decoder = Decoder()
+        # a window of 3 counter steps (two lost frames are not a resync), and a check that
+        # a PITCH_STATE can follow the last one at all: see pitch_plausible
+        # a sample's time moves on by about one period a step: twice that is allowed
+        step_ms = max(2, round(2000 * period_s)) if period_s is not None else 5000
+        self.decoder = Decoder(
+            max_counter_delta=3,
+            resync_after=2,
+            plausible={"PITCH_STATE": lambda a, b: pitch_plausible(a, b, max_step_ms=step_ms)},
+        )
         self.stats = LinkStats()
         self.last_status: SliderStatus | None = None
         self._last_seq: int | None = None

@@ -99,7 +99,10 @@ class ControlLoop:
         self.clock = clock
         lim = supervisor.setup.params.slider  # setpoints clipped to the configured travel
         self.link = ControllerLink(
-            bus, limits_m=(lim.travel_min_m, lim.travel_max_m), reopen=reopen_bus
+            bus,
+            limits_m=(lim.travel_min_m, lim.travel_max_m),
+            reopen=reopen_bus,
+            period_s=supervisor.setup.ts_s,
         )
         self.stats = LoopStats()
         self.lock = threading.Lock()
