@@ -65,6 +65,19 @@ class SupervisorConfig:
     gcs_loss_failsafe_s : losing the ground station for this long triggers the
         failsafe. None (default): a glider is out of contact for hours at a time,
         and that is normal.
+    health_window_s, health_error_deg, health_error_frac, health_stop_frac,
+    health_rate_frac, health_fallback : the controller health monitor. Over the last
+        ``health_window_s`` in RS or ADAPTIVE_RS (after as long again since the mode
+        or the reference changed), if ``|pitch - reference|`` exceeded
+        ``health_error_deg`` for more than ``health_error_frac`` of the samples, or the
+        command sat at a slider stop more than ``health_stop_frac`` of them, or moved
+        at the slider's rate limit more than ``health_rate_frac`` of them, the
+        supervisor leaves for ``health_fallback`` (PID or FAILSAFE), says why, and
+        stays there until an operator chooses again. The defaults are the robustness
+        sweep's own line between bounded and unstable (docs/robustness.md): every
+        stable run there keeps its error under 10 deg once settled; every limit cycle
+        sits at the stops more than 20 % or at the rate limit more than 50 % of the
+        time. ``health_window_s = 0`` turns the monitor off.
     """
 
     stale_periods: float = 3.0
@@ -72,8 +85,23 @@ class SupervisorConfig:
     failsafe_on_board_fault: bool = True
     gcs_loss_failsafe_s: float | None = None
     resume_after_bus_recovery: bool = False
+    health_window_s: float = 60.0
+    health_error_deg: float = 10.0
+    health_error_frac: float = 0.5
+    health_stop_frac: float = 0.2
+    health_rate_frac: float = 0.5
+    health_fallback: str = "PID"
 
     def __post_init__(self) -> None:
+        if not self.health_window_s >= 0:
+            raise ConfigError("supervisor.health_window_s must be >= 0 (0: no monitor)")
+        if not self.health_error_deg > 0:
+            raise ConfigError("supervisor.health_error_deg must be > 0")
+        for name in ("health_error_frac", "health_stop_frac", "health_rate_frac"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ConfigError(f"supervisor.{name} must lie in (0, 1]")
+        if self.health_fallback not in ("PID", "FAILSAFE"):
+            raise ConfigError("supervisor.health_fallback must be PID or FAILSAFE")
         if not self.stale_periods >= 1.0:
             raise ConfigError("supervisor.stale_periods must be >= 1")
         if not self.rs_disturbance_hz > 0:

@@ -36,6 +36,7 @@ from protocols.codec import (
     Sender,
     SliderSetpoint,
     SliderStatus,
+    frame_id,
 )
 
 FAULT_DEFAULT_PARAM = {n: p for n, (_, p) in FAULT_EFFECTS.items() if p is not None}
@@ -285,6 +286,7 @@ class BoardNode:
         self.lockstep_timeout_s = lockstep_timeout_s
         self.listeners = listeners or []
         self.channel = _channel_of(bus)  # named in the CAN log beside what is received
+        self._fault_inject_id = frame_id(FaultInject)
         self.sender = Sender()
         self.decoder = Decoder()
         self.stats = NodeStats()
@@ -360,8 +362,9 @@ class BoardNode:
         """Decode one received frame; apply fault injections; return a setpoint."""
         self.stats.received += 1
         self._log(msg)
-        if "bus_off" in self.core.faults:
-            return None
+        bus_off = "bus_off" in self.core.faults
+        if bus_off and msg.arbitration_id != self._fault_inject_id:
+            return None  # off the bus: deaf to the controller
         frame = self.decoder.decode(
             msg.arbitration_id,
             msg.data,
@@ -369,7 +372,12 @@ class BoardNode:
             is_remote_frame=msg.is_remote_frame,
             is_error_frame=msg.is_error_frame,
         )
+        if bus_off and not isinstance(frame, FaultInject):
+            return None
         if isinstance(frame, FaultInject):
+            # the simulator's control channel: heard even in bus-off, so a bus_off without
+            # a duration can be cleared like every other fault (a real controller comes back
+            # after 128 x 11 recessive bits, well under one period, and says CAN_ERR_RESTARTED)
             if 1 <= frame.fault <= len(FAULTS):
                 self.core.set_fault(FAULTS[frame.fault - 1], frame.enable, frame.param)
             return None

@@ -247,3 +247,31 @@ def test_config_can_table_opens_the_bus(tmp_path) -> None:  # type: ignore[no-un
     )
     cfg.write_text('[can]\nchannel = "x"\n')
     assert main(["plant", "--config", str(cfg), "--duration-s", "0.2"]) == 2
+
+
+def test_a_bus_off_without_a_duration_clears_on_fault_inject() -> None:
+    """The board is deaf to the controller while bus-off, but hears the simulator's
+    FAULT_INJECT, so an open-ended bus_off is cleared like every other fault."""
+    from protocols.codec import FAULT_CODES, FaultInject, SliderSetpoint, frame_id
+
+    ch = unique_virtual_channel("busoff")
+    board_bus = can.Bus(interface="virtual", channel=ch)
+    tool = can.Bus(interface="virtual", channel=ch)
+    try:
+        core = BoardCore(GliderParams(), BoardConfig(period_s=0.1))
+        node = BoardNode(board_bus, core, clock="lockstep")
+        core.set_fault("bus_off", True)  # no duration: until cleared
+        sender = Sender()
+        arb, data = sender.encode(SliderSetpoint(cmd_m=0.01, answers_seq=0, mode=1))
+        assert node.handle(can.Message(arbitration_id=arb, data=data, is_extended_id=False)) is None
+        arb, data = sender.encode(
+            FaultInject(fault=FAULT_CODES["bus_off"], enable=False, param=0.0)
+        )
+        assert arb == frame_id(FaultInject)
+        node.handle(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        assert "bus_off" not in core.faults
+        arb, data = sender.encode(SliderSetpoint(cmd_m=0.01, answers_seq=0, mode=1))
+        assert node.handle(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+    finally:
+        board_bus.shutdown()
+        tool.shutdown()

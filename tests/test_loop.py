@@ -38,6 +38,7 @@ class Rig:
         period_s: float = 0.1,
         lockstep_timeout_s: float = 2.0,
         mavlink: dict[str, object] | None = None,
+        noise_deg: float = 0.0,
         **supervisor: object,
     ) -> None:
         import dataclasses
@@ -54,7 +55,10 @@ class Rig:
         self.bb = can.Bus(interface="virtual", channel=ch)
         self.cb = can.Bus(interface="virtual", channel=ch)
         self.core = BoardCore(
-            self.cfg.glider, BoardConfig(period_s=period_s, watchdog_s=max(0.5, 3 * period_s))
+            self.cfg.glider,
+            BoardConfig(
+                period_s=period_s, watchdog_s=max(0.5, 3 * period_s), noise_deg=noise_deg, seed=3
+            ),
         )
         self.node = BoardNode(
             self.bb, self.core, clock=clock, lockstep_timeout_s=lockstep_timeout_s
@@ -425,3 +429,39 @@ def test_can_over_mavlink_is_off_by_default_and_forwards_filtered_frames_when_on
         assert all(len(d) == 8 for _, d in frames)
     finally:
         on.close()
+
+
+def test_rs_diverging_under_noise_is_left_for_pid_by_the_health_monitor() -> None:
+    """The known-tone RS at Ts = 0.1 s with 0.02 deg of sensor noise diverges (issue 12:
+    pitch 33 deg off, the slider at its stops). The supervisor notices, says why, falls
+    back to PID, and does not go back by itself."""
+    rig = Rig(noise_deg=0.02)
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        for _ in range(60):  # up to 30 min of loop time
+            rig.loop.run(ticks=300)
+            if rig.loop.sup.mode != Mode.RS:
+                break
+        assert rig.loop.sup.mode == Mode.PID
+        texts = [e.text for e in rig.loop.sup.events]
+        trip = [t for t in texts if "unhealthy" in t]
+        assert len(trip) == 1 and trip[0].startswith("RS unhealthy") and "PID" in trip[0]
+        rig.loop.run(ticks=3000)  # five minutes more: PID holds it, and it stays PID
+        assert rig.loop.sup.mode == Mode.PID
+        assert abs(rig.core.true_pitch() - math.radians(-17.0)) < math.radians(3.0)
+    finally:
+        rig.close()
+
+
+def test_a_healthy_adaptive_loop_is_never_tripped() -> None:
+    rig = Rig(period_s=1.0)
+    rig.core.disturbance = lambda t: math.radians(1.0) * math.cos(2 * math.pi * 0.05 * t)
+    try:
+        rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
+        rig.loop.run(ticks=1200)  # 20 min at Ts = 1 s: settled, the tone rejected
+        assert rig.loop.sup.mode == Mode.ADAPTIVE_RS
+        assert rig.loop.sup.health_trips == 0
+    finally:
+        rig.close()

@@ -70,6 +70,9 @@ class Supervisor:
     _bus_changes: int = 0
     _bus_recovered: bool = False
     _bus_resume: Mode | None = None
+    _health: deque[tuple[bool, bool, bool]] = field(default_factory=lambda: deque(maxlen=2))
+    _health_last_u: float = 0.0
+    health_trips: int = 0
     _last_bus_notice_t: float = -math.inf
     on_event: Callable[[Event], None] | None = None
     _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
@@ -148,7 +151,51 @@ class Supervisor:
         return ""
 
     def set_reference(self, theta_rad: float) -> None:
+        if theta_rad != self.reference_rad:
+            self._health_restart()  # a new reference: a new transient, not ill health
         self.reference_rad = theta_rad
+
+    # --- the controller health monitor
+    def _health_restart(self) -> None:
+        self._health.clear()
+
+    def _health_check(self, t_s: float, u: float, y: float) -> None:
+        """Watch RS and ADAPTIVE_RS; leave them for the fallback when they misbehave."""
+        cfg = self.cfg
+        if cfg.health_window_s <= 0 or self.mode not in (Mode.RS, Mode.ADAPTIVE_RS):
+            return
+        ts = self.setup.ts_s
+        n = max(2, round(cfg.health_window_s / ts))
+        if self._health.maxlen != 2 * n:
+            self._health = deque(self._health, maxlen=2 * n)
+        lim = self.setup.params.slider
+        err = abs(y - self.reference_rad) > math.radians(cfg.health_error_deg)
+        stop = u <= lim.travel_min_m + 1e-6 or u >= lim.travel_max_m - 1e-6
+        rate = abs(u - self._health_last_u) >= 0.999 * lim.speed_max_m_s * ts
+        self._health_last_u = u
+        self._health.append((err, stop, rate))
+        if len(self._health) < 2 * n:  # a settling window first, then a judged one
+            return
+        window = list(self._health)[n:]
+        fracs = [sum(w[i] for w in window) / n for i in range(3)]
+        limits = (cfg.health_error_frac, cfg.health_stop_frac, cfg.health_rate_frac)
+        whys = (
+            f"error over {cfg.health_error_deg:g} deg",
+            "slider at its stops",
+            "slider at its rate limit",
+        )
+        for frac, limit, why in zip(fracs, limits, whys, strict=True):
+            if frac > limit:
+                target = Mode[cfg.health_fallback]
+                self._emit(
+                    t_s,
+                    "critical",
+                    f"{self.mode.name} unhealthy: {why} {100 * frac:.0f}%; -> {target.name}",
+                )
+                self.health_trips += 1
+                self.pending = target
+                self._health_restart()
+                return
 
     @staticmethod
     def _design_valid(ctrl: AdaptiveRS) -> bool:
@@ -266,6 +313,8 @@ class Supervisor:
         elif isinstance(ctrl, ScheduledRS):
             ctrl.ctrl.reset(y0=y, u0=u)
         self._emit(t_s, "info", f"mode {self.mode.name} -> {target.name}")
+        self._health_restart()
+        self._health_last_u = u
         self.mode = target
         if target != Mode.FAILSAFE:
             self.failsafe_reason = ""
@@ -305,6 +354,8 @@ class Supervisor:
             elif not math.isfinite(u):
                 self._enter_failsafe(t_s, "controller: command not finite")
                 u = safe
+            else:
+                self._health_check(t_s, u, self.last_pitch_rad)
         self.last_command_m = u
         return TickResult(
             command_m=u, mode=self.mode, failsafe_reason=self.failsafe_reason, switched=switched
