@@ -457,6 +457,24 @@ def _add_sweep(sub: Any) -> None:
     w.set_defaults(command_module="sweep")
 
 
+def _add_soak(sub: Any) -> None:
+    k = _cmd(
+        sub,
+        "soak",
+        help="simulated hours of the onboard process with faults, operators and bad input",
+        description="The board simulator and the onboard loop in lockstep at Ts = 0.1 s for"
+        " simulated hours, with a seeded schedule of the simulator's faults, mode requests,"
+        " PARAM_SETs (valid and not), random CAN frames and random MAVLink datagrams. Prints"
+        " and writes cycles, faults, exceptions (must be 0), missed_ticks, rss_start_mb,"
+        " rss_end_mb, rss_growth_mb_per_h and es_deg_by_mode. Exit 1 if anything raised.",
+    )
+    k.add_argument("--hours", type=positive, default=1.0, help="simulated hours")
+    k.add_argument("--seed", type=count(0), default=1, help="the schedule's seed")
+    k.add_argument("--record", metavar="FILE", default=None, help="record it to this .rrd")
+    _json_flag(k, "the soak's numbers")
+    k.set_defaults(command_module="soak")
+
+
 def build_parser() -> Parser:
     ap = Parser(
         prog="hil",
@@ -473,6 +491,7 @@ def build_parser() -> Parser:
         _add_paper,
         _add_design,
         _add_sweep,
+        _add_soak,
         _add_bench,
     ):
         add(sub)

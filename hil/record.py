@@ -11,6 +11,7 @@ a spawned viewer, or a gRPC server for a remote viewer.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import math
 import os
 import queue
@@ -87,6 +88,18 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+def _batching(sink: str) -> rr.ChunkBatcherConfig:
+    """Chunks that hold seconds of data, not Rerun's default 200 ms (two rows at 10 Hz,
+    each chunk with its own schema: 10 kB a tick). A file is written every 10 s; a live
+    viewer gets its data within half a second."""
+    live = sink in ("spawn", "serve")
+    return rr.ChunkBatcherConfig(
+        flush_tick=datetime.timedelta(seconds=0.5 if live else 10.0),
+        flush_num_bytes=16 << 20,
+        flush_num_rows=1 << 20,
+    )
+
+
 @dataclass(slots=True)
 class RecorderStats:
     logged: int = 0
@@ -103,11 +116,12 @@ class Recorder:
         sink: str = "rrd",
         path: str = "runs/recording.rrd",
         *,
-        maxsize: int = 100_000,
+        maxsize: int = 20_000,
         max_file_mb: float | None = None,
         keep_files: int = 24,
     ) -> None:
-        self.rec = rr.RecordingStream("petrel_hil")
+        self.batching = _batching(sink)
+        self.rec = rr.RecordingStream("petrel_hil", batcher_config=self.batching)
         self.recording_id = str(self.rec.get_recording_id())
         self.path = Path(path)
         self.max_file_bytes = None if max_file_mb is None else int(max_file_mb * 1e6)
@@ -368,7 +382,9 @@ class Recorder:
         nxt = self.path.with_name(
             f"{self.path.stem}-{len(self.files) + self.removed:04d}{self.path.suffix}"
         )
-        self.rec = rr.RecordingStream("petrel_hil", recording_id=self.recording_id)
+        self.rec = rr.RecordingStream(
+            "petrel_hil", recording_id=self.recording_id, batcher_config=self.batching
+        )
         self.rec.save(nxt, default_blueprint=blueprint())
         self._static()
         self._last_mode = None  # each file says the mode it starts in

@@ -293,6 +293,7 @@ class BoardNode:
         self._next_status = 0.0
         self._next_heartbeat = 0.0
         self._awaiting: int | None = None
+        self._sample_sent = False
         self._bus_off_announced = False
         self._passive_announced = False
         self._deadline = math.inf
@@ -332,6 +333,7 @@ class BoardNode:
     def publish_sample(self) -> None:
         frame = self.core.sample()
         self._awaiting = self.core.seq
+        self._sample_sent = frame is not None and "bus_off" not in self.core.faults
         if frame is not None:
             self.send(frame)
 
@@ -407,7 +409,9 @@ class BoardNode:
             msg = self.bus.recv(timeout=max(0.0, min(end - time.monotonic(), 0.05)))
             if msg is not None:
                 sp = self.handle(msg)
-                if sp is not None and sp.answers_seq == self._awaiting:
+                # the answer to this period's sample; or, when no sample went out (a
+                # sensor fault), whatever setpoint the controller sent when it gave up
+                if sp is not None and (sp.answers_seq == self._awaiting or not self._sample_sent):
                     self.core.on_setpoint(sp)
                     self._advance_and_publish()
                     return True

@@ -29,6 +29,10 @@ from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import MODE_BY_NAME, Mode, Supervisor
 from hil.record import Recorder
 
+#: Outgoing MAVLink messages the recording does not keep as text (they are plotted, and
+#: every one of them is in the tlog).
+NOT_RECORDED_AS_TEXT = frozenset({"ATTITUDE", "NAMED_VALUE_FLOAT", "CURRENT_MODE"})
+
 
 def build_loop(
     cfg: Config,
@@ -65,7 +69,14 @@ def build_loop(
             timestamp_file=stamp_file,
         )
         if recorder is not None:
-            link.on_message = lambda d, m: recorder.mavlink(loop.t_s, d, str(m))
+
+            def record(direction: str, msg: Any) -> None:
+                # the telemetry stream itself is plotted already (pitch, estimate) and in
+                # the tlog: the text log keeps everything else, both ways
+                if direction == "in" or msg.get_type() not in NOT_RECORDED_AS_TEXT:
+                    recorder.mavlink(loop.t_s, direction, str(msg))
+
+            link.on_message = record
         return GroundLink(
             link,
             request_mode=loop.request_mode,

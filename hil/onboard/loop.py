@@ -124,6 +124,9 @@ class ControlLoop:
         self._recv_errors_seen = 0
         self._recv_failing = False
         self._tick_errors_said: set[str] = set()
+        #: lockstep: how long (wall s) to wait for a sample before a tick without one
+        #: (None: max(0.5 s, 3 periods)); a simulation that injects sensor faults waits less
+        self.lockstep_wait_s: float | None = None
         # an accepted PARAM_SET is on disk before its PARAM_VALUE answer goes out (this runs
         # in the MAVLink thread; mode changes from the loop are written asynchronously)
         self.params.on_change = lambda name, _v: (
@@ -399,7 +402,8 @@ class ControlLoop:
                 if duration_s is not None and self.t_s >= duration_s - 1e-9:
                     break
                 if self.clock == "lockstep":
-                    got = self.link.receive_sample(timeout_s=max(0.5, 3 * period))
+                    wait = self.lockstep_wait_s or max(0.5, 3 * period)
+                    got = self.link.receive_sample(timeout_s=wait)
                     if got is None:
                         self._safe_tick(None, time.monotonic_ns())
                     else:

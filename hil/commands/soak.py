@@ -1,0 +1,307 @@
+"""``hil soak``: simulated hours of the onboard process, with faults, operators and bad input.
+
+The board simulator and the onboard loop run in lockstep on a ``virtual`` bus at
+Ts = 0.1 s (the vehicle's rate), the ground link on loopback. A seeded schedule
+injects the simulator's faults (each for a while, then cleared), mode requests,
+parameter writes (valid and not), random CAN frames and random MAVLink
+datagrams. Printed and written as JSON: the cycles, the faults, the exceptions
+that escaped anything (must be 0), missed ticks, the process's memory at start
+and end and its growth per simulated hour, and Es over clean stretches per mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import math
+import os
+import random
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from hil.bus import unique_virtual_channel
+from hil.commands.common import check_output_file, console, jsonable, write_json
+from hil.config import load
+from hil.onboard.build import build_loop
+from hil.onboard.supervisor import Mode
+from hil.record import Recorder
+from plant_sim.board import BoardConfig, BoardCore, BoardNode
+from protocols.codec import FAULT_EFFECTS, FAULTS
+
+TS_S = 0.1
+#: A clean stretch: one mode, no fault, for at least this long (s of loop time).
+CLEAN_MIN_S = 120.0
+#: Faults the soak injects, each for a while: every simulator fault but ``bus_off``
+#: runs open-ended until cleared; bus_off is given a duration (the kernel's restart-ms).
+SOAK_FAULTS = tuple(FAULTS)
+
+
+def rss_mb() -> float:
+    """The process's resident memory (MB), from /proc."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return math.nan
+    return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+@dataclasses.dataclass
+class Schedule:
+    """What happens when, drawn from one seed."""
+
+    rng: random.Random
+    fault_every_s: float = 600.0
+    mode_every_s: float = 120.0
+    param_every_s: float = 120.0
+    junk_every_s: float = 5.0
+
+    def next_after(self, t_s: float, mean_s: float) -> float:
+        return t_s + self.rng.expovariate(1.0 / mean_s)
+
+
+class Soak:
+    """One soak run; :meth:`run` returns the JSON document."""
+
+    def __init__(self, *, hours: float, seed: int, record: str | None) -> None:
+        self.hours = hours
+        self.seed = seed
+        self.rng = random.Random(seed)
+        self.sched = Schedule(self.rng)
+        self.exceptions: list[str] = []
+        self.faults: dict[str, int] = {}
+        self.requests = {"mode": 0, "mode_accepted": 0, "param": 0, "param_accepted": 0}
+        self.junk = {"can_frames": 0, "mavlink_datagrams": 0}
+        self.record = record
+        self._rows: list[tuple[float, int, bool, float]] = []  # t, mode, clean, |e| (sampled)
+
+    def run(self, progress: Any = None) -> dict[str, Any]:
+        cfg = load(None)
+        cfg = dataclasses.replace(
+            cfg,
+            loop=dataclasses.replace(cfg.loop, period_s=TS_S, clock="lockstep"),
+        )
+        channel = unique_virtual_channel("soak")
+        tone = math.radians(1.0)
+        with contextlib.ExitStack() as stack:
+            board_bus = can.Bus(interface="virtual", channel=channel)
+            stack.callback(board_bus.shutdown)
+            ctrl_bus = can.Bus(interface="virtual", channel=channel)
+            stack.callback(ctrl_bus.shutdown)
+            junk_bus = can.Bus(interface="virtual", channel=channel)
+            stack.callback(junk_bus.shutdown)
+            core = BoardCore(
+                cfg.glider,
+                BoardConfig(period_s=TS_S, watchdog_s=0.5, noise_deg=0.005, seed=self.seed),
+                disturbance=lambda t: tone * math.cos(2 * math.pi * 0.05 * t),
+            )
+            # both sides in this process: a silent side is known within tens of ms
+            node = BoardNode(board_bus, core, clock="lockstep", lockstep_timeout_s=0.2)
+            recorder = None
+            if self.record:
+                recorder = Recorder("rrd", self.record)
+                stack.callback(recorder.close)
+            loop = build_loop(cfg, ctrl_bus, recorder=recorder, mav_url="udpout:127.0.0.1:9")
+            if loop.ground is not None:
+                stack.callback(loop.ground.link.close)
+            stack.callback(loop.shutdown)
+            loop.sup.auto_mode = Mode.ADAPTIVE_RS
+            loop.lockstep_wait_s = 0.05
+            done = threading.Event()
+
+            def board() -> None:
+                while not done.is_set():
+                    try:
+                        node.step_lockstep()
+                    except Exception as exc:  # counted: the soak must show none
+                        self.exceptions.append(f"board: {type(exc).__name__}: {exc}")
+
+            thread = threading.Thread(target=board, daemon=True, name="board")
+            thread.start()
+
+            def stop_board() -> None:
+                done.set()
+                node.stop_requested = True
+                thread.join(timeout=15.0)
+
+            stack.callback(stop_board)
+            junk_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            stack.callback(junk_sock.close)
+            return self._drive(loop, core, junk_bus, junk_sock, progress)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _drive(
+        self, loop: Any, core: BoardCore, junk_bus: can.BusABC, sock: socket.socket, progress: Any
+    ) -> dict[str, Any]:
+        end_s = self.hours * 3600.0
+        s = self.sched
+        next_fault = s.next_after(0.0, s.fault_every_s)
+        next_mode = s.next_after(0.0, s.mode_every_s)
+        next_param = s.next_after(0.0, s.param_every_s)
+        next_junk = s.next_after(0.0, s.junk_every_s)
+        fault_until: dict[str, float] = {}
+        port = loop.ground.link.local_port if loop.ground is not None else 0
+        loop.run(ticks=200)  # warm up before the first memory reading
+        rss0 = rss_mb()
+        t_wall = time.perf_counter()
+        chunk = 600  # ticks between schedule checks: one minute of loop time
+        while loop.t_s < end_s - 1e-9:
+            try:
+                loop.run(ticks=chunk)
+            except Exception as exc:
+                self.exceptions.append(f"loop: {type(exc).__name__}: {exc}")
+            while junk_bus.recv(timeout=0.0) is not None:  # it hears the whole bus: drain
+                pass
+            t = loop.t_s
+            clean = not core.faults
+            tm = loop.snapshot()
+            self._rows.append((t, tm.mode, clean, abs(core.true_pitch() - loop.sup.reference_rad)))
+            for name, until in list(fault_until.items()):
+                if t >= until:
+                    core.set_fault(name, False)
+                    del fault_until[name]
+            if t >= next_fault:
+                name = self.rng.choice(SOAK_FAULTS)
+                default = FAULT_EFFECTS[name][1]
+                span = self.rng.uniform(10.0, 120.0)
+                param = span if name == "bus_off" else default
+                core.set_fault(name, True, param)
+                if name != "bus_off":
+                    fault_until[name] = t + span
+                self.faults[name] = self.faults.get(name, 0) + 1
+                next_fault = s.next_after(t, s.fault_every_s)
+            if t >= next_mode:
+                # an operator: mostly back to a controller after a failsafe; sometimes
+                # FAILSAFE, sometimes a mode that does not exist
+                mode = self.rng.choice([1, 2, 3, 3, 3, 1, 0, 7])
+                ok, _ = loop.request_mode(mode)
+                self.requests["mode"] += 1
+                self.requests["mode_accepted"] += int(ok)
+                next_mode = s.next_after(t, s.mode_every_s)
+            if t >= next_param:
+                self._param(loop)
+                next_param = s.next_after(t, s.param_every_s)
+            while t >= next_junk:
+                self._junk(junk_bus, sock, port)
+                next_junk = s.next_after(next_junk, s.junk_every_s)
+            if progress is not None:
+                progress(min(t, end_s), end_s)
+        return self._report(loop, rss0, time.perf_counter() - t_wall)
+
+    def _param(self, loop: Any) -> None:
+        p = self.rng.choice(loop.params.params)
+        if p.name == "SIM_FAULT":
+            return
+        span = p.hi - p.lo
+        value = self.rng.choice(
+            [p.value, p.lo + self.rng.random() * span, p.hi + span, math.nan, math.inf, -1e9]
+        )
+        ok, _ = loop.params.set(p.name, value)
+        self.requests["param"] += 1
+        self.requests["param_accepted"] += int(ok)
+
+    def _junk(self, bus: can.BusABC, sock: socket.socket, port: int) -> None:
+        rng = self.rng
+        arb = rng.choice([0x100, 0x110, 0x080, 0x701, rng.randrange(0x800)])
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        with contextlib.suppress(can.CanError):
+            bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        self.junk["can_frames"] += 1
+        if port:
+            junk = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 280)))
+            with contextlib.suppress(OSError):
+                sock.sendto(b"\xfd" + junk, ("127.0.0.1", port))
+            self.junk["mavlink_datagrams"] += 1
+
+    def _es_by_mode(self) -> dict[str, dict[str, float | int]]:
+        """Es over clean stretches (one mode, no fault, >= CLEAN_MIN_S): the max |e| over
+        each stretch's second half; per mode, the stretches' median and max."""
+        out: dict[str, list[float]] = {}
+        rows = self._rows
+        i = 0
+        while i < len(rows):
+            j = i
+            while j + 1 < len(rows) and rows[j + 1][1] == rows[i][1] and rows[j + 1][2]:
+                j += 1
+            if rows[i][2] and rows[j][0] - rows[i][0] >= CLEAN_MIN_S:
+                half = rows[i][0] + 0.5 * (rows[j][0] - rows[i][0])
+                errs = [r[3] for r in rows[i : j + 1] if r[0] >= half]
+                out.setdefault(Mode(rows[i][1]).name, []).append(math.degrees(max(errs)))
+            i = j + 1
+        return {
+            m: {"stretches": len(v), "median": float(np.median(v)), "max": float(np.max(v))}
+            for m, v in out.items()
+        }
+
+    def _report(self, loop: Any, rss0: float, wall_s: float) -> dict[str, Any]:
+        rss1 = rss_mb()
+        hours = loop.t_s / 3600.0
+        ground = loop.ground
+        escaped = list(self.exceptions)
+        if loop.stats.tick_errors:
+            escaped.append(f"loop ticks: {loop.stats.tick_errors} raised")
+        if ground is not None and ground.counts["handler_error"]:
+            escaped.append(f"MAVLink handlers: {ground.counts['handler_error']} raised")
+        if loop.ground_errors:
+            escaped.append(f"MAVLink thread: {loop.ground_errors} errors")
+        return {
+            "hours": hours,
+            "seed": self.seed,
+            "cycles": loop.stats.ticks,
+            "samples": loop.stats.samples,
+            "faults": dict(sorted(self.faults.items())),
+            "faults_total": sum(self.faults.values()),
+            "requests": self.requests,
+            "junk": self.junk,
+            "exceptions": len(escaped),
+            "exception_messages": escaped[:20],
+            "missed_ticks": loop.stats.missed_ticks,
+            "health_trips": loop.sup.health_trips,
+            "can_drops": dict(loop.link.decoder.drops),
+            "mavlink_drops": dict(ground.link.drops) if ground is not None else {},
+            "rss_start_mb": rss0,
+            "rss_end_mb": rss1,
+            "rss_growth_mb_per_h": (rss1 - rss0) / hours if hours > 0 else None,
+            "es_deg_by_mode": self._es_by_mode(),
+            "wall_s": wall_s,
+        }
+
+
+def main(args: argparse.Namespace) -> int:
+    check_output_file(args.json, "--json")
+    check_output_file(args.record, "--record")
+    soak = Soak(hours=args.hours, seed=args.seed, record=args.record)
+    with Progress(
+        TextColumn("soak (simulated h)"), BarColumn(), TimeElapsedColumn(),
+        console=console, transient=True,
+    ) as prog:  # fmt: skip
+        task = prog.add_task("soak", total=args.hours * 3600.0)
+        doc = soak.run(progress=lambda t, total: prog.update(task, completed=t))
+    doc = jsonable(doc)
+    c = console
+    c.print(
+        f"hil soak: {doc['hours']:.2f} simulated h, {doc['cycles']} cycles,"
+        f" {doc['faults_total']} faults, {doc['requests']['mode']} mode requests,"
+        f" {doc['requests']['param']} PARAM_SETs, {doc['junk']['can_frames']} junk CAN frames,"
+        f" {doc['junk']['mavlink_datagrams']} junk MAVLink datagrams"
+    )
+    c.print(
+        f"exceptions {doc['exceptions']}; missed ticks {doc['missed_ticks']};"
+        f" RSS {doc['rss_start_mb']:.1f} -> {doc['rss_end_mb']:.1f} MB"
+        f" ({doc['rss_growth_mb_per_h']:.2f} MB per simulated h); wall {doc['wall_s']:.0f} s"
+    )
+    for mode, es in doc["es_deg_by_mode"].items():
+        c.print(
+            f"  Es {mode}: median {es['median']:.3f}, max {es['max']:.3f} deg"
+            f" over {es['stretches']} clean stretches"
+        )
+    if args.json:
+        write_json(args.json, doc)
+    return 0 if doc["exceptions"] == 0 else 1
