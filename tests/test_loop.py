@@ -302,6 +302,9 @@ def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> No
         assert "NO BOARD: no PITCH_STATE on x for 12 s" in status_line(
             rig.loop, silent_s=12.0, channel="x"
         )
+        assert "errors" not in line
+        rig.loop.link.stats.recv_errors = 3
+        assert "errors: can 3" in status_line(rig.loop, silent_s=0.0, channel="x")
     finally:
         rig.close()
 

@@ -39,7 +39,9 @@ def _summary_path(args: argparse.Namespace, cfg: Config) -> Path | None:
     return None
 
 
-def status_line(loop: ControlLoop, *, silent_s: float, channel: str) -> str:
+def status_line(
+    loop: ControlLoop, *, silent_s: float, channel: str, recorder: Recorder | None = None
+) -> str:
     """One line of what the loop is doing (the periodic status of ``hil run``)."""
     st = loop.stats
     tm = loop.snapshot()
@@ -54,14 +56,26 @@ def status_line(loop: ControlLoop, *, silent_s: float, channel: str) -> str:
     )
     if silent_s > 0:
         line += f" | NO BOARD: no PITCH_STATE on {channel} for {silent_s:.0f} s"
+    errors = {
+        "can": loop.link.stats.recv_errors + loop.link.stats.send_errors,
+        "tick": st.tick_errors,
+        "tlog": loop.ground.link.tlog_errors if loop.ground is not None else 0,
+        "persist": loop.persister.error_count if loop.persister is not None else 0,
+        "recording": recorder.stats.errors if recorder is not None else 0,
+    }
+    if any(errors.values()):
+        line += " | errors: " + ", ".join(f"{k} {n}" for k, n in errors.items() if n)
     return line
 
 
 class StatusPrinter:
     """Prints :func:`status_line` every ``every_s`` from its own thread (off the control path)."""
 
-    def __init__(self, loop: ControlLoop, *, every_s: float, channel: str) -> None:
+    def __init__(
+        self, loop: ControlLoop, *, every_s: float, channel: str, recorder: Recorder | None = None
+    ) -> None:
         self.loop = loop
+        self.recorder = recorder
         self.every_s = every_s
         self.channel = channel
         self._stop = threading.Event()
@@ -79,7 +93,10 @@ class StatusPrinter:
             silent = now - silent_since if now - silent_since >= self.every_s * 0.99 else 0.0
             try:
                 print(
-                    "hil run: " + status_line(self.loop, silent_s=silent, channel=self.channel),
+                    "hil run: "
+                    + status_line(
+                        self.loop, silent_s=silent, channel=self.channel, recorder=self.recorder
+                    ),
                     flush=True,
                 )
             except (OSError, ValueError):  # a closed stdout never stops the process
@@ -191,7 +208,9 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, _stop)
     printer = None
     if not args.quiet:
-        printer = StatusPrinter(loop, every_s=args.status_every_s, channel=channel)
+        printer = StatusPrinter(
+            loop, every_s=args.status_every_s, channel=channel, recorder=recorder
+        )
         printer.start()
     t0 = time.perf_counter()
     try:
