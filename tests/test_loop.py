@@ -213,7 +213,8 @@ def test_demo_writes_its_run_folder(tmp_path: Path) -> None:
     assert rows["/design/poles"] >= n // 2 - 10  # once a second of loop time, at Ts = 1 s
     assert rows["/traffic/rate_hz/PITCH_STATE"] >= n // 2 - 10
     assert rows["/estimate/freq_hz"] > 0  # once the adaptive controller runs
-    assert rows["/mavlink/out"] > 10 and rows["/mavlink/in"] >= 1  # the switch came in
+    # out: HEARTBEATs, the ACK, STATUSTEXTs (the periodic telemetry is plotted, not text)
+    assert rows["/mavlink/out"] >= 3 and rows["/mavlink/in"] >= 1  # the switch came in
     assert rows["/events"] >= 1
     assert rows["/can/bus_health"] >= 1
     assert 2 <= rows["/mode"] < 10  # a state timeline: one row per change (+ its styling)
