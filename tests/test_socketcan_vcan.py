@@ -191,6 +191,10 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
             both,
         )
         _progress(out, "controller up")
+        # the two processes start a minute apart in the emulated guest: if the board's
+        # first samples came and then paused, the loop has failed safe (latched); the
+        # operator selects PID, as one would, until the vehicle accepts it
+        _wait(lambda: gcs.set_mode(1, timeout_s=10.0)[0], SLOW, "PID accepted", both)
         _wait(lambda: frames.mode_count(1) >= 30, SLOW, "30 PID setpoints", both)
         _progress(out, f"{frames.mode_count(1)} PID setpoints; switching to RS over MAVLink")
         ok, why = gcs.set_mode(2, timeout_s=60.0)
