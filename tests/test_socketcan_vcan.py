@@ -28,7 +28,7 @@ import can
 import pytest
 
 import protocols
-from hil.ground.gcs import GroundStation
+from hil.ground.gcs import GcsError, GroundStation
 from protocols.codec import (
     FAULT_CODES,
     Decoder,
@@ -101,6 +101,14 @@ def _wait(
         with BUS_PROGRESS:
             BUS_PROGRESS.wait(timeout=0.5)
     raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+def _mode_accepted(gcs: GroundStation, mode: int) -> bool:
+    """One DO_SET_MODE: accepted, or not (refused, or no answer yet)."""
+    try:
+        return gcs.set_mode(mode, timeout_s=10.0)[0]
+    except GcsError:
+        return False
 
 
 BUS_PROGRESS = threading.Condition()  # notified for every frame the test's listener hears
@@ -194,7 +202,7 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
         # the two processes start a minute apart in the emulated guest: if the board's
         # first samples came and then paused, the loop has failed safe (latched); the
         # operator selects PID, as one would, until the vehicle accepts it
-        _wait(lambda: gcs.set_mode(1, timeout_s=10.0)[0], SLOW, "PID accepted", both)
+        _wait(lambda: _mode_accepted(gcs, 1), SLOW, "PID accepted", both)
         _wait(lambda: frames.mode_count(1) >= 30, SLOW, "30 PID setpoints", both)
         _progress(out, f"{frames.mode_count(1)} PID setpoints; switching to RS over MAVLink")
         ok, why = gcs.set_mode(2, timeout_s=60.0)
