@@ -40,7 +40,8 @@ def render() -> str:
         "accepted only if its counter follows the last *accepted* frame of its id by 1 to",
         "`max_counter_delta` steps (3 on the controller: two lost frames are not an error)",
         "and, for PITCH_STATE, it is plausible after the last accepted one (`SeqNo` moves on",
-        "by 1-4, `SampleTime` by up to two periods a step, the pitch by at most 0.2 rad a step). A",
+        "by 1-4, `SampleTime` by up to two periods a step, the pitch no faster than 1.5 rad/s,",
+        "over twice what a full slider swing gives, plus 0.02 rad). A",
         "dropped frame changes nothing, so a",
         "valid-CRC frame with a wrong counter costs the genuine stream no frame. The receiver",
         "re-synchronises only on two consecutive dropped frames consistent with each other",
@@ -54,15 +55,16 @@ def render() -> str:
         "| CRC-8H2F over bytes 1-7 and the data id | every 1-3 bit error (Hamming distance 4"
         " up to 119 data bits) | 2^-8 = 3.9e-3 |",
         "| counter window (3 of 16) | repeated, reordered and injected frames | 3/16 |",
-        "| PITCH_STATE plausibility | a sample the sensor cannot have produced | 2.7e-4"
-        " at Ts = 0.5 s (SeqNo 1-4 steps on, SampleTime within 1 s a step of 65.5 s, pitch"
-        " within 0.2 rad a step of 2.62 rad); 5.5e-5 at Ts = 0.1 s |",
-        "| all, PITCH_STATE | | 2.0e-7 per random frame at Ts = 0.5 s, 4.0e-8 at 0.1 s |",
+        "| PITCH_STATE plausibility | a sample the sensor cannot have produced | 4.4e-5 at"
+        " Ts = 0.1 s, 4.7e-4 at 0.5 s, 1.1e-3 at 1 s (SeqNo 1-4 steps on, SampleTime within"
+        " two periods a step of 65.5 s, pitch within 1.5 rad/s; Monte Carlo, 2e6 draws) |",
+        "| all, PITCH_STATE | | 3.2e-8 per random frame at Ts = 0.1 s, 3.4e-7 at 0.5 s,"
+        " 8.1e-7 at 1 s |",
         "| all, other frames | | 7.3e-4 per random frame |",
         "",
         "A node babbling random valid-length frames under PITCH_STATE's id at ten times its",
-        "rate (100 frames/s at 10 Hz) gets one through about every 70 hours, and that one is",
-        "within 0.2 rad of the last true pitch. A CRC-16 (E2E profile 5's CRC-16-CCITT over",
+        "rate (100 frames/s at 10 Hz) gets one through about every 87 hours, and that one is",
+        "within 0.17 rad of the last true pitch. A CRC-16 (E2E profile 5's CRC-16-CCITT over",
         "the data and the data id, 2^-16 = 1.5e-5 alone) was considered: the 8 bytes are",
         "full (PITCH_STATE's signals use all 56 bits after the CRC), so it would cost the",
         "sample time or pitch resolution, and for PITCH_STATE the checks above already reach",

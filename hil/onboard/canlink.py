@@ -27,23 +27,26 @@ from protocols.codec import (
     signal_range,
 )
 
-#: The largest pitch change one sample step may show (rad): a glider pitches a few degrees a
-#: second; 0.2 rad in one step at any rate is a frame that did not come from the sensor.
-MAX_PITCH_STEP_RAD = 0.2
+#: The fastest the glider's pitch can change (rad/s): a full slider swing pitches it at
+#: about 0.6 rad/s (Table 1's hull); a change faster than this, plus a small allowance for
+#: the sensor, did not come from the sensor.
+MAX_PITCH_RATE_RAD_S = 1.5
+PITCH_JUMP_RAD = 0.02
 
 
 def pitch_plausible(prev: PitchState, new: PitchState, *, max_step_ms: int = 5000) -> bool:
     """May ``new`` follow ``prev`` from the same sensor? Its sequence number moves on by
     1..4 (a few frames may be lost, never repeated), its sample time by 1 ms to
-    ``max_step_ms`` a step, and the pitch by no more than :data:`MAX_PITCH_STEP_RAD` a
-    step."""
+    ``max_step_ms`` a step, and the pitch no faster than :data:`MAX_PITCH_RATE_RAD_S`
+    over that time."""
     steps = (new.seq - prev.seq) % 256
     if not 1 <= steps <= 4:
         return False
     dt_ms = (new.sample_time_ms - prev.sample_time_ms) % 65536
-    return (
-        1 <= dt_ms <= max_step_ms * steps
-        and abs(new.pitch_rad - prev.pitch_rad) <= MAX_PITCH_STEP_RAD * steps
+    if not 1 <= dt_ms <= max_step_ms * steps:
+        return False
+    return abs(new.pitch_rad - prev.pitch_rad) <= PITCH_JUMP_RAD + MAX_PITCH_RATE_RAD_S * (
+        dt_ms / 1000.0
     )
 
 
