@@ -103,6 +103,11 @@ def _wait(
     raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
 
 
+def _heard(gcs: GroundStation, word: str) -> bool:
+    gcs.pump(0.5)
+    return any(word in t for t in gcs.texts)
+
+
 def _mode_accepted(gcs: GroundStation, mode: int) -> bool:
     """One DO_SET_MODE: accepted, or not (refused, or no answer yet)."""
     try:
@@ -224,6 +229,9 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
         assert gcs.status(timeout_s=60.0)["mode"] == "FAILSAFE"
         _progress(out, "bus-off reported, FAILSAFE; waiting for the restart")
         _wait(lambda: _named(gcs, "can_state") == 0.0, SLOW, "can_state 0 again", both)
+        # bus notices are rate-limited and the recovery is judged at the tick after it:
+        # the STATUSTEXT may come a little after the telemetry that shows the bus back
+        _wait(lambda: _heard(gcs, "recovered"), SLOW, "the recovery notice", both)
         texts = " | ".join(gcs.texts)
         summary["bus_off_texts"] = texts
         assert "CAN bus-off" in texts and "recovered" in texts, texts
