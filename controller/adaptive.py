@@ -26,11 +26,20 @@ from controller.design import (
     as_floats,
     central_design,
     horner,
+    margins_of_syp,
+    resonator_basis,
+    resonator_polynomials,
+    resonator_q,
     youla_q_tuples,
 )
-from controller.poly import DesignError, FloatArray, mul
+from controller.poly import DesignError, FloatArray, delay, evaluate, mul
 from controller.rls import RLSConfig, ToneEstimator
 from controller.rst import YoulaRST
+from controller.shaping import Shaped, ShapingSpec, log_grid, shape, small_gain_delay
+from controller.tones import Tone, ToneTracker, TrackerConfig
+
+#: the adaptive schemes: the seed's (reproduces its Table 2) and the robust one (default)
+METHODS = ("paper", "robust")
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,14 +63,36 @@ class AdaptiveGuards:
     w_max_rad: float = 0.9 * math.pi
     redesign_tol_rad: float = 1e-5
     max_rate_per_s: float | None = None
+    #: robust scheme: every installed loop has max |Syp| <= max_syp (6 dB) and, by the
+    #: small-gain bound, tolerates an extra delay of min_delay_samples
+    max_syp: float = 1.99
+    min_delay_samples: float = 1.0
+    #: robust scheme: the notch widths tried, widest (fastest) first (rad/s)
+    notch_rates_rad_s: tuple[float, ...] = (0.06, 0.035, 0.02, 0.012, 0.006)
+    #: robust scheme: a new tone's internal model is faded in (and a lost one out) over
+    #: this time: switched in at once, its transient carried DC that the loop amplified
+    #: into degrees of pitch at Ts = 0.1 s
+    fade_s: float = 6.0
+    #: robust scheme, do no harm: once a new tone's model has had its fade, the window and
+    #: three time constants of its notch, the tracking error's power (over
+    #: ``harm_window_s``) must be below ``harm_ratio`` times what it was before, or the
+    #: tone is taken out and its frequency barred for ``harm_ban_s``
+    harm_window_s: float = 60.0
+    harm_ratio: float = 1.0
+    harm_ban_s: float = 600.0
+    #: robust scheme: redesign when a tone moved by this fraction of the installed notch's
+    #: width (the rejection at the tone is then within about this fraction of perfect),
+    #: or by ``refine_tol_frac`` once the tone has settled (its wander below 1e-3)
+    redesign_tol_frac: float = 0.03
+    refine_tol_frac: float = 0.003
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_modulus_margin < 1.0:
             raise ValueError("adaptive.min_modulus_margin must lie in (0, 1)")
         if not 0.0 < self.w_min_rad < self.w_max_rad <= math.pi:
             raise ValueError("adaptive needs 0 < w_min_rad < w_max_rad <= pi")
-        if self.redesign_tol_rad < 0:
-            raise ValueError("adaptive.redesign_tol_rad must be >= 0")
+        if self.redesign_tol_rad < 0 or self.redesign_tol_frac < 0 or self.refine_tol_frac < 0:
+            raise ValueError("adaptive redesign tolerances must be >= 0")
         if self.max_rate_per_s is not None and not self.max_rate_per_s > 0:
             raise ValueError("adaptive.max_rate_per_s must be > 0")
 
@@ -71,7 +102,11 @@ class AdaptiveStatus:
     """What the supervisor did, for telemetry and failsafe decisions."""
 
     installed_w_rad: float | None = None
+    installed_tones: tuple[float, ...] = ()
+    notch_rate_rad_s: float | None = None
+    shaping: str = ""
     redesigns: int = 0
+    harm_trips: int = 0
     refusals: int = 0
     last_refusal: str = ""
     fallback: bool = True
@@ -101,7 +136,16 @@ class AdaptiveRS:
         hr: ArrayLike = (1.0,),
         rho: float | None = None,
         du_max: float = math.inf,
+        method: str = "paper",
+        tracker: TrackerConfig | None = None,
+        shaping: ShapingSpec | None = None,
     ) -> None:
+        if method not in METHODS:
+            raise ValueError(f"adaptive.method must be one of {', '.join(METHODS)}")
+        self.method = method
+        self.robust = method == "robust"
+        self._qfixed = tuple(float(v) for v in np.convolve((1.0, -1.0), np.asarray(hr, float)))
+        self._shaping_spec = shaping
         self.plant = plant
         self.hr = tuple(float(v) for v in np.asarray(hr, dtype=float))
         self.rho = rho
@@ -110,15 +154,107 @@ class AdaptiveRS:
         self.rst = YoulaRST(
             plant, self.r0, self.s0, t, u_min=u_min, u_max=u_max, y0=y0, u0=u0, du_max=du_max
         )
-        self.estimator = ToneEstimator(plant.a, plant.ts_s, rls)
+        self.rst.fade_samples = max(1, round((guards or AdaptiveGuards()).fade_s / plant.ts_s))
+        self.estimator: ToneEstimator | ToneTracker = (
+            ToneTracker(plant.a, plant.ts_s, tracker)
+            if self.robust
+            else ToneEstimator(plant.a, plant.ts_s, rls)
+        )
+        if isinstance(self.estimator, ToneTracker):
+            self.estimator.set_model(plant.a, level=self._p_level())
         self.guards = guards or AdaptiveGuards()
-        self._grid = SensitivityGrid(plant, self.s0, self.p0)
-        self._a, self._b, self._s0 = as_floats(plant.a), as_floats(plant.b), as_floats(self.s0)
         self.status = AdaptiveStatus()
+        self._tones: tuple[Tone, ...] = ()
+        self._tried: tuple[float, ...] = ()
+        self._last_ok: tuple[tuple[float, ...], float] | None = None
+        self._slack = False
+        self._perf = 0.0
+        self._clock = 0
+        self._trial: tuple[int, float, tuple[float, ...]] | None = None
+        self._bans: list[tuple[float, int]] = []
+        self._set_central(plant)
         self.fixed_w_rad = fixed_w_rad
         self.adapt = fixed_w_rad is None
         if fixed_w_rad is not None:
-            self.install(fixed_w_rad, check=False, amplitude=fixed_amplitude)
+            if self.robust:
+                amp = fixed_amplitude if fixed_amplitude is not None else 0.0
+                self.install_tones((Tone(fixed_w_rad, amp, math.inf),))
+            else:
+                self.install(fixed_w_rad, check=False, amplitude=fixed_amplitude)
+
+    def _set_central(self, plant: Plant) -> None:
+        """Grids and (robust) the shaping of the central design now in ``self.s0, p0``."""
+        self._grid = SensitivityGrid(plant, self.s0, self.p0)
+        self._a, self._b, self._s0 = as_floats(plant.a), as_floats(plant.b), as_floats(self.s0)
+        self.shaped: Shaped | None = None
+        if not self.robust:
+            return
+        sh = _shaped(plant, self.r0, self.s0, self.p0, self.hr, self._shaping_spec)
+        self.shaped = sh
+        self.status.shaping = sh.status
+        self.rst.set_shaping(sh.pole, sh.coef, sh.fixed)
+        # the redesign's check grid: 192 points dense in log w, plus the linear high band
+        w = np.unique(np.concatenate([log_grid(160), np.linspace(0.2, math.pi, 32)]))
+        av, pv = evaluate(plant.a, w), evaluate(self.p0, w)
+        self._rw = w
+        self._rg2 = av * evaluate(mul(delay(plant.d), plant.b), w) / pv
+        self._rg1 = av * evaluate(self.s0, w) / pv - self._rg2 * sh.at(w)
+        self._rdelay = small_gain_delay(w, self.guards.min_delay_samples)
+        self._last_ok = None  # a new central design: every notch is checked again
+        self._rzi = np.exp(-1j * w)
+        self._rfix = evaluate(self._qfixed, w)
+        self._rg2fix = self._rg2 * self._rfix
+        self._rlocal = np.concatenate([-np.geomspace(8.0, 0.05, 12), np.geomspace(0.05, 8.0, 12)])
+
+    def _p_level(self) -> float:
+        """The output disturbance's level by the model now: mean(y) - G(1) mean(u) over the
+        kept histories (the sensor noise averaged, not amplified by 1 / A(1))."""
+        ys, us = self.rst._y._buf, self.rst._u._buf
+        a1, b1 = float(np.sum(self.plant.a)), float(np.sum(self.plant.b))
+        g1 = b1 / a1 if abs(a1) > 1e-15 else 0.0
+        return sum(ys) / len(ys) - g1 * sum(us) / len(us)
+
+    def s0_at(self, w_rad: float) -> complex:
+        """The central S0 (its shaping included) at ``e^{-j w}``."""
+        zi = cmath.exp(-1j * w_rad)
+        s0 = horner(self._s0, zi)
+        if self.shaped is None or not self.shaped.coef:
+            return s0
+        sh = self.shaped
+        # Q0(zi) in closed form with plain complex arithmetic (it runs in the redesign)
+        a = sh.pole
+        first = math.sqrt(1.0 - a * a) / (1.0 - a * zi)
+        ratio = (zi - a) / (1.0 - a * zi)
+        acc, term = 0j, first
+        for ci in sh.coef:
+            acc += ci * term
+            term *= ratio
+        q0 = horner(sh.fixed, zi) * acc
+        return s0 - zi**self.plant.d * horner(self._b, zi) * q0
+
+    def syp(self, w: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(w, Syp(e^{-jw})) of the loop now running, in factored (well-conditioned) form."""
+        bq, aq = self.rst.q
+        if w is None:
+            w = log_grid(2048)
+        wa = np.asarray(w, dtype=float)
+        av, pv = evaluate(self.plant.a, wa), evaluate(self.p0, wa)
+        g2 = av * evaluate(mul(delay(self.plant.d), self.plant.b), wa) / pv
+        q0 = self.shaped.at(wa) if self.shaped is not None else 0.0
+        q = evaluate(bq, wa) / evaluate(aq, wa)
+        res = self.rst.resonators
+        if res is not None:
+            ws, rho, c = res
+            q = q + evaluate(self._qfixed, wa) * (
+                resonator_basis(list(ws), rho, np.exp(-1j * wa)) @ np.asarray(c)
+            )
+        return wa, av * evaluate(self.s0, wa) / pv - g2 * (q0 + q)
+
+    def margins(self) -> tuple[float, float]:
+        """(modulus margin, delay margin s) of the loop now running."""
+        w, syp = self.syp(np.linspace(1e-6, math.pi, 8192))
+        mm, dm = margins_of_syp(w, syp)
+        return mm, dm * self.plant.ts_s
 
     def set_plant(self, plant: Plant, p0: ArrayLike) -> None:
         """Re-linearised model (gain scheduling): new central design, same signals.
@@ -130,19 +266,47 @@ class AdaptiveRS:
         s0, r0, t = central_design(plant, p0a, hr=self.hr)
         self.plant, self.p0, self.s0, self.r0 = plant, p0a, s0, r0
         self.rst.set_model(plant, r0, s0, t)
-        self._grid = SensitivityGrid(plant, s0, p0a)
-        self._a, self._b, self._s0 = as_floats(plant.a), as_floats(plant.b), as_floats(s0)
-        self.estimator.set_model(plant.a)
+        self._set_central(plant)
+        if isinstance(self.estimator, ToneTracker):
+            self.estimator.set_model(plant.a, level=self._p_level())
+        else:
+            self.estimator.set_model(plant.a)
         w = self.status.installed_w_rad
-        self.rst.set_q((0.0,))
-        if w is not None:
-            self.install(w, check=False)
+        if self.robust:
+            tones = self._tones
+            if tones:  # the same tones on the new model; the resonators' state carries on
+                self.install_tones(tones)
+        else:
+            self.rst.set_q((0.0,))
+            if w is not None:
+                self.install(w, check=False)
 
     def current_rs(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(R, S, P) of the controller now running (P = A_Q P0)."""
-        bq, aq = self.rst.q
+        """(R, S, P) of the controller now running (P = A_Q P0; with the robust scheme's
+        shaping, P = A_Q A_Q0 P0). Expanded polynomials: for margins use :meth:`syp`."""
+        bq_t, aq_t = self.rst.q
+        bq, aq = np.asarray(bq_t, dtype=float), np.asarray(aq_t, dtype=float)
+        res = self.rst.resonators
+        if res is not None:
+            num, aqr = resonator_polynomials(list(res[0]), res[1], res[2])
+            bq, aq = _padd(mul(bq, aqr), mul(self._qfixed, num, aq)), mul(aq, aqr)
         r, s = apply_q(self.plant, self.r0, self.s0, bq, aq)
-        return r, s, mul(aq, self.p0)
+        p = mul(aq, self.p0)
+        sh = self.shaped
+        if sh is not None and sh.coef:
+            from controller.shaping import laguerre
+
+            den, nums = laguerre(sh.pole, len(sh.coef))
+            num = np.zeros(len(sh.coef))
+            for c, n in zip(sh.coef, nums, strict=True):
+                num[: n.size] += c * n
+            bq0 = mul(sh.fixed, num)
+            # Q0 = bq0 / den beside Q = bq / aq: the sum over the common denominator
+            bsum = np.zeros(1)
+            bsum = _padd(mul(bq0, aq), mul(bq, den))
+            r, s = apply_q(self.plant, self.r0, self.s0, bsum, mul(aq, den))
+            p = mul(aq, den, self.p0)
+        return r, s, p
 
     def required_rate(self, w_rad: float, amplitude: float) -> float:
         """Command rate (units/s) that cancelling ``amplitude`` at ``w_rad`` needs."""
@@ -183,6 +347,186 @@ class AdaptiveRS:
         st.fallback = False
         return True
 
+    def install_tones(self, tones: tuple[Tone, ...]) -> bool:
+        """Robust scheme: install the internal model of ``tones`` with the widest notch
+        whose loop keeps max |Syp| <= ``max_syp`` and the delay bound; drop the weakest
+        tone while none does. False (with a reason) if no tone could be installed."""
+        g = self.guards
+        ts = self.plant.ts_s
+        cand = [t for t in tones if g.w_min_rad <= t.w_rad <= g.w_max_rad]
+        why = "" if len(cand) == len(tones) else "a tone outside the rejectable band"
+        cand.sort(key=lambda t: -t.amplitude)
+        if g.max_rate_per_s is not None:  # the slider's speed, shared by every tone
+            kept, need = [], 0.0
+            for t in cand:
+                rate = self.required_rate(t.w_rad, t.amplitude)
+                if need + rate <= g.max_rate_per_s:
+                    kept.append(t)
+                    need += rate
+                else:
+                    why = (
+                        f"actuator cannot follow: the tone needs {rate:.3g}/s, limit"
+                        f" {g.max_rate_per_s:.3g}/s"
+                    )
+            cand = kept
+        # two tones closer than the notches' width are one tone to this design
+        merged: list[Tone] = []
+        for t in cand:
+            if all(abs(t.w_rad - m.w_rad) > 2 * g.notch_rates_rad_s[0] * ts for m in merged):
+                merged.append(t)
+        cand = merged
+        while cand:
+            ws = sorted(t.w_rad for t in cand)
+            s0_at = [self.s0_at(w) for w in ws]
+            for rate in g.notch_rates_rad_s:
+                rho = math.exp(-rate * ts)
+                try:
+                    c = resonator_q(self._b, self.plant.d, s0_at, ws, hr=self.hr, rho=rho)
+                except DesignError as exc:
+                    why = str(exc)
+                    break
+                if self._checked_recently(ws, rate) or self._robust_ok(ws, rho, c):
+                    self._last_ok = (tuple(ws), rate)
+                    self.rst.set_resonators(tuple(ws), rho, c, self._qfixed)
+                    st = self.status
+                    st.installed_w_rad = cand[0].w_rad
+                    st.installed_tones = tuple(ws)
+                    st.notch_rate_rad_s = rate
+                    st.redesigns += 1
+                    st.fallback = False
+                    self._tones = tuple(cand)
+                    return True
+            else:
+                why = f"no notch keeps |Syp| <= {g.max_syp:g} and {g.min_delay_samples:g} sample"
+            cand = cand[:-1]
+        if why:
+            self._refuse(why)
+        self.fall_back()
+        return False
+
+    def _curves(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Syp of the shaped central design, the gain of Q into Syp, the delay bound's
+        weight) at the frequencies ``w``: what the fixed grid holds, anywhere."""
+        pl = self.plant
+        av, pv = evaluate(pl.a, w), evaluate(self.p0, w)
+        g2 = av * evaluate(mul(delay(pl.d), pl.b), w) / pv
+        q0 = self.shaped.at(w) if self.shaped is not None else 0.0
+        g1 = av * evaluate(self.s0, w) / pv - g2 * q0
+        return (
+            g1,
+            g2 * evaluate(self._qfixed, w),
+            small_gain_delay(w, self.guards.min_delay_samples),
+        )
+
+    def _checked_recently(self, ws: list[float], rate: float) -> bool:
+        """The same notch width and tones within 2 % of its width of a design that passed
+        the check with 1-2 % to spare: the margins, continuous in the tones, still hold
+        (a tracked tone moves a little every estimation step; the grid check is the
+        redesign's largest cost)."""
+        last = self._last_ok
+        if last is None or last[1] != rate or len(last[0]) != len(ws) or not self._slack:
+            return False
+        tol = 0.02 * rate * self.plant.ts_s
+        return all(abs(a - b) <= tol for a, b in zip(last[0], ws, strict=True))
+
+    def _robust_ok(self, ws: list[float], rho: float, c: tuple[float, ...]) -> bool:
+        # the fixed grid, plus 24 points within 8 notch widths of each tone: a narrow
+        # notch at a high frequency falls between the fixed grid's points
+        width = max(1.0 - rho, 1e-6)
+        local = np.concatenate([w + width * self._rlocal for w in ws])
+        local = local[(local > 0.0) & (local < math.pi)]
+        g1l, g2fl, dl = self._curves(local)
+        zi = np.concatenate([self._rzi, np.exp(-1j * local)])
+        zi2 = zi * zi
+        q = np.zeros_like(zi)
+        for i, w in enumerate(ws):  # sum_i (c0 + (c1 rho sin - c0 rho cos) zi) / D_i(zi)
+            rc, rs = rho * math.cos(w), rho * math.sin(w)
+            c0, c1 = c[2 * i], c[2 * i + 1]
+            q = q + (c0 + (c1 * rs - c0 * rc) * zi) / (1.0 - 2.0 * rc * zi + rho * rho * zi2)
+        syp = np.concatenate([self._rg1, g1l]) - np.concatenate([self._rg2fix, g2fl]) * q
+        mag = np.abs(syp)
+        g = self.guards
+        if not np.all(np.isfinite(mag)) or mag.max() > g.max_syp:
+            self._last_ok = None
+            return False
+        delay = float(np.max(np.abs(1.0 - syp) * np.concatenate([self._rdelay, dl])))
+        self._slack = mag.max() <= 0.99 * g.max_syp and delay <= 0.98
+        return delay <= 1.0
+
+    def _harm(self, r: float, y: float) -> None:
+        """Robust scheme, do no harm: the tracking error's power (60 s) just before a new
+        tone set went in is compared with its power once the set has had its fade and
+        ``harm_window_s``; no better by ``harm_ratio`` and the new tones are taken out and
+        barred for ``harm_ban_s`` (a sea's wandering peak, or the loop's own resonance
+        under a wrong hull, is not a tone a notch can help with)."""
+        g = self.guards
+        ts = self.plant.ts_s
+        e = r - y
+        k = math.exp(-ts / g.harm_window_s)
+        self._perf = k * self._perf + (1.0 - k) * e * e
+        self._clock += 1
+        self._bans = [(w, until) for w, until in self._bans if until > self._clock]
+        trial = self._trial
+        if trial is None or self._clock < trial[0]:
+            return
+        before, added = trial[1], trial[2]
+        self._trial = None
+        if self._perf > g.harm_ratio * before and added:
+            until = self._clock + round(g.harm_ban_s / ts)
+            self._bans.extend((w, until) for w in added)
+            self.status.harm_trips += 1
+            self._refuse(
+                "no better with the tone model at "
+                + ", ".join(f"{w / (2 * math.pi * ts):.3g} Hz" for w in added)
+                + ": taken out"
+            )
+            keep = tuple(t for t in self._tones if all(abs(t.w_rad - w) > 0.05 * w for w in added))
+            self._tried = ()
+            if keep:
+                self.install_tones(keep)
+            else:
+                self.fall_back()
+
+    def _banned(self, w: float) -> bool:
+        return any(abs(w - b) <= 0.05 * b for b, _ in self._bans)
+
+    def _robust_step(self) -> None:
+        """Robust scheme: follow the tracker's significant tones (guards in install_tones)."""
+        est = self.estimator
+        assert isinstance(est, ToneTracker)
+        found = tuple(t for t in est.tones() if not self._banned(t.w_rad))
+        g = self.guards
+        rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
+        width = rate * self.plant.ts_s
+        settled = all(t.wander < 1e-3 for t in found)
+        tol = (g.refine_tol_frac if settled else g.redesign_tol_frac) * width
+        now = self._tones
+        if not found:
+            self._tried = ()
+            if now or not self.status.fallback:
+                self.fall_back()
+            return
+        seen = tuple(sorted(t.w_rad for t in found))  # by frequency: the order is no news
+        tried = self._tried
+        same = len(seen) == len(tried) and all(
+            abs(a - b) <= tol for a, b in zip(seen, tried, strict=True)
+        )
+        if not same:  # a new tone set (or one that moved): design it once
+            self._tried = seen
+            before = self._tones
+            if self.install_tones(found) and self._trial is None:
+                added = tuple(
+                    t.w_rad
+                    for t in self._tones
+                    if all(abs(t.w_rad - b.w_rad) > 0.05 * b.w_rad for b in before)
+                )
+                if added:  # a new tone: judge it once it has had its chance (its notch
+                    # converges with time constant 1 / rate)
+                    rate_now = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
+                    wait_s = g.fade_s + g.harm_window_s + 3.0 / rate_now
+                    wait = round(wait_s / self.plant.ts_s)
+                    self._trial = (self._clock + wait, self._perf, added)
+
     def _refuse(self, why: str) -> bool:
         st = self.status
         st.refusals += 1
@@ -192,17 +536,26 @@ class AdaptiveRS:
     def fall_back(self) -> None:
         """Central controller only (integrator, no tone model)."""
         self.rst.set_q((0.0,))
+        self.rst.set_resonators((), 0.5, (), self._qfixed)
         self.status.installed_w_rad = None
+        self.status.installed_tones = ()
         self.status.fallback = True
+        self._tones = ()
 
     def step(self, r: float, y: float) -> float:
         """One sample: returns the applied command."""
         if not math.isfinite(y) or not math.isfinite(r):
             raise ValueError("adaptive controller input is not finite")
         est = self.estimator
-        est.update(self.rst.observe(y))
         st = self.status
-        if self.adapt and est.valid:
+        if self.robust:
+            est.update(self.rst.observe(y))
+            if self.adapt:
+                self._harm(r, y)
+                self._robust_step()
+        else:
+            est.update(self.rst.observe(y))
+        if not self.robust and self.adapt and est.valid:
             g = self.guards
             w_hat = est.w_rad
             if not g.w_min_rad <= w_hat <= g.w_max_rad:
@@ -220,3 +573,43 @@ class AdaptiveRS:
     def reset(self, *, y0: float, u0: float) -> None:
         """Bumpless restart from a steady state."""
         self.rst.reset(y0=y0, u0=u0)
+        if isinstance(self.estimator, ToneTracker):  # its filters restart at this level
+            self.estimator.set_model(self.plant.a, level=self._p_level())
+
+
+def _padd(x: FloatArray, y: FloatArray) -> FloatArray:
+    out = np.zeros(max(x.size, y.size))
+    out[: x.size] += x
+    out[: y.size] += y
+    return out
+
+
+_SHAPED: dict[tuple[bytes, ...], Shaped] = {}
+
+
+def _shaped(
+    plant: Plant,
+    r0: FloatArray,
+    s0: FloatArray,
+    p0: FloatArray,
+    hr: tuple[float, ...],
+    spec: ShapingSpec | None,
+) -> Shaped:
+    """The shaping of a central design, computed once per design (a bounded cache: the
+    gain schedule visits few trims, and each solve costs tens of milliseconds)."""
+    key = (
+        np.asarray(plant.a).tobytes(),
+        np.asarray(plant.b).tobytes(),
+        bytes([plant.d % 256]),
+        np.asarray(s0).tobytes(),
+        np.asarray(p0).tobytes(),
+        np.asarray(hr).tobytes(),
+        repr(spec).encode(),
+    )
+    got = _SHAPED.get(key)
+    if got is None:
+        got = shape(plant.a, plant.b, plant.d, plant.ts_s, r0, s0, p0, hr=hr, spec=spec)
+        if len(_SHAPED) >= 64:
+            _SHAPED.pop(next(iter(_SHAPED)))
+        _SHAPED[key] = got
+    return got

@@ -291,6 +291,150 @@ def youla_q_tuples(
     return _conv(_conv((1.0, -1.0), hr), qp), aq
 
 
+def youla_tones(
+    b: tuple[float, ...],
+    d: int,
+    s0_at: list[complex],
+    ws: list[float],
+    *,
+    hr: tuple[float, ...],
+    rhos: list[float],
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Youla parameter ``B_Q / A_Q`` putting every tone of ``ws`` (rad/sample) into S.
+
+    ``s0_at[i]`` is the central S0 (shaping included) at ``e^{-j ws[i]}``;
+    ``A_Q = prod_i D(rho_i q^-1)`` (notch poles at ``rho_i e^{+-j w_i}``) and
+    ``B_Q = (1 - q^-1) Hr Q'`` with ``deg Q' = 2 k - 1`` solves
+    ``A_Q S0 = z^-d B B_Q`` at each tone: 2k real equations in 2k unknowns.
+
+    Returns
+    -------
+    (Q', A_Q): ``B_Q`` is ``(1 - q^-1) Hr Q'``.
+    """
+    k = len(ws)
+    if k == 0:
+        return (0.0,), (1.0,)
+    if len(s0_at) != k or len(rhos) != k:
+        raise DesignError("one S0 value and one notch radius per tone")
+    aq: tuple[float, ...] = (1.0,)
+    for w, rho in zip(ws, rhos, strict=True):
+        if not 0.0 < w < math.pi:
+            raise DesignError("a tone must lie in (0, pi) rad/sample")
+        if not 0.0 < rho < 1.0:
+            raise DesignError("a notch radius must lie in (0, 1)")
+        aq = _conv(aq, (1.0, -2.0 * rho * math.cos(w), rho * rho))
+    rows = np.zeros((2 * k, 2 * k))
+    rhs = np.zeros(2 * k)
+    powers = np.arange(2 * k)
+    for i, w in enumerate(ws):
+        zi = cmath.exp(-1j * w)
+        den = horner(b, zi) * zi**d * (1.0 - zi) * horner(hr, zi)
+        if abs(den) < 1e-12:
+            raise DesignError("B has a zero at a tone: it cannot be rejected")
+        c = horner(aq, zi) * s0_at[i] / den
+        zp = np.exp(-1j * w * powers)
+        rows[2 * i], rows[2 * i + 1] = zp.real, zp.imag
+        rhs[2 * i], rhs[2 * i + 1] = c.real, c.imag
+    try:
+        qp = np.linalg.solve(rows, rhs)
+    except np.linalg.LinAlgError as exc:
+        raise DesignError("two tones too close to be rejected separately") from exc
+    if not np.all(np.isfinite(qp)):
+        raise DesignError("the tone design is not finite")
+    return tuple(float(v) for v in qp), aq
+
+
+def resonator_basis(ws: list[float], rho: float, zi: np.ndarray) -> np.ndarray:
+    """The coupled-form resonators' transfer functions at ``zi = e^{-jw}``.
+
+    Each tone ``w_i`` has a state ``x_i(t) = rho R(w_i) x_i(t-1) + e1 u(t)``
+    (``R`` the rotation by ``w_i``), whose two components have the transfer functions
+    ``(1 - rho cos w_i q^-1) / D_i`` and ``rho sin w_i q^-1 / D_i``,
+    ``D_i = 1 - 2 rho cos w_i q^-1 + rho^2 q^-2``. Returns (len(zi), 2 len(ws)).
+    """
+    zi = np.asarray(zi, dtype=complex)
+    cols = []
+    for w in ws:
+        c, s = math.cos(w), math.sin(w)
+        det = 1.0 - 2.0 * rho * c * zi + rho * rho * zi * zi
+        cols.append((1.0 - rho * c * zi) / det)
+        cols.append(rho * s * zi / det)
+    return np.stack(cols, axis=-1)
+
+
+def resonator_q(
+    b: tuple[float, ...],
+    d: int,
+    s0_at: list[complex],
+    ws: list[float],
+    *,
+    hr: tuple[float, ...],
+    rho: float,
+) -> tuple[float, ...]:
+    """Output weights ``c`` of the Youla parameter ``Q = (1 - q^-1) Hr sum_i c_i x_i``
+    (coupled-form resonators at ``ws``, radius ``rho``) putting every tone into S:
+    ``Q(e^{-j w_j}) = S0(e^{-j w_j}) / (e^{-j d w_j} B(e^{-j w_j}))``, 2k real equations.
+
+    The same family of Q as :func:`youla_tones` (a numerator of degree 2k - 1 over
+    ``prod D_i``), but a state that a moved tone only rotates: the controller can be
+    redesigned every estimation step with no kick from re-interpreting a lightly damped
+    filter's past outputs under new coefficients.
+    """
+    k = len(ws)
+    if k == 0:
+        return ()
+    if len(s0_at) != k:
+        raise DesignError("one S0 value per tone")
+    if not 0.0 < rho < 1.0:
+        raise DesignError("a notch radius must lie in (0, 1)")
+    for w in ws:
+        if not 0.0 < w < math.pi:
+            raise DesignError("a tone must lie in (0, pi) rad/sample")
+    rows = np.zeros((2 * k, 2 * k))
+    rhs = np.zeros(2 * k)
+    trig = [(math.cos(w), math.sin(w)) for w in ws]
+    for j, wj in enumerate(ws):
+        zi = cmath.exp(-1j * wj)
+        den = horner(b, zi) * zi**d * (1.0 - zi) * horner(hr, zi)
+        if abs(den) < 1e-12:
+            raise DesignError("B has a zero at a tone: it cannot be rejected")
+        target = s0_at[j] / den
+        # the resonators' transfer functions at this tone (plain complex arithmetic)
+        for i, (c, s_) in enumerate(trig):
+            det = 1.0 - 2.0 * rho * c * zi + rho * rho * zi * zi
+            h1 = (1.0 - rho * c * zi) / det
+            h2 = rho * s_ * zi / det
+            rows[2 * j, 2 * i], rows[2 * j + 1, 2 * i] = h1.real, h1.imag
+            rows[2 * j, 2 * i + 1], rows[2 * j + 1, 2 * i + 1] = h2.real, h2.imag
+        rhs[2 * j], rhs[2 * j + 1] = target.real, target.imag
+    try:
+        sol = np.linalg.solve(rows, rhs)
+    except np.linalg.LinAlgError as exc:
+        raise DesignError("two tones too close to be rejected separately") from exc
+    if not np.all(np.isfinite(sol)):
+        raise DesignError("the tone design is not finite")
+    return tuple(float(v) for v in sol)
+
+
+def resonator_polynomials(
+    ws: list[float], rho: float, c: tuple[float, ...]
+) -> tuple[FloatArray, FloatArray]:
+    """(Q', A_Q) of the resonators ``sum_i c_i x_i`` (for reporting R and S)."""
+    aq = np.array([1.0])
+    for w in ws:
+        aq = mul(aq, (1.0, -2.0 * rho * math.cos(w), rho * rho))
+    num = np.zeros(1)
+    for i, w in enumerate(ws):
+        cw, sw = math.cos(w), math.sin(w)
+        ni = np.array([c[2 * i], -c[2 * i] * rho * cw + c[2 * i + 1] * rho * sw])
+        other = np.array([1.0])
+        for j, w2 in enumerate(ws):
+            if j != i:
+                other = mul(other, (1.0, -2.0 * rho * math.cos(w2), rho * rho))
+        num = padd(num, mul(ni, other))
+    return num, aq
+
+
 def apply_q(
     plant: Plant, r0: ArrayLike, s0: ArrayLike, bq: ArrayLike, aq: ArrayLike = (1.0,)
 ) -> tuple[FloatArray, FloatArray]:
@@ -390,6 +534,13 @@ def delay_margin_s(plant: Plant, r: ArrayLike, s: ArrayLike, *, n: int = 4096) -
     den = evaluate(mul(plant.a, s), w)
     with np.errstate(divide="ignore", invalid="ignore"):
         loop = num / den
+    return loop_delay_margin(w, loop) * plant.ts_s
+
+
+def loop_delay_margin(w: np.ndarray, loop: np.ndarray) -> float:
+    """Delay margin in samples of the open loop ``loop`` given on the grid ``w`` (rad/sample):
+    the smallest, over the gain crossovers, of the phase margin over the crossover."""
+    n = w.size
     mag = np.abs(loop)
     above = mag >= 1.0
     cross = set(np.flatnonzero(above[:-1] != above[1:]).tolist())
@@ -407,7 +558,14 @@ def delay_margin_s(plant: Plant, r: ArrayLike, s: ArrayLike, *, n: int = 4096) -
         # an extra delay turns L clockwise: the rotation that brings it onto -1
         turn = (cmath.phase(lc) + math.pi) % (2 * math.pi)
         best = min(best, turn / wc)
-    return best * plant.ts_s
+    return best
+
+
+def margins_of_syp(w: np.ndarray, syp: np.ndarray) -> tuple[float, float]:
+    """(modulus margin, delay margin in samples) from Syp on a grid: ``L = (1 - Syp) / Syp``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        loop = (1.0 - syp) / syp
+    return float(1.0 / np.max(np.abs(syp))), loop_delay_margin(np.asarray(w), loop)
 
 
 class SensitivityGrid:

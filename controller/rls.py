@@ -27,6 +27,7 @@ Landau, I. D., Lozano, R., M'Saad, M., Karimi, A. (2011). *Adaptive Control*,
 from __future__ import annotations
 
 import cmath
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -166,6 +167,14 @@ class ToneEstimator:
     def set_model(self, a: ArrayLike) -> None:
         """A new plant A(q^-1) for mapping the amplitude (the fit itself is unchanged)."""
         self._a = tuple(float(v) for v in np.asarray(a, dtype=float))
+
+    @property
+    def forgetting(self) -> float:
+        """The forgetting factor per update (the PARAM RLS_LAMBDA)."""
+        return self.cfg.lam
+
+    def set_forgetting(self, lam: float) -> None:
+        self.cfg = dataclasses.replace(self.cfg, lam=lam)
 
     @property
     def valid(self) -> bool:

@@ -197,7 +197,14 @@ def _add_design(sub: Any) -> None:
         default="eq68",
         help="central poles: the paper's Eq. 68, or an H-infinity state feedback",
     )
-    _json_flag(d, "the design")
+    d.add_argument(
+        "--method",
+        choices=["robust", "paper"],
+        default=None,
+        help="the scheme whose design is printed (default: adaptive.method, robust): the"
+        " shaped central design with its guarded notch, or the paper's FIR Youla design",
+    )
+    _json_flag(d, "the design, with modulus_margin and delay_margin_s")
     _config_flag(d)
     d.set_defaults(command_module="design")
 
@@ -453,6 +460,13 @@ def _add_sweep(sub: Any) -> None:
     )
     w.add_argument(
         "--report", metavar="DIR", default=None, help="write sweep.json, PNGs and index.html here"
+    )
+    w.add_argument(
+        "--method",
+        choices=["robust", "paper"],
+        default=None,
+        help="run every scenario's RS controllers with this adaptive scheme (default: each"
+        " scenario's method, robust unless the file says otherwise)",
     )
     w.set_defaults(command_module="sweep")
 

@@ -142,6 +142,25 @@ class DesignConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class AdaptiveConfig:
+    """The adaptive RS scheme (``[adaptive]``): ``robust`` (the default: shaped central
+    design, tone tracker, guarded notches; docs/design.md) or ``paper`` (the seed's
+    algorithm, which reproduces its Table 2); ``tones``: how many the robust tracker
+    follows at once (1-3)."""
+
+    method: str = "robust"
+    tones: int = 3
+
+    def __post_init__(self) -> None:
+        if self.method not in ("robust", "paper"):
+            raise ConfigError(
+                f'adaptive.method must be "robust" or "paper", not {_show(self.method)}'
+            )
+        if self.tones not in (1, 2, 3):
+            raise ConfigError("adaptive.tones must be 1, 2 or 3")
+
+
+@dataclass(frozen=True, slots=True)
 class LoopConfig:
     """The onboard loop (``hil run``)."""
 
@@ -247,6 +266,7 @@ class Config:
     """The whole file."""
 
     design: DesignConfig = field(default_factory=DesignConfig)
+    adaptive: AdaptiveConfig = field(default_factory=AdaptiveConfig)
     poles: PoleSpec = field(default_factory=PoleSpec)
     glider: GliderParams = field(default_factory=GliderParams)
     can: dict[str, Any] = field(default_factory=dict)
@@ -341,6 +361,7 @@ def load(path: str | Path | None) -> Config:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     known = {
         "design",
+        "adaptive",
         "poles",
         "glider",
         "can",
@@ -372,6 +393,7 @@ def load(path: str | Path | None) -> Config:
     )
     return Config(
         design=design,
+        adaptive=_build(AdaptiveConfig, data.get("adaptive", {}), "adaptive"),
         poles=poles,
         glider=glider,
         can=dict(can_table),

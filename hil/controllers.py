@@ -16,9 +16,10 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.adaptive import AdaptiveGuards, AdaptiveRS
+from controller.adaptive import METHODS, AdaptiveGuards, AdaptiveRS
 from controller.design import Plant, PoleSpec, central_poles, tone_w
 from controller.pid import PID, PIDGains, tune_pid
+from controller.tones import TrackerConfig
 from plant_sim.glider import GliderParams, State, trim
 from plant_sim.linear import discrete_model
 
@@ -40,8 +41,20 @@ class LoopSetup:
     theta0_rad: float
     poles: PoleSpec = field(default_factory=PoleSpec)
     delay_s: float = 0.0
-    hr: tuple[float, ...] = (1.0,)
+    #: the fixed part of R; None: (1 + q^-1) for the robust scheme (the loop opened at
+    #: Nyquist, where only sensor noise lives), 1 for the paper's
+    hr_fixed: tuple[float, ...] | None = None
     notch_rate_rad_s: float | None = None
+    #: the adaptive scheme: "robust" (default) or "paper" (the seed's, Table 2)
+    method: str = "robust"
+    #: how many tones the robust scheme's tracker follows at once
+    tones: int = 3
+
+    @property
+    def hr(self) -> tuple[float, ...]:
+        if self.hr_fixed is not None:
+            return self.hr_fixed
+        return (1.0, 1.0) if self.method == "robust" else (1.0,)
 
     @property
     def rho(self) -> float | None:
@@ -49,6 +62,10 @@ class LoopSetup:
         if self.notch_rate_rad_s is None:
             return None
         return math.exp(-self.notch_rate_rad_s * self.ts_s)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"adaptive.method must be one of {', '.join(METHODS)}")
 
     def plant(self, theta_rad: float | None = None) -> Plant:
         """The sampled model linearised at the trim for ``theta_rad`` (default: start)."""
@@ -119,6 +136,8 @@ def make_rs(
         hr=setup.hr,
         rho=setup.rho,
         du_max=lim.speed_max_m_s * setup.ts_s,
+        method=setup.method,
+        tracker=TrackerConfig(tones=setup.tones) if setup.method == "robust" else None,
     )
     if not adaptive and freq_hz is None:
         ctrl.adapt = False

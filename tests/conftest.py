@@ -19,6 +19,9 @@ def params() -> GliderParams:
 
 
 def setup_at(ts_s: float, **kw: object) -> LoopSetup:
+    """The paper's scheme unless ``method`` says otherwise: these tests check its algebra
+    (the robust scheme has its own, tests/test_robust.py)."""
+    kw.setdefault("method", "paper")
     return LoopSetup(GliderParams(), ts_s, THETA0, **kw)  # type: ignore[arg-type]
 
 

@@ -85,4 +85,6 @@ def test_bench_controller_prints_the_json_keys(tmp_path: Path) -> None:
     b = json.loads(out.read_text())
     assert b["samples"] == 10000
     assert 0 < b["median_us"] <= b["p99_us"]
-    assert b["redesigns"] >= 9000  # every sample redesigned: the worst path was measured
+    assert b["worst_redesigns"] >= 9000  # every sample redesigned: the worst path measured
+    assert b["tones_installed"] == 3 and b["redesigns"] < b["worst_redesigns"]
+    assert b["paper_redesigns"] >= 9000 and b["paper_p99_us"] > 0

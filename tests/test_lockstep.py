@@ -59,8 +59,9 @@ def test_offline_with_wire_quantisation_equals_lockstep_over_virtual_to_1e9() ->
     np.testing.assert_allclose(ls.pitch_rad, off.pitch_fine[::m][:n], rtol=0, atol=1e-9)
     np.testing.assert_allclose(ls.u_m, off.u, rtol=0, atol=1e-12)
     assert not ls.board_drops and not ls.link_drops
-    # the run did something: the reference step was tracked
-    assert abs(ls.pitch_rad[-1] - math.radians(17.0)) < math.radians(0.5)
+    # the run did something: the reference step was tracked (the mean over the last 50 s:
+    # Case 2's tone is still being rejected 200 s after the step)
+    assert abs(float(np.mean(ls.pitch_rad[-50:])) - math.radians(17.0)) < math.radians(0.5)
 
 
 def test_plant_command_writes_a_raw_can_log(tmp_path: Path) -> None:

@@ -39,13 +39,17 @@ class Rig:
         lockstep_timeout_s: float = 2.0,
         mavlink: dict[str, object] | None = None,
         noise_deg: float = 0.0,
+        method: str = "robust",
         **supervisor: object,
     ) -> None:
         import dataclasses
 
+        from hil.config import AdaptiveConfig
+
         cfg = load(None)
         self.cfg = dataclasses.replace(
             cfg,
+            adaptive=AdaptiveConfig(method=method),
             loop=dataclasses.replace(cfg.loop, clock=clock, period_s=period_s),
             supervisor=dataclasses.replace(cfg.supervisor, **supervisor),  # type: ignore[arg-type]
             mavlink=dataclasses.replace(cfg.mavlink, **(mavlink or {})),  # type: ignore[arg-type]
@@ -436,10 +440,11 @@ def test_can_over_mavlink_is_off_by_default_and_forwards_filtered_frames_when_on
 
 
 def test_rs_diverging_under_noise_is_left_for_pid_by_the_health_monitor() -> None:
-    """The known-tone RS at Ts = 0.1 s with 0.02 deg of sensor noise diverges (issue 12:
-    pitch 33 deg off, the slider at its stops). The supervisor notices, says why, falls
-    back to PID, and does not go back by itself."""
-    rig = Rig(noise_deg=0.02)
+    """The paper's known-tone RS at Ts = 0.1 s with 0.02 deg of sensor noise diverges
+    (issue 12: pitch 33 deg off, the slider at its stops). The supervisor notices, says
+    why, falls back to PID, and does not go back by itself. (The robust scheme does not
+    diverge there: tests/test_robust.py.)"""
+    rig = Rig(noise_deg=0.02, method="paper")
     try:
         rig.loop.sup.auto_mode = Mode.RS
         rig.loop.run(ticks=10)

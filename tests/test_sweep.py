@@ -172,7 +172,7 @@ def test_the_command_refuses_a_bad_file_in_one_line(
 
 
 def test_a_tone_scenario_reproduces_the_paper_case_1_numbers_exactly() -> None:
-    spec = _one(tones=[{"hz": 0.05, "deg": 1.0}])
+    spec = _one(tones=[{"hz": 0.05, "deg": 1.0}], method="paper")
     for kind in ("pid", "rs"):
         ours = sweep.run_one(spec, kind)
         paper = run_job(Job("1", kind, 1.0, 0.05, "k"))

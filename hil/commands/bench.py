@@ -54,25 +54,33 @@ def bench_controller(
 ) -> dict[str, Any]:
     """Per-sample cost of the adaptive RS step (estimator + redesign + RST law).
 
-    The controller runs in closed loop with its own linear model and a tone
-    disturbance whose frequency drifts, with the redesign tolerance at zero,
-    so *every* sample pays the full redesign and its robustness check (the
-    worst case of the real-time path). The baseline is the same controller
-    with adaptation off (RST law + estimator only).
+    The controller runs in closed loop with its own linear model and a disturbance of
+    **three tones** whose frequencies drift: first with its own redesign policy (the
+    real-time path: ``median_us``, ``p99_us``), then with the redesign tolerance at
+    zero, so every sample once the tones are found pays the tracker, the three-tone
+    redesign and its robustness check (``worst_*``). The baseline is the same
+    controller with adaptation off (RST law + tracker only); the paper's scheme (one
+    tone, its FIR redesign every sample) is timed beside them.
     """
     if samples < 10000:
         raise ValueError("the controller bench needs at least 10000 samples")
-    setup = LoopSetup(GliderParams(), ts_s, math.radians(-17.0))
-    plant = setup.plant()
     t = np.arange(samples) * ts_s
-    f = 0.03 + 0.02 * np.sin(2 * math.pi * t / (samples * ts_s))
-    dist = math.radians(1.0) * np.cos(2 * math.pi * np.cumsum(f) * ts_s)
+    span = samples * ts_s
+    dist = np.zeros(samples)
+    for f0, df, amp in ((0.03, 0.01, 1.0), (0.09, 0.01, 0.6), (0.16, 0.01, 0.4)):
+        f = f0 + df * np.sin(2 * math.pi * t / span)
+        dist += math.radians(amp) * np.cos(2 * math.pi * np.cumsum(f) * ts_s)
 
-    def run(adapt: bool) -> dict[str, float]:
+    def run(adapt: bool, method: str, *, worst: bool = False) -> dict[str, float]:
+        setup = LoopSetup(GliderParams(), ts_s, math.radians(-17.0), method=method)
+        plant = setup.plant()
         sched = make_rs(setup, freq_hz=None, adaptive=True)
         ctrl = sched.ctrl
         ctrl.adapt = adapt
-        ctrl.guards = AdaptiveGuards(redesign_tol_rad=0.0)
+        if worst or method == "paper":
+            ctrl.guards = AdaptiveGuards(
+                redesign_tol_rad=0.0, redesign_tol_frac=0.0, refine_tol_frac=0.0
+            )
         nb = np.concatenate([np.zeros(plant.d), plant.b])[1:]  # fed u(t-1): gives y(t)
         zi = np.zeros(max(plant.a.size, nb.size) - 1)
         x0 = setup.x0()
@@ -92,17 +100,30 @@ def bench_controller(
             gc.enable()
         out = _percentiles(ns)
         out["redesigns"] = ctrl.status.redesigns
+        out["tones_installed"] = len(ctrl.status.installed_tones)
         return out
 
-    phase(f"adaptive step, {samples} samples")
-    adaptive = run(True)
+    phase(f"robust adaptive step, three drifting tones, {samples} samples")
+    adaptive = run(True, "robust")
+    phase(f"worst case: a redesign every sample, {samples} samples")
+    worst = run(True, "robust", worst=True)
     phase(f"baseline (no redesign), {samples} samples")
-    baseline = run(False)
+    baseline = run(False, "robust")
+    phase(f"paper's adaptive step (redesign every sample), {samples} samples")
+    paper = run(True, "paper")
     return {
         **adaptive,
+        "worst_median_us": worst["median_us"],
+        "worst_p99_us": worst["p99_us"],
+        "worst_redesigns": worst["redesigns"],
+        "method": "robust",
+        "tones": 3,
         "baseline_median_us": baseline["median_us"],
         "baseline_p99_us": baseline["p99_us"],
         "ratio_median": adaptive["median_us"] / baseline["median_us"],
+        "paper_median_us": paper["median_us"],
+        "paper_p99_us": paper["p99_us"],
+        "paper_redesigns": paper["redesigns"],
         "target_p99_us": 100.0,
         "ts_s": ts_s,
     }
@@ -402,14 +423,32 @@ def main(args: argparse.Namespace) -> int:
         return 0
     with _phases() as phase:
         res = bench_controller(samples=args.samples, phase=phase)
-    tab = Table(title=f"adaptive RS step, {res['samples']} samples (every sample redesigns)")
-    for col in ("", "median (us)", "p99 (us)"):
+    tab = Table(title=f"adaptive RS step, {res['samples']} samples, three drifting tones (Ts 1 s)")
+    for col in ("", "median (us)", "p99 (us)", "redesigns"):
         tab.add_column(col, justify="right")
-    tab.add_row("adaptive step", f"{res['median_us']:.1f}", f"{res['p99_us']:.1f}")
+    tab.add_row(
+        "robust, its own policy",
+        f"{res['median_us']:.1f}",
+        f"{res['p99_us']:.1f}",
+        str(res["redesigns"]),
+    )
+    tab.add_row(
+        "robust, redesign every sample",
+        f"{res['worst_median_us']:.1f}",
+        f"{res['worst_p99_us']:.1f}",
+        str(res["worst_redesigns"]),
+    )
     tab.add_row(
         "baseline (no redesign)",
         f"{res['baseline_median_us']:.1f}",
         f"{res['baseline_p99_us']:.1f}",
+        "0",
+    )
+    tab.add_row(
+        "paper's, redesign every sample",
+        f"{res['paper_median_us']:.1f}",
+        f"{res['paper_p99_us']:.1f}",
+        str(res["paper_redesigns"]),
     )
     console.print(tab)
     verdict = "meets" if res["p99_us"] < res["target_p99_us"] else "MISSES"

@@ -17,9 +17,18 @@ from hil.config import MAX_DELAY_SAMPLES, ConfigError, check_tone, load
 def main(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from controller.design import Plant, PoleSpec, central_poles, design_rs, tone_w
+    from controller.design import (
+        Plant,
+        PoleSpec,
+        central_poles,
+        delay_margin_s,
+        design_rs,
+        modulus_margin,
+        tone_w,
+    )
     from controller.hinf import closed_loop_roots, hinf_state_feedback
-    from hil.controllers import LoopSetup
+    from controller.poly import residual, roots
+    from hil.controllers import LoopSetup, make_rs
 
     check_output_file(args.json, "--json")
     cfg = load(args.config)
@@ -36,6 +45,7 @@ def main(args: argparse.Namespace) -> int:
         "--disturbance-hz" if args.disturbance_hz is not None else "design.disturbance_hz",
         "--ts" if args.ts is not None else "design.ts_s",
     )
+    method = args.method or cfg.adaptive.method
     setup = LoopSetup(
         cfg.glider,
         ts,
@@ -43,6 +53,8 @@ def main(args: argparse.Namespace) -> int:
         poles=cfg.poles,
         delay_s=cfg.design.delay_s,
         notch_rate_rad_s=cfg.design.notch_rate_rad_s,
+        method=method,
+        tones=cfg.adaptive.tones,
     )
     plant: Plant = setup.plant()
     extra: dict[str, Any] = {}
@@ -54,9 +66,40 @@ def main(args: argparse.Namespace) -> int:
         )
         extra["hinf_gamma"] = res.gamma
         extra["hinf_k"] = res.k.ravel().tolist()
-    p0 = central_poles(plant, spec)
-    d = design_rs(plant, p0, w_rad=tone_w(f, ts), rho=setup.rho)
+    p0 = central_poles(plant, spec, n_hr=len(setup.hr) - 1)
+    d = design_rs(plant, p0, w_rad=tone_w(f, ts), hr=setup.hr, rho=setup.rho)
     poles = d.closed_loop_poles
+    if method == "robust":
+        # the design the robust scheme installs for this tone: shaped central + notch
+        import dataclasses
+
+        ctrl = make_rs(dataclasses.replace(setup, poles=spec), freq_hz=f, adaptive=False).ctrl
+        r, s, p = ctrl.current_rs()
+        mm, dm = ctrl.margins()
+        st = ctrl.status
+        extra.update(
+            shaping=st.shaping,
+            notch_rate_rad_s=st.notch_rate_rad_s,
+            tone_installed=bool(st.installed_tones),
+            last_refusal=st.last_refusal,
+        )
+        d = dataclasses.replace(
+            d, p=p, r=r, s=s, t=ctrl.rst.t, q_num=np.asarray(ctrl.rst.q[0]),
+            q_den=np.asarray(ctrl.rst.q[1]),
+        )  # fmt: skip
+        # the roots of a high-degree product lose digits: P's roots are its factors'
+        sh = ctrl.shaped
+        factors = [ctrl.p0] + ([_laguerre_den(sh.pole, len(sh.coef))] if sh and sh.coef else [])
+        bank = ctrl.rst.resonators
+        if bank is not None:
+            for w in bank[0]:
+                factors.append(np.array([1.0, -2 * bank[1] * math.cos(w), bank[1] ** 2]))
+        poles = np.concatenate([roots(fct) for fct in factors])
+        resid = residual(plant.a, plant.b, s, r, p, plant.d)
+    else:
+        mm = modulus_margin(plant, d.r, d.s, d.p, n=4096)
+        dm = delay_margin_s(plant, d.r, d.s)
+        resid = d.bezout_residual()
     out = {
         "ts_s": ts,
         "disturbance_hz": f,
@@ -74,8 +117,13 @@ def main(args: argparse.Namespace) -> int:
         "s0": d.s0.tolist(),
         "q_num": d.q_num.tolist(),
         "q_den": d.q_den.tolist(),
-        "bezout_residual": d.bezout_residual(),
+        "bezout_residual": resid,
         "poles_source": args.poles,
+        "method": method,
+        "modulus_margin": mm,
+        "max_syp_db": 20.0 * math.log10(1.0 / mm) if mm > 0 else math.inf,
+        "delay_margin_s": dm,
+        "delay_margin_samples": dm / ts,
         **extra,
     }
     np.set_printoptions(precision=6, suppress=False)
@@ -83,7 +131,17 @@ def main(args: argparse.Namespace) -> int:
         console.print(f"{key:>14} = {out[key]}")
     console.print(f"{'|z| poles':>14} = {np.round(np.abs(poles), 4).tolist()}")
     console.print(f"{'residual':>14} = {out['bezout_residual']:.2e}  (max |A S + q^-d B R - P|)")
+    console.print(
+        f"{'margins':>14} = modulus {mm:.3f} (max |Syp| {out['max_syp_db']:.1f} dB),"
+        f" delay {dm:.3g} s = {dm / ts:.2f} samples  ({method})"
+    )
     if args.json:
         write_json(args.json, out)
         console.print(f"wrote {args.json}")
     return 0
+
+
+def _laguerre_den(pole: float, order: int) -> Any:
+    from controller.shaping import laguerre
+
+    return laguerre(pole, order)[0]

@@ -110,7 +110,14 @@ def main(args: argparse.Namespace) -> int:
             raise ConfigError("--controller rs needs --freq-hz (the known tone)")
         check_tone(args.freq_hz, args.period_s, "--freq-hz", "--period-s")
     theta0 = math.radians(-17.0)
-    setup = LoopSetup(cfg.glider, args.period_s, theta0, poles=cfg.poles)
+    setup = LoopSetup(
+        cfg.glider,
+        args.period_s,
+        theta0,
+        poles=cfg.poles,
+        method=cfg.adaptive.method,
+        tones=cfg.adaptive.tones,
+    )
     if args.controller == "pid":
         ctrl: Any = make_pid(setup)
     else:

@@ -58,6 +58,7 @@ def _print_paper(report: dict[str, Any]) -> None:
             "Ts (s)",
             "RS Ts (s)",
             "RS Es (deg)",
+            "robust Es",
             "PID Ts (s)",
             "PID Es (deg)",
             "Eq.65 PID Es",
@@ -71,6 +72,7 @@ def _print_paper(report: dict[str, Any]) -> None:
                 fmt(row["ts_s"], 1),
                 f"{fmt(row['rs']['settling_s'], 1)} | {fmt(p['rs']['settling_s'], 0)}",
                 f"{fmt(row['rs']['es_deg'], 4)} | {fmt(p['rs']['es_deg'])}",
+                fmt(row["robust"]["es_deg"], 4),
                 f"{fmt(row['pid']['settling_s'], 1)} | {fmt(p['pid']['settling_s'], 0)}",
                 f"{fmt(row['pid']['es_deg'], 3)} | {fmt(p['pid']['es_deg'])}",
                 fmt(eq65["es_deg"], 2) if eq65 else "",
@@ -86,6 +88,7 @@ def _print_paper(report: dict[str, Any]) -> None:
             "A true/est (deg)",
             "A err %",
             "RS Es",
+            "robust Es",
             "PID Es",
         ):
             tab.add_column(col, justify="right")
@@ -97,6 +100,7 @@ def _print_paper(report: dict[str, Any]) -> None:
                 f"{s['a_true']:.2f} / {fmt(s['a_est'], 3)} | {s['paper']['a_est']}",
                 fmt(s["a_err_pct"]),
                 f"{fmt(s['rs']['es_deg'], 4)} | {s['paper']['rs']['es_deg']}",
+                fmt(s["robust"]["es_deg"], 4),
                 f"{fmt(s['pid']['es_deg'], 3)} | {s['paper']['pid']['es_deg']}",
             )
         console.print(tab)
@@ -109,6 +113,7 @@ def _print_paper(report: dict[str, Any]) -> None:
         console.print(
             f"Case 3 ({c3['disturbance']}):\n"
             f"  RS Es {fmt(c3['rs']['es_deg'], 3)} deg | paper < 0.73;"
+            f"  robust Es {fmt(c3['robust']['es_deg'], 3)} deg;"
             f"  PID Es {fmt(c3['pid']['es_deg'], 3)} deg | paper up to 2.42;"
             f"  GA RS {fmt(c3['rs']['ga_db'], 1)} dB, PID {fmt(c3['pid']['ga_db'], 1)} dB"
         )

@@ -95,6 +95,10 @@ def main(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     check_output_dir(args.report, "--report")
     specs = sweep.load(args.scenarios)
+    if getattr(args, "method", None):
+        import dataclasses
+
+        specs = [dataclasses.replace(s, method=args.method) for s in specs]
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
     doc = run(specs, jobs=jobs, scheduler=args.scheduler)
     print_table(doc)

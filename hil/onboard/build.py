@@ -48,7 +48,14 @@ def build_loop(
     """The onboard composition: supervisor, CAN link, ground link, recorder, and the
     persisted operator state (restored here, before the first tick)."""
     theta0 = math.radians(cfg.design.theta_trim_deg)
-    setup = LoopSetup(cfg.glider, cfg.loop.period_s, theta0, poles=cfg.poles)
+    setup = LoopSetup(
+        cfg.glider,
+        cfg.loop.period_s,
+        theta0,
+        poles=cfg.poles,
+        method=cfg.adaptive.method,
+        tones=cfg.adaptive.tones,
+    )
     sup = Supervisor(setup, cfg.supervisor)
     try:
         key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None

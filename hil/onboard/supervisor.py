@@ -416,13 +416,12 @@ class Supervisor:
 
     def rls_lambda(self) -> float:
         ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
-        return ctrl.ctrl.estimator.cfg.lam if isinstance(ctrl, ScheduledRS) else 0.98
+        return ctrl.ctrl.estimator.forgetting if isinstance(ctrl, ScheduledRS) else 0.98
 
     def set_rls_lambda(self, lam: float) -> None:
         if Mode.ADAPTIVE_RS not in self._controllers:
             raise ValueError("no adaptive design at this period")
-        est = self._adaptive().estimator
-        est.cfg = dataclasses.replace(est.cfg, lam=lam)
+        self._adaptive().estimator.set_forgetting(lam)
 
 
 _PID_FIELDS = {"PID_KP": "kp", "PID_KI": "ki", "PID_KD": "kd"}

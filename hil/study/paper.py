@@ -60,7 +60,7 @@ class Job:
     """One closed-loop run: which case, which controller, which sampling period."""
 
     case: str
-    kind: str  # "rs", "pid" or "pid_paper"
+    kind: str  # "rs" (the paper's scheme), "robust" (the robust scheme), "pid", "pid_paper"
     ts_s: float
     freq_hz: float | None = None
     key: str = ""
@@ -75,7 +75,7 @@ def _disturbance(job: Job) -> Disturbance:
 
 
 def _controller(job: Job, setup: LoopSetup) -> Controller:
-    if job.kind == "rs":
+    if job.kind in ("rs", "robust"):
         amp = math.radians(_disturbance(job).tones[0].amp_deg) if job.case == "1" else None
         return make_rs(setup, freq_hz=job.freq_hz, adaptive=job.case != "1", amplitude_rad=amp)
     if job.kind == "pid_paper":
@@ -86,7 +86,9 @@ def _controller(job: Job, setup: LoopSetup) -> Controller:
 def run_job(job: Job) -> dict[str, Any]:
     """Simulate one job and reduce it to metrics plus decimated signals."""
     theta0 = float(reference_rad(np.array([0.0]))[0])
-    setup = LoopSetup(job.params, job.ts_s, theta0)
+    setup = LoopSetup(
+        job.params, job.ts_s, theta0, method="robust" if job.kind == "robust" else "paper"
+    )
     ctrl = _controller(job, setup)
     dist = _disturbance(job)
     res = simulate(
@@ -180,12 +182,14 @@ def jobs_for(cases: tuple[str, ...], ts_s: float, params: GliderParams) -> list[
             for ts in ts_list:
                 key = f"1/{f}/{ts}"
                 jobs.append(Job("1", "rs", ts, f, key, params))
+                jobs.append(Job("1", "robust", ts, f, key, params))
                 jobs.append(Job("1", "pid", ts, f, key, params))
                 if ts == ts_s:
                     jobs.append(Job("1", "pid_paper", ts, f, key, params))
     for c in ("2", "3"):
         if c in cases:
             jobs.append(Job(c, "rs", ts_s, None, c, params))
+            jobs.append(Job(c, "robust", ts_s, None, c, params))
             jobs.append(Job(c, "pid", ts_s, None, c, params))
     return jobs
 
@@ -239,6 +243,7 @@ def build_report(
                 "f_hz": f,
                 "ts_s": ts,
                 "rs": _strip(results[f"{key}/rs"]),
+                "robust": _strip(results[f"{key}/robust"]),
                 "pid": _strip(results[f"{key}/pid"]),
                 "paper": {
                     "rs": {"settling_s": paper["rs"][0], "es_deg": paper["rs"][1]},
@@ -274,9 +279,13 @@ def build_report(
                     },
                 }
             )
+        rob = results["2/robust"]
+        for seg, srob in zip(segs, rob["segments"], strict=True):
+            seg["robust"] = {"es_deg": srob["es_deg"], "f_est_hz": srob["f_est_hz"]}
         report["case2"] = {
             "segments": segs,
             "rs": _strip(rs),
+            "robust": _strip(rob),
             "pid": _strip(pid),
             "paper": {
                 "rs": {"settling_s": PAPER_CASE2["rs_settling_s"]},
@@ -286,6 +295,7 @@ def build_report(
     if "3/rs" in results:
         report["case3"] = {
             "rs": _strip(results["3/rs"]),
+            "robust": _strip(results["3/robust"]),
             "pid": _strip(results["3/pid"]),
             "paper": {
                 "rs": {"es_deg": PAPER_CASE3["rs_es_deg"]},

@@ -85,6 +85,8 @@ class ScenarioSpec:
     perturb: tuple[tuple[str, float], ...] = ()
     controllers: tuple[str, ...] = ()
     group: str = "scenarios"
+    #: the adaptive scheme the RS controllers use: robust (default) or paper
+    method: str = "robust"
 
     def runs(self) -> tuple[str, ...]:
         """The controllers to run: as given, else all that apply (``rs`` needs one tone)."""
@@ -111,6 +113,7 @@ class ScenarioSpec:
             "perturb": dict(self.perturb),
             "controllers": list(self.runs()),
             "group": self.group,
+            "method": self.method,
         }
         if self.chirp is not None:
             out["chirp"] = dataclasses.asdict(self.chirp)
@@ -134,6 +137,7 @@ _SCENARIO_KEYS = {
     "delay_s",
     "perturb",
     "controllers",
+    "method",
 }
 
 
@@ -242,6 +246,9 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
         raise _Bad(f"controllers must be a list drawn from {', '.join(CONTROLLERS)}")
     if len(set(ctrl_raw)) != len(ctrl_raw):
         raise _Bad("controllers lists a controller twice")
+    method = raw.get("method", "robust")
+    if method not in ("robust", "paper"):
+        raise _Bad(f'method must be "robust" or "paper", not {method!r}')
     spec = ScenarioSpec(
         name=name,
         ts_s=ts,
@@ -256,6 +263,7 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
         perturb=perturb,
         controllers=tuple(ctrl_raw),
         group=group,
+        method=method,
     )
     if "rs" in spec.controllers and not spec.rs_applies():
         raise _Bad("controllers: rs (the RS told the true tone) needs exactly one tone, no chirp")
@@ -426,9 +434,13 @@ class _Margins:
 
     def check(self) -> None:
         a = self.ctrl.ctrl
-        r, s, p = a.current_rs()
-        self.mm = min(self.mm, modulus_margin(a.plant, r, s, p))
-        self.dm_s = min(self.dm_s, delay_margin_s(a.plant, r, s, n=1024))
+        if a.robust:  # the factored form: the expanded polynomials lose digits at Ts 0.1
+            mm, dm_s = a.margins()
+        else:
+            r, s, p = a.current_rs()
+            mm, dm_s = modulus_margin(a.plant, r, s, p), delay_margin_s(a.plant, r, s, n=1024)
+        self.mm = min(self.mm, mm)
+        self.dm_s = min(self.dm_s, dm_s)
         self.checked += 1
 
     def step(self, r: float, y: float) -> float:
@@ -524,7 +536,7 @@ def run_one(spec: ScenarioSpec, kind: str) -> dict[str, Any]:
     """One controller on one scenario, reduced to its indices (JSON-ready)."""
     nominal = GliderParams()
     theta0 = -math.radians(REF_DEG)
-    setup = LoopSetup(nominal, spec.ts_s, theta0)
+    setup = LoopSetup(nominal, spec.ts_s, theta0, method=spec.method)
     plant = true_params(spec)
     ctrl = _controller(kind, spec, setup)
     tracked = (

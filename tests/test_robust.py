@@ -1,0 +1,288 @@
+"""The robust adaptive scheme (issue 10): shaping, margins, the tone tracker, the
+resonator Youla parameter, and its guards, each checked as maths or in closed loop."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from controller.adaptive import AdaptiveGuards, AdaptiveRS
+from controller.design import delay_margin_s, resonator_polynomials, tone_w
+from controller.poly import mul
+from controller.rst import _History, _Resonators
+from controller.shaping import log_grid, small_gain_delay
+from controller.tones import ToneTracker, TrackerConfig
+from hil.controllers import LoopSetup, make_rs
+from plant_sim.glider import GliderParams, trim
+
+THETA0 = math.radians(-17.0)
+
+
+def robust(ts_s: float, **kw: object) -> LoopSetup:
+    return LoopSetup(GliderParams(), ts_s, THETA0, method="robust", **kw)  # type: ignore[arg-type]
+
+
+# --- shaping and the margins of every installed design -----------------------------------
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 0.2, 0.5, 1.0])
+def test_the_shaped_central_design_meets_its_bounds_on_a_fine_grid(ts_s: float) -> None:
+    ctrl = make_rs(robust(ts_s), freq_hz=None, adaptive=False).ctrl
+    assert ctrl.status.shaping.startswith("optimal")
+    w = log_grid(20000)
+    _, syp = ctrl.syp(w)
+    assert np.max(np.abs(syp)) <= 1.8 * 1.01  # the shaping's own bound (5.1 dB)
+    # the small-gain delay bound: stable for any extra delay up to 1.2 samples
+    assert np.max(np.abs(1 - syp) * small_gain_delay(w, 1.2)) <= 1.0 + 1e-6
+    # and it improves on pole placement alone (max |Syp| 2.1-2.3 at every rate)
+    assert ctrl.margins()[0] > 0.55
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 0.2, 0.5, 1.0])
+@pytest.mark.parametrize("tone_hz", [0.01, 0.05, 0.1, 0.3])
+def test_every_installed_tone_design_has_6_db_and_one_sample(ts_s: float, tone_hz: float) -> None:
+    ctrl = make_rs(robust(ts_s), freq_hz=tone_hz, adaptive=False, amplitude_rad=math.radians(1))
+    a = ctrl.ctrl
+    if not a.status.installed_tones:  # refused: then the central design runs, with its margins
+        assert a.status.last_refusal
+    mm, dm_s = a.margins()
+    assert 20 * math.log10(1 / mm) <= 6.0
+    assert dm_s >= ts_s
+    # the tone is in S: |Syp| vanishes at it
+    if a.status.installed_tones:
+        _, syp = a.syp(np.array([tone_w(tone_hz, ts_s)]))
+        assert abs(syp[0]) < 1e-9
+
+
+@pytest.mark.parametrize("ts_s", [0.5, 1.0])
+def test_margins_against_python_control(ts_s: float) -> None:
+    """The installed design's expanded R and S, in python-control: its stability margin
+    (the modulus margin) and its crossovers' phase margins over their frequencies (the
+    delay margin) against ours, computed from the factored Syp."""
+    control = pytest.importorskip("control")
+    a = make_rs(robust(ts_s), freq_hz=0.05, adaptive=False).ctrl
+    r, s, _ = a.current_rs()
+    pl = a.plant
+    num = np.convolve(np.concatenate([np.zeros(pl.d), pl.b]), r)
+    den = np.convolve(pl.a, s)
+    n = max(num.size, den.size)
+    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
+    loop = control.tf(num, den, ts_s)
+    _, _, sm, _, _, _ = control.stability_margins(loop, returnall=True)
+    mm, dm_s = a.margins()
+    assert min(sm) == pytest.approx(mm, rel=2e-3)
+    # the delay margin of the expanded polynomials (controller.design.delay_margin_s,
+    # itself checked against python-control in test_sweep.py) against the factored form
+    assert dm_s == pytest.approx(delay_margin_s(pl, r, s, n=65536), rel=2e-3)
+
+
+# --- the resonators: a Youla parameter whose state survives a redesign --------------------
+
+
+def test_resonators_realise_their_polynomial_form() -> None:
+    ws, rho, c, fixed = (0.3, 1.1), 0.97, (0.7, -0.2, 0.1, 0.4), (1.0, 0.0, -1.0)
+    bank = _Resonators(ws, rho, c, fixed)
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=600)
+    h = _History(16, 0.0)
+    out = []
+    for v in x:
+        h.push(float(v))
+        out.append(bank.peek(h))
+        bank.advance()
+    num, den = resonator_polynomials(list(ws), rho, c)
+    ref = scipy.signal.lfilter(mul(fixed, num), den, x)
+    np.testing.assert_allclose(out, ref, atol=1e-10)
+
+
+def test_a_replayed_resonator_is_in_the_state_it_would_have_had() -> None:
+    ws, rho, c, fixed = (0.4,), 0.9, (1.0, 0.5), (1.0, 0.0, -1.0)
+    ran, replayed = _Resonators(ws, rho, c, fixed), _Resonators(ws, rho, c, fixed)
+    rng = np.random.default_rng(2)
+    past: deque[float] = deque()
+    h = _History(16, 0.0)
+    ran.shift(0.3)
+    for v in 0.3 + rng.normal(size=3000):
+        past.append(float(v))
+        h.push(float(v))
+        ran.peek(h)
+        ran.advance()
+    replayed.replay(past, [0])
+    for j in range(3):  # rho^n with n = 6 time constants: within 1e-2 of the state's size
+        np.testing.assert_allclose(replayed._hist[j][0], ran._hist[j][0], atol=2e-2)
+
+
+# --- the tone tracker -----------------------------------------------------------------------
+
+
+def _observer(ts_s: float, tones: list[tuple[float, float]], noise_deg: float, seed: int):
+    a = robust(ts_s).plant().a
+    n = round(1500 / ts_s)
+    t = np.arange(n) * ts_s
+    p = sum(math.radians(d) * np.sin(2 * math.pi * f * t + 1.0) for f, d in tones)
+    p = p + np.random.default_rng(seed).normal(0, math.radians(noise_deg), n)
+    return a, np.convolve(p, a)[:n]  # w = A p
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 1.0])
+def test_the_tracker_finds_three_tones_in_seeded_noise(ts_s: float) -> None:
+    if ts_s == 1.0:
+        tones = [(0.04, 1.0), (0.1, 0.6), (0.25, 0.5)]
+    else:
+        tones = [(0.03, 1.0), (0.08, 0.6), (0.15, 0.4)]
+    a, w = _observer(ts_s, tones, 0.02, seed=11)
+    tr = ToneTracker(a, ts_s, TrackerConfig(tones=3))
+    for v in w:
+        tr.update(float(v))
+    found = sorted(t.w_rad / (2 * math.pi * ts_s) for t in tr.tones())
+    assert len(found) == len(tones)
+    for f_hat, (f, _) in zip(found, sorted(tones), strict=True):
+        assert f_hat == pytest.approx(f, rel=0.01)  # unbiased under the noise: within 1 %
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 1.0])
+def test_noise_alone_is_not_a_tone(ts_s: float) -> None:
+    a, w = _observer(ts_s, [], 0.2, seed=3)
+    tr = ToneTracker(a, ts_s)
+    for v in w:
+        tr.update(float(v))
+        assert not tr.valid
+
+
+def test_the_tracker_holds_still_without_excitation() -> None:
+    """A constant observer (no disturbance at all): no estimate, and the stages' gains
+    (their information floor) keep them from winding up on rounding noise."""
+    a = robust(1.0).plant().a
+    tr = ToneTracker(a, 1.0)
+    tr.set_model(a, level=0.0123 / float(np.sum(a)))  # the level it is primed at
+    before = [s.alpha for s in tr._stages]
+    for _ in range(2000):
+        tr.update(0.0123)
+    assert not tr.valid
+    assert [s.alpha for s in tr._stages] == before
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 1.0])
+def test_a_step_is_not_a_tone(ts_s: float) -> None:
+    """A 1 deg step of the output disturbance: the first difference makes it one spike,
+    where a high-pass filter rang at the band's low edge for minutes."""
+    a = robust(ts_s).plant().a
+    n = round(3000 / ts_s)
+    p = np.where(np.arange(n) * ts_s < 500.0, 0.0, math.radians(1.0))
+    tr = ToneTracker(a, ts_s)
+    for v in np.convolve(p, a)[:n]:
+        tr.update(float(v))
+        assert not tr.valid
+
+
+# --- guards --------------------------------------------------------------------------------
+
+
+def test_a_tone_the_slider_cannot_follow_is_refused() -> None:
+    ctrl = make_rs(robust(0.1), freq_hz=1.0, adaptive=False, amplitude_rad=math.radians(1.0)).ctrl
+    assert not ctrl.status.installed_tones
+    assert "actuator cannot follow" in ctrl.status.last_refusal
+
+
+def test_a_tone_outside_the_band_is_not_modelled() -> None:
+    ctrl = make_rs(robust(1.0), freq_hz=0.49, adaptive=False).ctrl
+    assert not ctrl.status.installed_tones
+    assert ctrl.status.last_refusal
+
+
+def test_the_harm_monitor_takes_out_a_tone_that_does_not_help() -> None:
+    setup = robust(1.0)
+    a = make_rs(setup, freq_hz=None, adaptive=True).ctrl
+    a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
+    from controller.tones import Tone
+
+    w = tone_w(0.1, 1.0)
+    assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
+    a._trial = (a._clock + 5, 1e-8, (w,))  # before: almost no error
+    for _ in range(10):
+        a._harm(THETA0, THETA0 + math.radians(1.0))  # after: 1 deg of error
+    assert a.status.harm_trips == 1 and not a.status.installed_tones
+    assert "no better" in a.status.last_refusal
+    assert a._banned(w) and not a._banned(2 * w)
+
+
+# --- closed loop ---------------------------------------------------------------------------
+
+
+def _linear_loop(ctrl: AdaptiveRS, n: int, noise, install_at: int | None, tone=None):
+    pl = ctrl.plant
+    u0 = trim(GliderParams(), THETA0)[2]
+    y = np.zeros(n)
+    u = np.zeros(n)
+    for k in range(n):
+        y[k] = sum(pl.b[i] * u[k - i] for i in range(1, pl.b.size) if k >= i) - sum(
+            pl.a[i] * y[k - i] for i in range(1, pl.a.size) if k >= i
+        )
+        if k == install_at:
+            assert ctrl.install_tones((tone,))
+        u[k] = ctrl.step(THETA0, THETA0 + y[k] + noise[k]) - u0
+    return y
+
+
+def test_installing_a_tone_mid_run_has_no_transient() -> None:
+    """A notch switched in while noise is in the observer (Ts = 0.1 s, 0.2 deg): faded in
+    from the state it would have had, it moves the pitch by no more than the noise does.
+    Switched in at once (issue 10's first attempt), the same install gave 29 deg."""
+    from controller.tones import Tone
+
+    ts = 0.1
+    ctrl = make_rs(robust(ts), freq_hz=None, adaptive=False, schedule_tol_rad=10.0).ctrl
+    n = 1200
+    noise = np.random.default_rng(1).normal(0, math.radians(0.2), n)
+    noise[600:] = 0.0  # noise only before the install: what follows is the install's doing
+    tone = Tone(tone_w(0.05, ts), math.radians(1.0), 100.0)
+    y = _linear_loop(ctrl, n, noise, 600, tone)
+    assert np.max(np.abs(np.degrees(y[600:]))) < 0.2
+
+
+def test_a_model_switch_keeps_the_observer_continuous() -> None:
+    """Re-linearising (the gain schedule) recomputes the observer's past with the new
+    model, so the filters it feeds see no step."""
+    a = make_rs(robust(0.1), freq_hz=0.05, adaptive=False).ctrl
+    for k in range(300):
+        a.step(THETA0, THETA0 + 1e-3 * math.sin(0.2 * k))
+    new = robust(0.1).plant(math.radians(17.0))
+    a.set_plant(new, robust(0.1).p0(new))
+    rst = a.rst
+    ys, us = list(rst._y._buf), list(rst._u._buf)
+    for k in range(5):
+        want = sum(new.a[i] * ys[k + i] for i in range(new.a.size))
+        want -= sum(new.b[j] * us[k + new.d + j] for j in range(1, new.b.size))
+        assert rst._w._buf[k] == pytest.approx(want, abs=1e-15)
+
+
+def test_the_robust_rs_does_not_diverge_where_the_papers_did() -> None:
+    """Issue 10: at Ts = 0.1 s the known-tone RS, with the pitch quantised as the CAN frame
+    carries it and 0.02 deg of noise, diverged (R coefficients near 100). The robust one
+    rejects the tone."""
+    from hil.study import sweep
+
+    (spec,) = sweep.parse(
+        {
+            "scenario": [
+                {
+                    "name": "q",
+                    "ts_s": 0.1,
+                    "duration_s": 1200.0,
+                    "noise_deg": 0.02,
+                    "quantise": True,
+                    "tones": [{"hz": 0.05, "deg": 1.0}],
+                    "controllers": ["pid", "rs"],
+                }
+            ]
+        }
+    )
+    res = sweep.run_scenario(spec)["results"]
+    assert res["rs"]["stable"]
+    assert res["rs"]["es_deg"] < 0.1 * res["pid"]["es_deg"]
+    paper = sweep.run_one(__import__("dataclasses").replace(spec, method="paper"), "rs")
+    assert paper["es_deg"] > res["rs"]["es_deg"]
