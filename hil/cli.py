@@ -291,6 +291,13 @@ def _add_plant(sub: Any) -> None:
     )
     p.add_argument("--seed", type=count(0), default=0, help="noise seed")
     p.add_argument(
+        "--pitch-filter",
+        choices=["none", "mean"],
+        default="none",
+        help="the pitch each frame carries: at the sampling instant, or averaged over the"
+        " period (an anti-alias filter; set [design] pitch_filter the same on the vehicle)",
+    )
+    p.add_argument(
         "--watchdog-s", type=positive, default=0.5, help="no setpoint for this long: watchdog"
     )
     p.add_argument(

@@ -119,8 +119,17 @@ class DesignConfig:
     theta_trim_deg: float = -17.0
     delay_s: float = 0.0
     notch_rate_rad_s: float | None = None
+    #: the board's pitch sensor: "none" (at the sampling instant) or "mean" (averaged over
+    #: the period: hil plant --pitch-filter mean); the model the design uses holds its lag
+    pitch_filter: str = "none"
 
     def __post_init__(self) -> None:
+        if self.pitch_filter not in ("none", "mean"):
+            raise ConfigError(
+                f'design.pitch_filter must be "none" or "mean", not {_show(self.pitch_filter)}'
+            )
+        if self.pitch_filter == "mean" and self.delay_s:
+            raise ConfigError("design.pitch_filter mean with design.delay_s is not modelled")
         if not (math.isfinite(self.ts_s) and MIN_PERIOD_S <= self.ts_s <= MAX_PERIOD_S):
             raise ConfigError(
                 f"design.ts_s must be a period in [{MIN_PERIOD_S:g}, {MAX_PERIOD_S:g}] s"

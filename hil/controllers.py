@@ -49,6 +49,9 @@ class LoopSetup:
     method: str = "robust"
     #: how many tones the robust scheme's tracker follows at once
     tones: int = 3
+    #: the board's pitch sensor: "none" (the instant) or "mean" (averaged over the period,
+    #: whose lag the model then holds)
+    pitch_filter: str = "none"
 
     @property
     def hr(self) -> tuple[float, ...]:
@@ -70,7 +73,9 @@ class LoopSetup:
     def plant(self, theta_rad: float | None = None) -> Plant:
         """The sampled model linearised at the trim for ``theta_rad`` (default: start)."""
         th = self.theta0_rad if theta_rad is None else theta_rad
-        dm = discrete_model(self.params, th, self.ts_s, delay_s=self.delay_s)
+        dm = discrete_model(
+            self.params, th, self.ts_s, delay_s=self.delay_s, pitch_filter=self.pitch_filter
+        )
         return Plant(dm.a, dm.b, dm.d, self.ts_s)
 
     def p0(self, plant: Plant) -> FloatArray:

@@ -61,6 +61,9 @@ class BoardConfig:
     transport_delay_s : a setpoint takes effect this long after it arrives.
     theta0_deg : initial trim pitch.
     status_period_s, heartbeat_period_s : the lower-rate frames.
+    pitch_filter : ``"none"`` reports the pitch at the sampling instant; ``"mean"`` its
+        average over the period since the last sample (an anti-alias filter, as an IMU on
+        such a board would have; the design puts its lag in the model, docs/design.md).
     """
 
     period_s: float = 0.1
@@ -72,8 +75,11 @@ class BoardConfig:
     status_period_s: float = 0.1
     heartbeat_period_s: float = 1.0
     max_internal_step_s: float = 0.1
+    pitch_filter: str = "none"
 
     def __post_init__(self) -> None:
+        if self.pitch_filter not in ("none", "mean"):
+            raise BoardError('board.pitch_filter must be "none" or "mean"')
         for name in ("period_s", "watchdog_s", "status_period_s", "heartbeat_period_s"):
             if not getattr(self, name) > 0:
                 raise BoardError(f"board.{name} must be > 0")
@@ -115,6 +121,8 @@ class BoardCore:
     _stuck_value: float | None = None
     _bus_off_until: float = math.inf
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    _acc: float = 0.0  # the pitch integrated since the last sample (pitch_filter "mean")
+    _acc_s: float = 0.0
 
     def __post_init__(self) -> None:
         self.x = trim(self.params, math.radians(self.cfg.theta0_deg))
@@ -158,6 +166,9 @@ class BoardCore:
         """The sensor's reading now as a frame (None: the sensor sends nothing)."""
         self.seq = (self.seq + 1) % 256
         y = self.true_pitch()
+        if self.cfg.pitch_filter == "mean" and self._acc_s > 0:
+            y = self._acc / self._acc_s
+        self._acc = self._acc_s = 0.0
         if self.cfg.noise_deg > 0:
             y += math.radians(self.cfg.noise_deg) * float(self._rng.standard_normal())
         self.history.append(y)
@@ -205,12 +216,17 @@ class BoardCore:
         h = dt_s / n
         p = self._plant_params()
         stuck = "slider_stuck" in self.faults
+        mean = self.cfg.pitch_filter == "mean"
         for _ in range(n):
             self._watchdog()
             if stuck:  # the servo holds where it is, whatever it is told
                 self.x = (self.x[0], self.x[1], self.x[2], 0.0)
+            before = self.true_pitch() if mean else 0.0
             self.x = rk4_step(p, self.x, self.x[2] if stuck else self.cmd_m, h)
             self.t_s += h
+            if mean:  # trapezoid over the step, the disturbance included
+                self._acc += 0.5 * (before + self.true_pitch()) * h
+                self._acc_s += h
             self._release()
         self._watchdog()
         if "bus_off" in self.faults and self.t_s >= self._bus_off_until - 1e-9:

@@ -172,8 +172,55 @@ def discretise(model: ContinuousModel, ts_s: float, *, delay_s: float = 0.0) -> 
     )
 
 
+def discretise_mean(model: ContinuousModel, ts_s: float) -> DiscreteModel:
+    """The ZOH model when the sensor reports the pitch *averaged over the period* (an
+    anti-alias filter: the board integrates the pitch between two samples).
+
+    With ``z' = C x`` appended to the state and the whole sampled by ZOH,
+    ``z(k+1) - z(k) = M1 x(k) + M2 u(k)``, and the sensor reads
+    ``y(k) = (z(k) - z(k-1)) / Ts = (M1 x(k-1) + M2 u(k-1)) / Ts``: one more sample of
+    lag and a direct term, ``q^-1 (M1 (qI - Ad)^-1 Bd + M2) / Ts``. The averaging's lag is
+    then in the model the design uses, so it costs no delay margin.
+    """
+    if not ts_s > 0:
+        raise ModelError("ts_s must be > 0")
+    n = model.a.shape[0]
+    aa = np.zeros((n + 1, n + 1))
+    aa[:n, :n] = model.a
+    aa[n, :n] = model.c.ravel()
+    ba = np.vstack([model.b, np.zeros((1, model.b.shape[1]))])
+    e, g = _zoh_pieces(aa, ba, ts_s)
+    ad, bd = e[:n, :n], g[:n]
+    m1, m2 = e[n, :n] / ts_s, g[n] / ts_s
+    num, den = scipy.signal.ss2tf(ad, bd, m1.reshape(1, -1), m2.reshape(1, 1))
+    a_poly = np.asarray(den, dtype=float).ravel()
+    b_poly = np.concatenate([[0.0], np.asarray(num, dtype=float).ravel()])  # the q^-1
+    lead = float(np.asarray(den, dtype=float).ravel()[0])
+    a_poly, b_poly = a_poly / lead, b_poly / lead
+    return DiscreteModel(
+        a=a_poly,
+        b=b_poly,
+        d=0,
+        ts_s=ts_s,
+        theta_trim_rad=model.x_trim[0],
+        u_trim_m=model.u_trim_m,
+    )
+
+
 def discrete_model(
-    p: GliderParams, theta_rad: float, ts_s: float, *, delay_s: float = 0.0
+    p: GliderParams,
+    theta_rad: float,
+    ts_s: float,
+    *,
+    delay_s: float = 0.0,
+    pitch_filter: str = "none",
 ) -> DiscreteModel:
-    """Trim at ``theta_rad``, linearise, and sample at ``ts_s`` in one call."""
+    """Trim at ``theta_rad``, linearise, and sample at ``ts_s`` in one call; with
+    ``pitch_filter = "mean"`` the sensor averages the pitch over the period."""
+    if pitch_filter == "mean":
+        if delay_s:
+            raise ModelError("an input delay with the averaging sensor is not modelled")
+        return discretise_mean(linearise(p, theta_rad), ts_s)
+    if pitch_filter != "none":
+        raise ModelError('pitch_filter must be "none" or "mean"')
     return discretise(linearise(p, theta_rad), ts_s, delay_s=delay_s)

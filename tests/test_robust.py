@@ -286,3 +286,115 @@ def test_the_robust_rs_does_not_diverge_where_the_papers_did() -> None:
     assert res["rs"]["es_deg"] < 0.1 * res["pid"]["es_deg"]
     paper = sweep.run_one(__import__("dataclasses").replace(spec, method="paper"), "rs")
     assert paper["es_deg"] > res["rs"]["es_deg"]
+
+
+# --- the interfaces ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [('[adaptive]\nmethod = "fast"\n', "adaptive.method"), ("[adaptive]\ntones = 4\n", "tones")],
+)
+def test_the_adaptive_section_is_checked(tmp_path, text: str, field: str) -> None:
+    from hil.config import ConfigError, load
+
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=field):
+        load(f)
+
+
+def test_hil_design_reports_the_margins(tmp_path) -> None:
+    import json
+
+    from hil.cli import main
+
+    for method, ts in (("robust", 0.1), ("robust", 1.0), ("paper", 1.0)):
+        out = tmp_path / f"{method}{ts}.json"
+        argv = ["design", "--ts", str(ts), "--method", method, "--json", str(out)]
+        assert main(argv) == 0
+        d = json.loads(out.read_text())
+        assert d["method"] == method
+        assert d["delay_margin_samples"] == pytest.approx(d["delay_margin_s"] / ts)
+        assert d["max_syp_db"] == pytest.approx(20 * math.log10(1 / d["modulus_margin"]))
+        if method == "robust":  # the issue's bounds, for the design it installs
+            assert d["max_syp_db"] <= 6.0 and d["delay_margin_s"] >= ts
+            assert d["tone_installed"] and d["bezout_residual"] < 1e-8
+        else:  # the paper's design is as thin as issue 10 measured it
+            assert d["modulus_margin"] < 0.35 and d["delay_margin_s"] < ts
+
+
+# --- the averaging pitch sensor (hil plant --pitch-filter mean) ----------------------------
+
+
+def test_the_averaging_sensor_model_matches_the_nonlinear_plant() -> None:
+    from plant_sim.glider import rk4_step
+    from plant_sim.linear import discrete_model
+
+    p, th, ts = GliderParams(), THETA0, 1.0
+    dm = discrete_model(p, th, ts, pitch_filter="mean")
+    x = trim(p, th)
+    u0, du, m = x[2], 5e-4, 100
+    avg = []
+    for _ in range(60):  # the pitch averaged over each period, by trapezoid on 100 steps
+        acc = 0.0
+        for _ in range(m):
+            x0 = x[0]
+            x = rk4_step(p, x, u0 + du, ts / m)
+            acc += 0.5 * (x0 + x[0]) * ts / m
+        avg.append(acc / ts - th)
+    ym = scipy.signal.lfilter(dm.b, dm.a, np.full(60, du))
+    # the average over [k, k+1) is the sample at k+1
+    assert np.max(np.abs(np.array(avg[:-1]) - ym[1:])) < 0.01 * np.max(np.abs(avg))
+    instant = discrete_model(p, th, ts)
+    np.testing.assert_allclose(dm.a, instant.a)  # same poles, other zeros
+    assert dm.b.size == instant.b.size + 1
+
+
+def test_the_board_reports_the_average_when_asked() -> None:
+    from plant_sim.board import BoardConfig, BoardCore
+
+    cores = {
+        pf: BoardCore(GliderParams(), BoardConfig(period_s=1.0, watchdog_s=1e6, pitch_filter=pf))
+        for pf in ("none", "mean")
+    }
+    for core in cores.values():
+        core.disturbance = lambda t: math.radians(1.0) * math.sin(2 * math.pi * 1.0 * t + 0.3)
+        core.sample()
+    ys = {pf: [] for pf in cores}
+    for _ in range(20):
+        for pf, core in cores.items():
+            core.advance(1.0)
+            ys[pf].append(core.sample().pitch_rad)  # type: ignore[union-attr]
+    # a 1 Hz tone sampled at 1 Hz: the instant sees its phase every time, the mean ~nothing
+    assert abs(np.mean(ys["none"]) - THETA0) > math.radians(0.2)
+    assert abs(np.mean(ys["mean"]) - THETA0) < math.radians(0.01)
+
+
+def test_averaging_halves_the_aliased_error_and_keeps_the_margins() -> None:
+    """Issue 10: at Ts = 1 s a 1 Hz tone aliases to DC; the 1 deg oscillation between
+    samples cannot be rejected, but the sampled 1 deg error it leaves is gone with the
+    average: Es 2 -> 1 deg. At 0.05 Hz the margins and the rejection are unchanged."""
+    from hil.study import metrics
+    from hil.study.sim import simulate
+
+    def es(pf: str, f: float) -> tuple[float, float]:
+        setup = LoopSetup(GliderParams(), 1.0, THETA0, method="robust", pitch_filter=pf)
+        c = make_rs(setup, freq_hz=None, adaptive=True)
+        res = simulate(
+            GliderParams(),
+            c,
+            ts_s=1.0,
+            t_end_s=2000.0,
+            reference=lambda t: np.full_like(t, THETA0),
+            disturbance=lambda t: math.radians(1.0) * np.cos(2 * math.pi * f * t),
+            x0=trim(GliderParams(), THETA0),
+            pitch_filter=pf,
+        )
+        err = res.pitch_fine - res.ref_fine
+        return metrics.steady_error_deg(res.t_fine, err, t0_s=0, t1_s=2000), c.ctrl.margins()[1]
+
+    none, mean = es("none", 1.0), es("mean", 1.0)
+    assert mean[0] < 0.6 * none[0]
+    tone = es("mean", 0.05)
+    assert tone[0] < 0.02 and tone[1] >= 1.0

@@ -337,3 +337,11 @@ def test_the_report_has_a_figure_per_group_and_an_index(tmp_path: Path) -> None:
     assert sorted(p.suffix for p in out.iterdir()) == [".html", ".json", ".png", ".png"]
     index = (out / "index.html").read_text()
     assert "noise: noise_deg=0.1" in index and "<img" in index
+
+
+def test_the_verdict_marks_worse_but_not_rounding() -> None:
+    ok = {"stable": True, "unstable_because": ""}
+    assert sweep.verdict({"pid": {**ok, "es_deg": 0.5}, "adaptive": {**ok, "es_deg": 0.6}})
+    assert not sweep.verdict({"pid": {**ok, "es_deg": 1.9e-14}, "adaptive": {**ok, "es_deg": 7e-7}})
+    bad = {"stable": False, "unstable_because": "diverged", "es_deg": 0.0}
+    assert "unstable" in sweep.verdict({"pid": {**ok, "es_deg": 1.0}, "adaptive": bad})

@@ -55,6 +55,7 @@ def main(args: argparse.Namespace) -> int:
         notch_rate_rad_s=cfg.design.notch_rate_rad_s,
         method=method,
         tones=cfg.adaptive.tones,
+        pitch_filter=cfg.design.pitch_filter,
     )
     plant: Plant = setup.plant()
     extra: dict[str, Any] = {}

@@ -117,6 +117,7 @@ def main(args: argparse.Namespace) -> int:
         poles=cfg.poles,
         method=cfg.adaptive.method,
         tones=cfg.adaptive.tones,
+        pitch_filter=cfg.design.pitch_filter,
     )
     if args.controller == "pid":
         ctrl: Any = make_pid(setup)

@@ -51,6 +51,7 @@ def main(args: argparse.Namespace) -> int:
             noise_deg=args.noise_deg,
             seed=args.seed,
             transport_delay_s=args.transport_delay_s,
+            pitch_filter=args.pitch_filter,
         )
     except BoardError as exc:
         raise ConfigError(str(exc)) from exc

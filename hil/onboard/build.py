@@ -55,6 +55,7 @@ def build_loop(
         poles=cfg.poles,
         method=cfg.adaptive.method,
         tones=cfg.adaptive.tones,
+        pitch_filter=cfg.design.pitch_filter,
     )
     sup = Supervisor(setup, cfg.supervisor)
     try:

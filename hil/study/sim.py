@@ -67,11 +67,14 @@ def simulate(
     measure: Callable[[float], float] | None = None,
     actuate: Callable[[float], float] | None = None,
     input_delay_s: float = 0.0,
+    pitch_filter: str = "none",
 ) -> SimResult:
     """Run the sampled loop from ``x0`` for ``t_end_s`` seconds.
 
     ``measure`` may transform each measurement and ``actuate`` each command on
     its way to the plant (a codec round trip: the CAN wire's quantisation).
+    ``pitch_filter = "mean"`` measures the pitch averaged over the period before each
+    sample (the board's anti-alias option) instead of at the instant.
     ``input_delay_s`` delays every command on its way to the plant (a transport
     delay the controller does not know about); before the first delayed command
     arrives the plant holds ``x0``'s slider setpoint. The internal step is made
@@ -107,9 +110,16 @@ def simulate(
     est_of = inner.ctrl.estimator if isinstance(inner, ScheduledRS) else None
     dist_l = dist.tolist()
     ref_l = ref.tolist()
+    mean = pitch_filter == "mean"
+    if pitch_filter not in ("none", "mean"):
+        raise ValueError('pitch_filter must be "none" or "mean"')
     for k in range(n):
         j = k * m
-        y = x[0] + dist_l[j]
+        if mean and k > 0:  # the period's average, trapezoid on the fine grid
+            seg = th[j - m : j + 1] + dist[j - m : j + 1]
+            y = float(0.5 * (seg[0] + seg[-1]) + seg[1:-1].sum()) / m
+        else:
+            y = x[0] + dist_l[j]
         if measure is not None:
             y = measure(y)
         u = controller.step(ref_l[j], y)

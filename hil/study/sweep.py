@@ -45,6 +45,9 @@ PERTURBABLE = tuple(
 )
 #: A transient has ended when |e| stays within this fraction of the tone's amplitude.
 TRANSIENT_BAND = 0.10
+#: Es closer than this (deg) counts as equal when the sweep marks "adaptive worse than
+#: PID": with no disturbance and no noise both are rounding (1e-14 against 7e-7 deg)
+ES_EQUAL_DEG = 1e-4
 
 
 # --- the scenario as data ---------------------------------------------------------------
@@ -87,6 +90,8 @@ class ScenarioSpec:
     group: str = "scenarios"
     #: the adaptive scheme the RS controllers use: robust (default) or paper
     method: str = "robust"
+    #: the pitch sensor: "none" (the instant) or "mean" (averaged over the period)
+    pitch_filter: str = "none"
 
     def runs(self) -> tuple[str, ...]:
         """The controllers to run: as given, else all that apply (``rs`` needs one tone)."""
@@ -114,6 +119,7 @@ class ScenarioSpec:
             "controllers": list(self.runs()),
             "group": self.group,
             "method": self.method,
+            "pitch_filter": self.pitch_filter,
         }
         if self.chirp is not None:
             out["chirp"] = dataclasses.asdict(self.chirp)
@@ -138,6 +144,7 @@ _SCENARIO_KEYS = {
     "perturb",
     "controllers",
     "method",
+    "pitch_filter",
 }
 
 
@@ -249,6 +256,11 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
     method = raw.get("method", "robust")
     if method not in ("robust", "paper"):
         raise _Bad(f'method must be "robust" or "paper", not {method!r}')
+    pitch_filter = raw.get("pitch_filter", "none")
+    if pitch_filter not in ("none", "mean"):
+        raise _Bad(f'pitch_filter must be "none" or "mean", not {pitch_filter!r}')
+    if pitch_filter == "mean" and raw.get("delay_s", 0.0):
+        raise _Bad("pitch_filter mean with an input delay is not modelled")
     spec = ScenarioSpec(
         name=name,
         ts_s=ts,
@@ -264,6 +276,7 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
         controllers=tuple(ctrl_raw),
         group=group,
         method=method,
+        pitch_filter=pitch_filter,
     )
     if "rs" in spec.controllers and not spec.rs_applies():
         raise _Bad("controllers: rs (the RS told the true tone) needs exactly one tone, no chirp")
@@ -536,7 +549,9 @@ def run_one(spec: ScenarioSpec, kind: str) -> dict[str, Any]:
     """One controller on one scenario, reduced to its indices (JSON-ready)."""
     nominal = GliderParams()
     theta0 = -math.radians(REF_DEG)
-    setup = LoopSetup(nominal, spec.ts_s, theta0, method=spec.method)
+    setup = LoopSetup(
+        nominal, spec.ts_s, theta0, method=spec.method, pitch_filter=spec.pitch_filter
+    )
     plant = true_params(spec)
     ctrl = _controller(kind, spec, setup)
     tracked = (
@@ -563,6 +578,7 @@ def run_one(spec: ScenarioSpec, kind: str) -> dict[str, Any]:
         x0=trim(plant, theta0),
         measure=measure if needs_measure else None,
         input_delay_s=spec.delay_s,
+        pitch_filter=spec.pitch_filter,
     )
     tf, err = res.t_fine, res.pitch_fine - res.ref_fine
     half = 0.5 * spec.duration_s
@@ -710,7 +726,7 @@ def verdict(results: dict[str, Any]) -> str:
         return "adaptive failed"
     if not a["stable"]:
         return f"adaptive unstable: {a['unstable_because']}"
-    if p is not None and "failed" not in p and a["es_deg"] > p["es_deg"]:
+    if p is not None and "failed" not in p and a["es_deg"] > p["es_deg"] + ES_EQUAL_DEG:
         return f"adaptive Es {a['es_deg']:.3g} > PID {p['es_deg']:.3g} deg"
     return ""
 
