@@ -291,59 +291,6 @@ def youla_q_tuples(
     return _conv(_conv((1.0, -1.0), hr), qp), aq
 
 
-def youla_tones(
-    b: tuple[float, ...],
-    d: int,
-    s0_at: list[complex],
-    ws: list[float],
-    *,
-    hr: tuple[float, ...],
-    rhos: list[float],
-) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Youla parameter ``B_Q / A_Q`` putting every tone of ``ws`` (rad/sample) into S.
-
-    ``s0_at[i]`` is the central S0 (shaping included) at ``e^{-j ws[i]}``;
-    ``A_Q = prod_i D(rho_i q^-1)`` (notch poles at ``rho_i e^{+-j w_i}``) and
-    ``B_Q = (1 - q^-1) Hr Q'`` with ``deg Q' = 2 k - 1`` solves
-    ``A_Q S0 = z^-d B B_Q`` at each tone: 2k real equations in 2k unknowns.
-
-    Returns
-    -------
-    (Q', A_Q): ``B_Q`` is ``(1 - q^-1) Hr Q'``.
-    """
-    k = len(ws)
-    if k == 0:
-        return (0.0,), (1.0,)
-    if len(s0_at) != k or len(rhos) != k:
-        raise DesignError("one S0 value and one notch radius per tone")
-    aq: tuple[float, ...] = (1.0,)
-    for w, rho in zip(ws, rhos, strict=True):
-        if not 0.0 < w < math.pi:
-            raise DesignError("a tone must lie in (0, pi) rad/sample")
-        if not 0.0 < rho < 1.0:
-            raise DesignError("a notch radius must lie in (0, 1)")
-        aq = _conv(aq, (1.0, -2.0 * rho * math.cos(w), rho * rho))
-    rows = np.zeros((2 * k, 2 * k))
-    rhs = np.zeros(2 * k)
-    powers = np.arange(2 * k)
-    for i, w in enumerate(ws):
-        zi = cmath.exp(-1j * w)
-        den = horner(b, zi) * zi**d * (1.0 - zi) * horner(hr, zi)
-        if abs(den) < 1e-12:
-            raise DesignError("B has a zero at a tone: it cannot be rejected")
-        c = horner(aq, zi) * s0_at[i] / den
-        zp = np.exp(-1j * w * powers)
-        rows[2 * i], rows[2 * i + 1] = zp.real, zp.imag
-        rhs[2 * i], rhs[2 * i + 1] = c.real, c.imag
-    try:
-        qp = np.linalg.solve(rows, rhs)
-    except np.linalg.LinAlgError as exc:
-        raise DesignError("two tones too close to be rejected separately") from exc
-    if not np.all(np.isfinite(qp)):
-        raise DesignError("the tone design is not finite")
-    return tuple(float(v) for v in qp), aq
-
-
 def resonator_basis(ws: list[float], rho: float, zi: np.ndarray) -> np.ndarray:
     """The coupled-form resonators' transfer functions at ``zi = e^{-jw}``.
 
@@ -375,7 +322,7 @@ def resonator_q(
     (coupled-form resonators at ``ws``, radius ``rho``) putting every tone into S:
     ``Q(e^{-j w_j}) = S0(e^{-j w_j}) / (e^{-j d w_j} B(e^{-j w_j}))``, 2k real equations.
 
-    The same family of Q as :func:`youla_tones` (a numerator of degree 2k - 1 over
+    The same family of Q as the direct form ``B_Q / A_Q`` (a numerator of degree 2k - 1 over
     ``prod D_i``), but a state that a moved tone only rotates: the controller can be
     redesigned every estimation step with no kick from re-interpreting a lightly damped
     filter's past outputs under new coefficients.
