@@ -170,6 +170,7 @@ class AdaptiveRS:
         self._slack = False
         self._perf = 0.0
         self._clock = 0
+        self._refined = -(10**9)
         self._trial: tuple[int, float, tuple[float, ...]] | None = None
         self._bans: list[tuple[float, int]] = []
         self._set_central(plant)
@@ -205,6 +206,7 @@ class AdaptiveRS:
         self._rfix = evaluate(self._qfixed, w)
         self._rg2fix = self._rg2 * self._rfix
         self._rlocal = np.concatenate([-np.geomspace(8.0, 0.05, 12), np.geomspace(0.05, 8.0, 12)])
+        self._local_cache: dict[tuple[int, float], tuple[np.ndarray, ...]] = {}
 
     def _p_level(self) -> float:
         """The output disturbance's level by the model now: mean(y) - G(1) mean(u) over the
@@ -378,7 +380,15 @@ class AdaptiveRS:
         while cand:
             ws = sorted(t.w_rad for t in cand)
             s0_at = [self.s0_at(w) for w in ws]
-            for rate in g.notch_rates_rad_s:
+            # the notch width now in use first (for the same number of tones): switching
+            # widths cross-fades the whole bank, and a tone near a width's limit would
+            # flip between two widths at every small move
+            rates = list(g.notch_rates_rad_s)
+            now = self.status.notch_rate_rad_s
+            if now in rates and len(self._tones) == len(cand):
+                rates.remove(now)
+                rates.insert(0, now)
+            for rate in rates:
                 rho = math.exp(-rate * ts)
                 try:
                     c = resonator_q(self._b, self.plant.d, s0_at, ws, hr=self.hr, rho=rho)
@@ -403,6 +413,27 @@ class AdaptiveRS:
             self._refuse(why)
         self.fall_back()
         return False
+
+    def _spacing(self, w: float) -> float:
+        """The fixed check grid's spacing near ``w`` (rad/sample)."""
+        grid = self._rw
+        k = int(np.searchsorted(grid, w))
+        lo, hi = max(k - 1, 0), min(k, grid.size - 1)
+        return float(grid[hi] - grid[lo]) if hi > lo else float(grid[1] - grid[0])
+
+    def _local(self, w: float, width: float) -> tuple[np.ndarray, ...]:
+        """The check's extra points around a tone and the curves there, cached per tone
+        position (to a quarter of the notch width) and width."""
+        key = (round(w / (0.25 * width)), round(width, 9))
+        got = self._local_cache.get(key)
+        if got is None:
+            pts = w + width * self._rlocal
+            pts = pts[(pts > 0.0) & (pts < math.pi)]
+            got = (pts, *self._curves(pts))
+            if len(self._local_cache) >= 64:
+                self._local_cache.clear()
+            self._local_cache[key] = got
+        return got
 
     def _curves(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Syp of the shaped central design, the gain of Q into Syp, the delay bound's
@@ -430,12 +461,17 @@ class AdaptiveRS:
         return all(abs(a - b) <= tol for a, b in zip(last[0], ws, strict=True))
 
     def _robust_ok(self, ws: list[float], rho: float, c: tuple[float, ...]) -> bool:
-        # the fixed grid, plus 24 points within 8 notch widths of each tone: a narrow
-        # notch at a high frequency falls between the fixed grid's points
+        # the fixed grid, plus 24 points within 8 notch widths of each tone the fixed grid
+        # does not resolve (a narrow notch at a high frequency falls between its points)
         width = max(1.0 - rho, 1e-6)
-        local = np.concatenate([w + width * self._rlocal for w in ws])
-        local = local[(local > 0.0) & (local < math.pi)]
-        g1l, g2fl, dl = self._curves(local)
+        extra = [self._local(w, width) for w in ws if width < 3.0 * self._spacing(w)]
+        if extra:
+            local = np.concatenate([e[0] for e in extra])
+            g1l = np.concatenate([e[1] for e in extra])
+            g2fl = np.concatenate([e[2] for e in extra])
+            dl = np.concatenate([e[3] for e in extra])
+        else:
+            local = g1l = g2fl = dl = np.zeros(0)
         zi = np.concatenate([self._rzi, np.exp(-1j * local)])
         zi2 = zi * zi
         q = np.zeros_like(zi)
@@ -498,8 +534,11 @@ class AdaptiveRS:
         g = self.guards
         rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
         width = rate * self.plant.ts_s
+        # a refinement (a settled tone that moved a little) at most once a minute: a
+        # slowly drifting tone would otherwise be redesigned every estimation step
         settled = all(t.wander < 1e-3 for t in found)
-        tol = (g.refine_tol_frac if settled else g.redesign_tol_frac) * width
+        refine = settled and self._clock - self._refined >= round(60.0 / self.plant.ts_s)
+        tol = (g.refine_tol_frac if refine else g.redesign_tol_frac) * width
         now = self._tones
         if not found:
             self._tried = ()
@@ -513,6 +552,8 @@ class AdaptiveRS:
         )
         if not same:  # a new tone set (or one that moved): design it once
             self._tried = seen
+            if refine:
+                self._refined = self._clock
             before = self._tones
             if self.install_tones(found) and self._trial is None:
                 added = tuple(

@@ -172,7 +172,9 @@ _FIELDS = {
     "mavlink": ["attitude_rate_hz", "system_id"],
 }
 _wrong = st.one_of(
-    st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=8).map(
+    # control characters (DEL, U+0085...) are not allowed raw in a TOML string: the file
+    # would be refused as TOML before any field is read
+    st.text(st.characters(codec="utf-8", exclude_categories=("Cs", "Cc")), max_size=8).map(
         lambda t: json.dumps(t, ensure_ascii=False)
     ),
     st.booleans().map(lambda b: "true" if b else "false"),
