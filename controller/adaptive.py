@@ -35,7 +35,7 @@ from controller.design import (
 from controller.poly import DesignError, FloatArray, delay, evaluate, mul
 from controller.rls import RLSConfig, ToneEstimator
 from controller.rst import YoulaRST
-from controller.shaping import Shaped, ShapingSpec, log_grid, shape, small_gain_delay
+from controller.shaping import Shaped, ShapingSpec, laguerre, log_grid, shape, small_gain_delay
 from controller.tones import Tone, ToneTracker, TrackerConfig
 
 #: the adaptive schemes: the seed's (reproduces its Table 2) and the robust one (default)
@@ -296,15 +296,12 @@ class AdaptiveRS:
         p = mul(aq, self.p0)
         sh = self.shaped
         if sh is not None and sh.coef:
-            from controller.shaping import laguerre
-
             den, nums = laguerre(sh.pole, len(sh.coef))
             num = np.zeros(len(sh.coef))
             for c, n in zip(sh.coef, nums, strict=True):
                 num[: n.size] += c * n
             bq0 = mul(sh.fixed, num)
             # Q0 = bq0 / den beside Q = bq / aq: the sum over the common denominator
-            bsum = np.zeros(1)
             bsum = _padd(mul(bq0, aq), mul(bq, den))
             r, s = apply_q(self.plant, self.r0, self.s0, bsum, mul(aq, den))
             p = mul(aq, den, self.p0)

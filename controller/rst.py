@@ -96,8 +96,6 @@ class YoulaRST:
         self._set_coefficients(plant, r0, s0, t)
         self._bq: tuple[float, ...] = (0.0,)
         self._aq_tail: tuple[float, ...] = ()
-        self._qfix: tuple[float, ...] = (1.0,)
-        self._qnum: tuple[float, ...] = (0.0,)
         self._xi = _History(16, 0.0)
         self.u_min, self.u_max = float(u_min), float(u_max)
         self._y = _History(_HISTORY, y0)
@@ -171,25 +169,20 @@ class YoulaRST:
         """The Youla parameter now running, as (B_Q, A_Q)."""
         return self._bq, (1.0, *self._aq_tail)
 
-    def set_q(
-        self, bq: ArrayLike, aq: ArrayLike = (1.0,), *, fixed: ArrayLike | None = None
-    ) -> None:
+    def set_q(self, bq: ArrayLike, aq: ArrayLike = (1.0,)) -> None:
         """Install a new Youla parameter ``B_Q / A_Q`` (A_Q monic) for the next command.
 
-        Q runs as ``xi = fixed w / A_Q`` (its state depends on w and A_Q only), then
-        ``Q w = Q' xi`` with ``B_Q = fixed Q'``; given ``fixed`` (the factor every B_Q
-        shares, ``(1 - q^-1) Hr``), ``bq`` is Q'. A redesign that changes Q' (a new
-        model) or moves A_Q a little (a tone estimate that moved) then moves the
-        command a little: the filter state carries on.
+        Q runs as ``xi = w / A_Q`` (its state depends on w and A_Q only), then
+        ``Q w = B_Q xi``: a redesign that changes B_Q or moves A_Q a little moves the
+        command a little, the filter state carrying on. (The robust scheme's tones use
+        :meth:`set_resonators` instead.)
         """
         bqt, aqt = _tup(bq), _tup(aq)
-        fx = (1.0,) if fixed is None else _tup(fixed)
-        if len(bqt) > 16 or len(aqt) > 16 or len(fx) > 8:
+        if len(bqt) > 16 or len(aqt) > 16:
             raise ValueError("Q longer than 16 coefficients is not supported")
         if abs(aqt[0] - 1.0) > 1e-12:
             raise ValueError("A_Q must be monic")
-        self._qfix, self._qnum, self._aq_tail = fx, bqt, aqt[1:]
-        self._bq = bqt if fixed is None else tuple(float(v) for v in np.convolve(fx, bqt))
+        self._bq, self._aq_tail = bqt, aqt[1:]
 
     def set_shaping(self, pole: float, coef: tuple[float, ...], fixed: tuple[float, ...]) -> None:
         """Add the fixed shaping parameter ``Q0 = fixed * sum_i coef_i L_i`` (Laguerre
@@ -249,9 +242,9 @@ class YoulaRST:
         self._w.fill(w0)
         self._w_long.clear()
         self._w_long.append(w0)
-        # Q's state at rest at this level: xi = fixed(1) w0 / A_Q(1)
+        # Q's state at rest at this level: xi = w0 / A_Q(1)
         aq1 = 1.0 + sum(self._aq_tail)
-        self._xi.fill(sum(self._qfix) * w0 / aq1 if abs(aq1) > 1e-12 else 0.0)
+        self._xi.fill(w0 / aq1 if abs(aq1) > 1e-12 else 0.0)
         if self._shape is not None:
             self._shape.clear()
             self._shape.shift(w0)
@@ -269,14 +262,14 @@ class YoulaRST:
         self._w.push(w)
         self._w_long.append(w)
         self.last_w = w
-        # Q's state: xi = fixed w / A_Q
-        self._xi.push(self._w.dot(self._qfix) - self._xi.dot(self._aq_tail))
+        # Q's state: xi = w / A_Q
+        self._xi.push(w - self._xi.dot(self._aq_tail))
         return w
 
     def command(self, r: float) -> float:
         """Unsaturated u(t) from the latest observation (call :meth:`observe` first)."""
-        # Q w = Q' xi (xi pushed by observe)
-        qv = self._xi.dot(self._qnum)
+        # Q w = B_Q xi (xi pushed by observe)
+        qv = self._xi.dot(self._bq)
         self._qv = qv
         q0 = self._shape.peek(self._w) if self._shape is not None else 0.0
         if self._res is not None:

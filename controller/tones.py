@@ -195,9 +195,7 @@ class ToneTracker:
         w_lo, w_hi = 2 * math.pi * lo * te, min(2 * math.pi * hi_e * te, 0.98 * math.pi)
         self._alpha_bounds = (2.0 * math.cos(w_hi), 2.0 * math.cos(w_lo))
         self.lam = math.exp(-te / c.memory_s)
-        self._avg = math.exp(-te / 20.0)  # power averages: 20 s
         self._slow = math.exp(-te / 10.0)  # the stationarity test: 10 s
-        self._fast = math.exp(-te / 5.0)  # the burst guard: 5 s
         self._narrow = math.exp(-te / c.narrow_s)
         self._rho_end = math.exp(-c.notch_end_rad_s * te)
         self._rho_start = math.exp(-c.notch_start_rad_s * te)
