@@ -88,10 +88,25 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+#: A file sink's batches are flushed every this many seconds of *loop* time (and at the
+#: latest every 10 s of wall time): a chunk holds 10 s of data whatever the clock, so
+#: a lockstep run at a thousand ticks a second holds no more in Rerun's batcher than
+#: a real-time one (a wall-time flush alone let it hold minutes of data: RSS grew by
+#: hundreds of MB per simulated hour).
+FLUSH_LOOP_S = 10.0
+#: Files are written without Rerun's RRD footer: its chunk manifest is built in memory for
+#: the whole file and written at close, about 1 kB per chunk (2 MB per 10,000 ticks at
+#: 10 Hz, measured; RSS that grows for as long as the file stays open). A file without
+#: it is the plain streamed format, read from the start by the viewer and RrdReader.
+WRITE_FOOTER = False
+#: The longest a flush may wait for the writer (a disk that stalls): then it is counted.
+FLUSH_TIMEOUT_S = 5.0
+
+
 def _batching(sink: str) -> rr.ChunkBatcherConfig:
     """Chunks that hold seconds of data, not Rerun's default 200 ms (two rows at 10 Hz,
-    each chunk with its own schema: 10 kB a tick). A file is written every 10 s; a live
-    viewer gets its data within half a second."""
+    each chunk with its own schema: 10 kB a tick). A file is written every 10 s of loop
+    time (see FLUSH_LOOP_S); a live viewer gets its data within half a second."""
     live = sink in ("spawn", "serve")
     return rr.ChunkBatcherConfig(
         flush_tick=datetime.timedelta(seconds=0.5 if live else 10.0),
@@ -143,7 +158,7 @@ class Recorder:
                 self.stats.pauses += 1
                 self._error(f"recording paused: disk full ({free} bytes free)")
             else:
-                self.rec.save(self.path, default_blueprint=bp)
+                self.rec.save(self.path, default_blueprint=bp, write_footer=WRITE_FOOTER)
                 self.files.append(self.path)
         elif sink == "spawn":
             self.rec.spawn(default_blueprint=bp)
@@ -153,6 +168,7 @@ class Recorder:
             raise ValueError(f"unknown recording sink {sink!r}")
         self.q: queue.Queue[tuple[Any, ...] | None] = queue.Queue(maxsize=maxsize)
         self._next_disk_check = 0.0
+        self._flushed_t: float | None = None  # loop time of the last flush (file sinks)
         self._last_mode: int | None = None
         self._frame_counts: dict[str, int] = {}
         self._rate_t0: float | None = None
@@ -318,9 +334,25 @@ class Recorder:
         try:
             for it in batch:
                 self._log_one(it)
+            self._flush_on_loop_time(batch[-1][1])
             self._maybe_rotate()
         except Exception as exc:
             self._error(f"recording: {type(exc).__name__}: {exc}")
+
+    def _flush_on_loop_time(self, t_s: float) -> None:
+        """Flush the batcher to the file every FLUSH_LOOP_S of loop time (waiting for the
+        writer, at most FLUSH_TIMEOUT_S): what Rerun holds is bounded by loop time, and
+        a consumer that cannot keep up backs up into the bounded queue (counted drops)
+        instead of into native memory."""
+        if self.sink != "rrd":
+            return
+        last = self._flushed_t
+        if last is None or t_s < last:  # the first item, or a clock that restarted
+            self._flushed_t = t_s
+            return
+        if t_s - last >= FLUSH_LOOP_S:
+            self._flushed_t = t_s
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
 
     def _error(self, text: str) -> None:
         self.stats.errors += 1
@@ -385,7 +417,7 @@ class Recorder:
         self.rec = rr.RecordingStream(
             "petrel_hil", recording_id=self.recording_id, batcher_config=self.batching
         )
-        self.rec.save(nxt, default_blueprint=blueprint())
+        self.rec.save(nxt, default_blueprint=blueprint(), write_footer=WRITE_FOOTER)
         self._static()
         self._last_mode = None  # each file says the mode it starts in
         self.files.append(nxt)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -110,3 +111,29 @@ def test_the_recording_opens_on_vehicle_time_with_control_and_traffic_views(
     assert rows["/can/PITCH_STATE"] == 50  # one row a frame, every signal a column
     assert rows["/traffic/rate_hz/PITCH_STATE"] >= 40  # once a second of loop time
     assert rows["/traffic/drops/can/bad_crc"] == 1
+
+
+def test_a_file_is_flushed_on_loop_time_whatever_the_wall_clock(tmp_path: Path) -> None:
+    """Ticks logged far faster than real time (a lockstep soak) reach the file every
+    FLUSH_LOOP_S of loop time: Rerun's batcher, which flushes on wall time, would otherwise
+    hold them all in native memory until its next 10 s of wall time."""
+    from hil.record import FLUSH_LOOP_S
+
+    path = tmp_path / "fast.rrd"
+    rec = Recorder("rrd", str(path))
+    n = int(6 * FLUSH_LOOP_S / 0.1)  # a minute of loop time, logged in well under a second
+    for k in range(n):
+        rec.tick(k * 0.1, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
+    deadline = time.monotonic() + 5.0  # the consumer thread drains the queue
+    while rec.stats.logged < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert rec.stats.logged == n
+    # read while the recording is still open: the loop-time flushes put the ticks there
+    # (all but the last FLUSH_LOOP_S), long before the batcher's 10 s of wall time
+    rows = sum(
+        c.num_rows
+        for c in rerun.chunk.RrdReader(path).stream()
+        if c.entity_path == "/pitch/measured"
+    )
+    rec.close()
+    assert rows >= n - FLUSH_LOOP_S / 0.1 - 10, (rows, n)

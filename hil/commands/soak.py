@@ -6,7 +6,9 @@ injects the simulator's faults (each for a while, then cleared), mode requests,
 parameter writes (valid and not), random CAN frames and random MAVLink
 datagrams. Printed and written as JSON: the cycles, the faults, the exceptions
 that escaped anything (must be 0), missed ticks, the process's memory at start
-and end and its growth per simulated hour, and Es over clean stretches per mode.
+and end and its growth per simulated hour (over the whole run, and over its second
+half, when the statistics' rings have filled; and the RSS once a simulated hour), and
+Es over clean stretches per mode.
 """
 
 from __future__ import annotations
@@ -42,6 +44,14 @@ CLEAN_MIN_S = 120.0
 #: Faults the soak injects, each for a while: every simulator fault but ``bus_off``
 #: runs open-ended until cleared; bus_off is given a duration (the kernel's restart-ms).
 SOAK_FAULTS = tuple(FAULTS)
+#: Faults under which the board sends no usable sample (or hears nothing): each period
+#: then costs the lockstep's full wait, so while one is on the soak waits less (a silent
+#: board is known sooner) and looks at the schedule more often. Wall time only: the
+#: loop's and the board's periods are unchanged.
+SILENT_FAULTS = frozenset({"pitch_off", "pitch_garbage", "pitch_intermittent", "bus_off"})
+#: (loop's wait for a sample, board's wait for a setpoint), wall s: normally, and while
+#: the board is silent.
+WAITS_S = {False: (0.05, 0.2), True: (0.01, 0.01)}
 
 
 def rss_mb() -> float:
@@ -81,6 +91,7 @@ class Soak:
         self.junk = {"can_frames": 0, "mavlink_datagrams": 0}
         self.record = record
         self._rows: list[tuple[float, int, bool, float]] = []  # t, mode, clean, |e| (sampled)
+        self._rss: list[tuple[float, float]] = []  # (loop s, MB): one a simulated hour
 
     def run(self, progress: Any = None) -> dict[str, Any]:
         cfg = load(None)
@@ -113,7 +124,7 @@ class Soak:
                 stack.callback(loop.ground.link.close)
             stack.callback(loop.shutdown)
             loop.sup.auto_mode = Mode.ADAPTIVE_RS
-            loop.lockstep_wait_s = 0.05
+            loop.lockstep_wait_s, node.lockstep_timeout_s = WAITS_S[False]
             done = threading.Event()
 
             def board() -> None:
@@ -134,12 +145,13 @@ class Soak:
             stack.callback(stop_board)
             junk_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             stack.callback(junk_sock.close)
-            return self._drive(loop, core, junk_bus, junk_sock, progress)
+            return self._drive(loop, node, junk_bus, junk_sock, progress)
         raise AssertionError("unreachable")  # pragma: no cover
 
     def _drive(
-        self, loop: Any, core: BoardCore, junk_bus: can.BusABC, sock: socket.socket, progress: Any
+        self, loop: Any, node: BoardNode, junk_bus: can.BusABC, sock: socket.socket, progress: Any
     ) -> dict[str, Any]:
+        core = node.core
         end_s = self.hours * 3600.0
         s = self.sched
         next_fault = s.next_after(0.0, s.fault_every_s)
@@ -150,9 +162,15 @@ class Soak:
         port = loop.ground.link.local_port if loop.ground is not None else 0
         loop.run(ticks=200)  # warm up before the first memory reading
         rss0 = rss_mb()
+        self._rss.append((loop.t_s, rss0))
+        half: tuple[float, float] | None = None  # (loop s, MB) at half the run
         t_wall = time.perf_counter()
-        chunk = 600  # ticks between schedule checks: one minute of loop time
         while loop.t_s < end_s - 1e-9:
+            silent = bool(SILENT_FAULTS.intersection(core.faults))
+            loop.lockstep_wait_s, node.lockstep_timeout_s = WAITS_S[silent]
+            # ticks between schedule checks: a minute of loop time; 5 s while the board
+            # is silent, so the short waits end soon after the fault does
+            chunk = 50 if silent else 600
             try:
                 loop.run(ticks=chunk)
             except Exception as exc:
@@ -160,6 +178,10 @@ class Soak:
             while junk_bus.recv(timeout=0.0) is not None:  # it hears the whole bus: drain
                 pass
             t = loop.t_s
+            if t - self._rss[-1][0] >= 3600.0 - 1e-6:
+                self._rss.append((t, rss_mb()))
+            if half is None and t >= 0.5 * end_s:
+                half = (t, rss_mb())
             clean = not core.faults
             tm = loop.snapshot()
             self._rows.append((t, tm.mode, clean, abs(core.true_pitch() - loop.sup.reference_rad)))
@@ -193,7 +215,7 @@ class Soak:
                 next_junk = s.next_after(next_junk, s.junk_every_s)
             if progress is not None:
                 progress(min(t, end_s), end_s)
-        return self._report(loop, rss0, time.perf_counter() - t_wall)
+        return self._report(loop, rss0, half, time.perf_counter() - t_wall)
 
     def _param(self, loop: Any) -> None:
         p = self.rng.choice(loop.params.params)
@@ -240,8 +262,13 @@ class Soak:
             for m, v in out.items()
         }
 
-    def _report(self, loop: Any, rss0: float, wall_s: float) -> dict[str, Any]:
+    def _report(
+        self, loop: Any, rss0: float, half: tuple[float, float] | None, wall_s: float
+    ) -> dict[str, Any]:
         rss1 = rss_mb()
+        late = None  # growth over the second half: the rings have filled by then
+        if half is not None and loop.t_s - half[0] > 60.0:
+            late = (rss1 - half[1]) / ((loop.t_s - half[0]) / 3600.0)
         hours = loop.t_s / 3600.0
         ground = loop.ground
         escaped = list(self.exceptions)
@@ -269,6 +296,9 @@ class Soak:
             "rss_start_mb": rss0,
             "rss_end_mb": rss1,
             "rss_growth_mb_per_h": (rss1 - rss0) / hours if hours > 0 else None,
+            "rss_growth_mb_per_h_second_half": late,
+            "rss_mb_by_hour": [round(mb, 2) for _, mb in self._rss] + [round(rss1, 2)],
+            "recording": self.record,
             "es_deg_by_mode": self._es_by_mode(),
             "wall_s": wall_s,
         }
@@ -295,7 +325,13 @@ def main(args: argparse.Namespace) -> int:
     c.print(
         f"exceptions {doc['exceptions']}; missed ticks {doc['missed_ticks']};"
         f" RSS {doc['rss_start_mb']:.1f} -> {doc['rss_end_mb']:.1f} MB"
-        f" ({doc['rss_growth_mb_per_h']:.2f} MB per simulated h); wall {doc['wall_s']:.0f} s"
+        f" ({doc['rss_growth_mb_per_h']:.2f} MB per simulated h"
+        + (
+            f"; {doc['rss_growth_mb_per_h_second_half']:.2f} over the second half"
+            if doc["rss_growth_mb_per_h_second_half"] is not None
+            else ""
+        )
+        + f"; recorder {'on' if doc['recording'] else 'off'}); wall {doc['wall_s']:.0f} s"
     )
     for mode, es in doc["es_deg_by_mode"].items():
         c.print(
