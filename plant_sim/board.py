@@ -422,7 +422,8 @@ class BoardNode:
             self.start()
         end = time.monotonic() + timeout_s
         while not self.stop_requested:
-            msg = self.bus.recv(timeout=max(0.0, min(end - time.monotonic(), 0.05)))
+            now = time.monotonic()
+            msg = self.bus.recv(timeout=max(0.0, min(end - now, self._deadline - now, 0.05)))
             if msg is not None:
                 sp = self.handle(msg)
                 # the answer to this period's sample; or, when no sample went out (a
@@ -431,7 +432,8 @@ class BoardNode:
                     self.core.on_setpoint(sp)
                     self._advance_and_publish()
                     return True
-                continue
+            # the deadline holds whatever else arrives: frames that answer nothing (a
+            # babbling node, setpoints dropped in bus-off) must not stall the period
             if time.monotonic() >= self._deadline:
                 self.stats.lockstep_timeouts += 1
                 self._advance_and_publish()

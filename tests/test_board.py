@@ -115,6 +115,7 @@ class _Pair:
 
     def __init__(self, c: BoardCore) -> None:
         ch = unique_virtual_channel("test")
+        self.channel = ch
         self.bb = can.Bus(interface="virtual", channel=ch)
         self.cb = can.Bus(interface="virtual", channel=ch)
         self.node = BoardNode(self.bb, c, lockstep_timeout_s=0.05)
@@ -208,6 +209,40 @@ def test_a_silent_controller_trips_the_lockstep_watchdog() -> None:
         assert pair.node.stats.lockstep_timeouts >= 6
         assert np.isfinite(pair.node.core.x).all()
     finally:
+        pair.close()
+
+
+def test_a_babbling_bus_does_not_stall_the_lockstep_period() -> None:
+    """Frames that answer nothing (a babbling node; in bus-off, every setpoint) arrive
+    faster than the lockstep timeout: each period still passes at its timeout."""
+    import threading
+    import time
+
+    pair = _Pair(core(period_s=0.1, watchdog_s=0.5))
+    babbler = can.Bus(interface="virtual", channel=pair.channel)
+    stop = threading.Event()
+
+    def babble() -> None:
+        while not stop.is_set():
+            babbler.send(can.Message(arbitration_id=0x7A0, data=b"\x00" * 8, is_extended_id=False))
+            stop.wait(0.002)
+
+    thread = threading.Thread(target=babble, daemon=True)
+    try:
+        pair.node.start()
+        thread.start()
+        t0 = time.monotonic()
+        advanced = [pair.node.step_lockstep() for _ in range(5)]
+        spent = time.monotonic() - t0
+        assert advanced == [True] * 5
+        assert pair.node.stats.lockstep_timeouts == 5
+        # each at its 0.05 s timeout (0.25 s in all, with room for a loaded machine), not
+        # at the end of its poll's 1.05 s, when the babble first left the queue empty
+        assert spent < 2.5, spent
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        babbler.shutdown()
         pair.close()
 
 
