@@ -15,6 +15,7 @@ from __future__ import annotations
 import cmath
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -173,6 +174,11 @@ class AdaptiveRS:
         self._refined = -(10**9)
         self._trial: tuple[int, float, tuple[float, ...]] | None = None
         self._bans: list[tuple[float, int]] = []
+        # the robust scheme learns after the command (act, then learn): what it decides
+        # is staged and applied at the next sample, after that sample's observation
+        self._staging = False
+        self._staged: list[tuple[str, tuple[Any, ...]]] = []
+        self._to_learn: tuple[float, float, float] | None = None  # (r, y, w) of act
         self._set_central(plant)
         self.fixed_w_rad = fixed_w_rad
         self.adapt = fixed_w_rad is None
@@ -266,6 +272,8 @@ class AdaptiveRS:
         """
         p0a = np.asarray(p0, dtype=float)
         s0, r0, t = central_design(plant, p0a, hr=self.hr)
+        # a decision staged on the old model is realised below, on the new one
+        staged, self._staged = bool(self._staged), []
         self.plant, self.p0, self.s0, self.r0 = plant, p0a, s0, r0
         self.rst.set_model(plant, r0, s0, t)
         self._set_central(plant)
@@ -278,6 +286,8 @@ class AdaptiveRS:
             tones = self._tones
             if tones:  # the same tones on the new model; the resonators' state carries on
                 self.install_tones(tones)
+            elif staged:  # the staged decision was a fall-back
+                self.fall_back()
         else:
             self.rst.set_q((0.0,))
             if w is not None:
@@ -394,7 +404,7 @@ class AdaptiveRS:
                     break
                 if self._checked_recently(ws, rate) or self._robust_ok(ws, rho, c):
                     self._last_ok = (tuple(ws), rate)
-                    self.rst.set_resonators(tuple(ws), rho, c, self._qfixed)
+                    self._rst_do("set_resonators", tuple(ws), rho, c, self._qfixed)
                     st = self.status
                     st.installed_w_rad = cand[0].w_rad
                     st.installed_tones = tuple(ws)
@@ -573,26 +583,55 @@ class AdaptiveRS:
 
     def fall_back(self) -> None:
         """Central controller only (integrator, no tone model)."""
-        self.rst.set_q((0.0,))
-        self.rst.set_resonators((), 0.5, (), self._qfixed)
+        self._rst_do("set_q", (0.0,))
+        self._rst_do("set_resonators", (), 0.5, (), self._qfixed)
         self.status.installed_w_rad = None
         self.status.installed_tones = ()
         self.status.fallback = True
         self._tones = ()
 
+    def _rst_do(self, name: str, *args: Any) -> None:
+        """A change to the running RST law: now, or (while learning after the command)
+        staged for the next sample, so that it lands where every change always lands,
+        between a sample's observation and its command."""
+        if self._staging:
+            self._staged.append((name, args))
+        else:
+            getattr(self.rst, name)(*args)
+
     def step(self, r: float, y: float) -> float:
-        """One sample: returns the applied command."""
+        """One sample: returns the applied command (:meth:`act`, then :meth:`learn`)."""
+        u = self.act(r, y)
+        self.learn()
+        return u
+
+    def act(self, r: float, y: float) -> float:
+        """The sample's command, from the controller as it stands: observe ``y``, apply
+        what the last :meth:`learn` staged, compute, saturate, commit.
+
+        The paper's scheme identifies and redesigns here, before its command, as the
+        seed does (its Table 2 reproduces). The robust scheme leaves its estimator and
+        its redesign to :meth:`learn`, which the real-time loop runs after the setpoint
+        has gone out: the command waits only for the RST law, and a redesign decided
+        from w(t) acts from t + 1 (its cost, up to a millisecond in Python, is off the
+        sample-to-command path).
+        """
         if not math.isfinite(y) or not math.isfinite(r):
             raise ValueError("adaptive controller input is not finite")
+        learn, self._to_learn = self._to_learn, None
+        if learn is not None:  # the last sample's learning never ran: run it first
+            self._to_learn = learn
+            self.learn()
         est = self.estimator
         st = self.status
+        w = self.rst.observe(y)
         if self.robust:
-            est.update(self.rst.observe(y))
-            if self.adapt:
-                self._harm(r, y)
-                self._robust_step()
+            staged, self._staged = self._staged, []
+            for name, args in staged:
+                getattr(self.rst, name)(*args)
+            self._to_learn = (r, y, w)
         else:
-            est.update(self.rst.observe(y))
+            est.update(w)
         if not self.robust and self.adapt and est.valid:
             g = self.guards
             w_hat = est.w_rad
@@ -608,8 +647,27 @@ class AdaptiveRS:
         rst.commit(u)
         return u
 
+    def learn(self) -> None:
+        """The robust scheme's estimation and redesign for the sample :meth:`act` just
+        commanded (nothing for the paper's scheme, or twice): the tracker takes w(t),
+        the do-no-harm rule the tracking error, and a new tone set's RST change is
+        staged for the next sample."""
+        todo, self._to_learn = self._to_learn, None
+        if todo is None:
+            return
+        r, y, w = todo
+        self._staging = True
+        try:
+            self.estimator.update(w)
+            if self.adapt:
+                self._harm(r, y)
+                self._robust_step()
+        finally:
+            self._staging = False
+
     def reset(self, *, y0: float, u0: float) -> None:
         """Bumpless restart from a steady state."""
+        self._to_learn = None  # a sample from before the restart teaches nothing now
         self.rst.reset(y0=y0, u0=u0)
         if isinstance(self.estimator, ToneTracker):  # its filters restart at this level
             self.estimator.set_model(self.plant.a, level=self._p_level())

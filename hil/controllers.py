@@ -104,13 +104,22 @@ class ScheduledRS:
         self._cache: dict[float, Plant] = {}
 
     def step(self, r: float, y: float) -> float:
+        u = self.act(r, y)
+        self.learn()
+        return u
+
+    def act(self, r: float, y: float) -> float:
+        """The sample's command (see :meth:`AdaptiveRS.act`); :meth:`learn` after it."""
         if abs(r - self._theta) > self.schedule_tol_rad:
             self._theta = r
             key = round(r, 9)
             plant = self._cache.get(key) or self.setup.plant(r)
             self._cache[key] = plant
             self.ctrl.set_plant(plant, self.setup.p0(plant))
-        return self.ctrl.step(r, y)
+        return self.ctrl.act(r, y)
+
+    def learn(self) -> None:
+        self.ctrl.learn()
 
 
 def make_rs(

@@ -474,3 +474,33 @@ def test_a_healthy_adaptive_loop_is_never_tripped() -> None:
         assert rig.loop.sup.health_trips == 0
     finally:
         rig.close()
+
+
+def test_the_setpoint_goes_out_before_the_controller_learns() -> None:
+    """In ADAPTIVE_RS the loop sends each setpoint and only then runs the controller's
+    estimation and redesign (the sample-to-command latency excludes them)."""
+    rig = Rig(period_s=1.0)
+    rig.core.disturbance = lambda t: math.radians(1.0) * math.cos(2 * math.pi * 0.05 * t)
+    order: list[str] = []
+    sched = rig.loop.sup._controllers[Mode.ADAPTIVE_RS]
+    send, learn = rig.loop.link.send_setpoint, sched.learn
+
+    def sending(*a: object, **kw: object) -> bool:
+        order.append("send")
+        return send(*a, **kw)  # type: ignore[arg-type]
+
+    def learning() -> None:
+        order.append("learn")
+        learn()
+
+    rig.loop.link.send_setpoint = sending  # type: ignore[method-assign]
+    sched.learn = learning  # type: ignore[method-assign]
+    try:
+        rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
+        rig.loop.run(ticks=400)
+        assert rig.loop.sup.mode == Mode.ADAPTIVE_RS
+        adaptive = order[order.index("learn") - 1 :]
+        assert adaptive[: 2 * 300] == ["send", "learn"] * 300  # every tick: send, then learn
+        assert sched.status.installed_tones  # and it still learns: the tone went in
+    finally:
+        rig.close()

@@ -147,3 +147,26 @@ def test_new_poles_redesign_the_rs_modes_bumplessly_or_are_refused() -> None:
     with pytest.raises(ValueError, match="no valid design"):
         rig.sup.set_poles(wn_rad_s=-1.0)
     assert rig.sup.setup.poles.aux_rate_rad_s == 1.0  # the refused change left nothing behind
+
+
+def test_a_controller_that_fails_while_learning_puts_the_vehicle_in_failsafe() -> None:
+    """A redesign that raises after the command went out (learn_later) is a controller
+    failure like any other: FAILSAFE, with the reason."""
+    from controller.poly import DesignError
+
+    rig = Rig()
+    rig.run(5)
+    ok, why = rig.sup.request_mode(int(Mode.ADAPTIVE_RS), rig.t)
+    assert ok, why
+    rig.run(3)
+    assert rig.sup.mode == Mode.ADAPTIVE_RS
+    ctrl = rig.sup._controllers[Mode.ADAPTIVE_RS]
+
+    def failing() -> None:
+        raise DesignError("singular")
+
+    ctrl.learn = failing  # type: ignore[method-assign]
+    res = rig.sup.tick(rig.t, rig.core.sample(), learn_later=True)
+    assert res.mode == Mode.ADAPTIVE_RS  # this tick's command was computed, to be sent
+    rig.sup.after_command(rig.t)
+    assert rig.sup.mode == Mode.FAILSAFE and "singular" in rig.sup.failsafe_reason

@@ -52,7 +52,13 @@ def _quiet(_: str) -> None:
 def bench_controller(
     *, samples: int = 20000, ts_s: float = 1.0, phase: Phase = _quiet
 ) -> dict[str, Any]:
-    """Per-sample cost of the adaptive RS step (estimator + redesign + RST law).
+    """Per-sample cost of the adaptive RS controller.
+
+    ``median_us``, ``p99_us``: sample to command (``act``: observe, apply the last
+    decision, the RST law), what the real-time loop waits for before the setpoint goes
+    out. ``learn_*``: the estimation and redesign that the loop runs after the setpoint
+    (the paper's scheme does both before its command: all of it is in ``act``).
+    ``total_*``: the two together, what a sample costs in all (it must fit in the period).
 
     The controller runs in closed loop with its own linear model and a disturbance of
     **three tones** whose frequencies drift: first with its own redesign policy (the
@@ -85,7 +91,8 @@ def bench_controller(
         zi = np.zeros(max(plant.a.size, nb.size) - 1)
         x0 = setup.x0()
         u_prev = x0[2]
-        ns: list[int] = []
+        ns: list[int] = []  # sample to command: act
+        learn_ns: list[int] = []  # after the command: learn
         gc.collect()
         gc.disable()
         try:
@@ -94,11 +101,18 @@ def bench_controller(
                 yk, zi = scipy.signal.lfilter(nb, plant.a, [u_prev - x0[2]], zi=zi)
                 y = x0[0] + float(yk[0]) + float(dist[k])
                 t0 = time.perf_counter_ns()
-                u_prev = ctrl.step(x0[0], y)
-                ns.append(time.perf_counter_ns() - t0)
+                u_prev = sched.act(x0[0], y)
+                t1 = time.perf_counter_ns()
+                sched.learn()
+                learn_ns.append(time.perf_counter_ns() - t1)
+                ns.append(t1 - t0)
         finally:
             gc.enable()
         out = _percentiles(ns)
+        total = [a + b for a, b in zip(ns, learn_ns, strict=True)]
+        for name, vals in (("learn", learn_ns), ("total", total)):
+            pc = _percentiles(vals)
+            out[f"{name}_median_us"], out[f"{name}_p99_us"] = pc["median_us"], pc["p99_us"]
         out["redesigns"] = ctrl.status.redesigns
         out["tones_installed"] = len(ctrl.status.installed_tones)
         return out
@@ -115,14 +129,20 @@ def bench_controller(
         **adaptive,
         "worst_median_us": worst["median_us"],
         "worst_p99_us": worst["p99_us"],
+        "worst_total_median_us": worst["total_median_us"],
+        "worst_total_p99_us": worst["total_p99_us"],
         "worst_redesigns": worst["redesigns"],
         "method": "robust",
         "tones": 3,
         "baseline_median_us": baseline["median_us"],
         "baseline_p99_us": baseline["p99_us"],
+        "baseline_total_median_us": baseline["total_median_us"],
+        "baseline_total_p99_us": baseline["total_p99_us"],
         "ratio_median": adaptive["median_us"] / baseline["median_us"],
         "paper_median_us": paper["median_us"],
         "paper_p99_us": paper["p99_us"],
+        "paper_total_median_us": paper["total_median_us"],
+        "paper_total_p99_us": paper["total_p99_us"],
         "paper_redesigns": paper["redesigns"],
         "target_p99_us": 100.0,
         "ts_s": ts_s,
@@ -424,37 +444,28 @@ def main(args: argparse.Namespace) -> int:
     with _phases() as phase:
         res = bench_controller(samples=args.samples, phase=phase)
     tab = Table(title=f"adaptive RS step, {res['samples']} samples, three drifting tones (Ts 1 s)")
-    for col in ("", "median (us)", "p99 (us)", "redesigns"):
+    for col in ("", "command median", "command p99", "total median", "total p99", "redesigns"):
         tab.add_column(col, justify="right")
-    tab.add_row(
-        "robust, its own policy",
-        f"{res['median_us']:.1f}",
-        f"{res['p99_us']:.1f}",
-        str(res["redesigns"]),
-    )
-    tab.add_row(
-        "robust, redesign every sample",
-        f"{res['worst_median_us']:.1f}",
-        f"{res['worst_p99_us']:.1f}",
-        str(res["worst_redesigns"]),
-    )
-    tab.add_row(
-        "baseline (no redesign)",
-        f"{res['baseline_median_us']:.1f}",
-        f"{res['baseline_p99_us']:.1f}",
-        "0",
-    )
-    tab.add_row(
-        "paper's, redesign every sample",
-        f"{res['paper_median_us']:.1f}",
-        f"{res['paper_p99_us']:.1f}",
-        str(res["paper_redesigns"]),
-    )
+    for label, key, redesigns in (
+        ("robust, its own policy", "", res["redesigns"]),
+        ("robust, redesign every sample", "worst_", res["worst_redesigns"]),
+        ("baseline (no redesign)", "baseline_", 0),
+        ("paper's, redesign every sample", "paper_", res["paper_redesigns"]),
+    ):
+        tab.add_row(
+            label,
+            f"{res[key + 'median_us']:.1f}",
+            f"{res[key + 'p99_us']:.1f}",
+            f"{res.get(key + 'total_median_us', math.nan):.1f}",
+            f"{res.get(key + 'total_p99_us', math.nan):.1f}",
+            str(redesigns),
+        )
     console.print(tab)
     verdict = "meets" if res["p99_us"] < res["target_p99_us"] else "MISSES"
     console.print(
         f"max {res['max_us']:.1f} us; ratio {res['ratio_median']:.2f};"
-        f" p99 {verdict} the 100 us target"
+        f" command p99 {verdict} the 100 us target (us; the command: sample in to command"
+        f" out; total: with the estimation and redesign that follow it)"
     )
     if args.json:
         write_json(args.json, res)

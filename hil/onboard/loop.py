@@ -277,7 +277,7 @@ class ControlLoop:
             self.sup.on_bus_state(self.t_s, health.take_worst())
             if self.ground is not None:
                 self.sup.ground_station_lost(self.t_s, time.monotonic() - self.ground.last_rx)
-            res = self.sup.tick(self.t_s, ps)
+            res = self.sup.tick(self.t_s, ps, learn_later=True)
             tm = self.telemetry
             tm.mode = int(res.mode)
             pending = self.sup.pending if self.sup.pending is not None else self.sup.auto_mode
@@ -306,6 +306,8 @@ class ControlLoop:
         self.link.mode = int(res.mode)
         if self.link.send_setpoint(res.command_m, seq, arrival_ns):
             self.stats.latency_us.append(self.link.stats.latencies_us[-1])
+        with self.lock:  # the controller's estimation and redesign, the command gone out
+            self.sup.after_command(self.t_s)
         if self.t_s >= self._next_can_heartbeat:  # CONTROLLER_HEARTBEAT, 1 Hz of loop time
             self._can_heartbeat(int(res.mode))
             self._next_can_heartbeat = self.t_s + 1.0 - 1e-9

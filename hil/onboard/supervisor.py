@@ -77,6 +77,7 @@ class Supervisor:
     on_event: Callable[[Event], None] | None = None
     _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
     design_errors: dict[Mode, str] = field(default_factory=dict)
+    _learner: ScheduledRS | None = None  # a controller whose learning waits for after_command
 
     def __post_init__(self) -> None:
         x0 = self.setup.x0()
@@ -319,8 +320,15 @@ class Supervisor:
         if target != Mode.FAILSAFE:
             self.failsafe_reason = ""
 
-    def tick(self, t_s: float, sample: PitchState | None) -> TickResult:
-        """One control period at time ``t_s`` with the newest sample (None: none arrived)."""
+    def tick(
+        self, t_s: float, sample: PitchState | None, *, learn_later: bool = False
+    ) -> TickResult:
+        """One control period at time ``t_s`` with the newest sample (None: none arrived).
+
+        ``learn_later``: the RS controllers' estimation and redesign are left for
+        :meth:`after_command`, which the real-time loop calls once the setpoint is out
+        (the command then waits only for the RST law); otherwise they run here."""
+        self.after_command(t_s)  # a learning step left over from the last tick
         if sample is not None and math.isfinite(sample.pitch_rad):
             self.last_sample_t_s = t_s
             self.last_pitch_rad = sample.pitch_rad
@@ -344,10 +352,16 @@ class Supervisor:
         else:
             ctrl = self._controllers[self.mode]
             try:
-                u = ctrl.step(self.reference_rad, self.last_pitch_rad)
+                if isinstance(ctrl, ScheduledRS):
+                    u = ctrl.act(self.reference_rad, self.last_pitch_rad)
+                    self._learner = ctrl
+                else:
+                    u = ctrl.step(self.reference_rad, self.last_pitch_rad)
             except (ValueError, DesignError) as exc:
                 self._enter_failsafe(t_s, f"controller: {exc}")
                 u = safe
+            if not learn_later:
+                self.after_command(t_s)
             if isinstance(ctrl, ScheduledRS) and ctrl.status.fault:
                 self._enter_failsafe(t_s, f"redesign failed: {ctrl.status.fault}")
                 u = safe
@@ -360,6 +374,21 @@ class Supervisor:
         return TickResult(
             command_m=u, mode=self.mode, failsafe_reason=self.failsafe_reason, switched=switched
         )
+
+    def after_command(self, t_s: float) -> None:
+        """The RS controller's learning for the sample just commanded (see :meth:`tick`).
+        A failure here is a controller failure: FAILSAFE from the next tick, said once."""
+        ctrl, self._learner = self._learner, None
+        if ctrl is None:
+            return
+        try:
+            ctrl.learn()
+        except (ValueError, DesignError) as exc:
+            if self.mode != Mode.FAILSAFE:
+                self._enter_failsafe(t_s, f"controller: {exc}")
+            return
+        if ctrl.status.fault and self.mode != Mode.FAILSAFE:
+            self._enter_failsafe(t_s, f"redesign failed: {ctrl.status.fault}")
 
     def estimate(self) -> tuple[float, float] | None:
         """(frequency Hz, amplitude rad) of the adaptive estimator, if it has one."""
