@@ -74,8 +74,9 @@ class PID:
         self._d = 0.0
         self._y_prev = y0
 
-    def step(self, r: float, y: float) -> float:
-        """One sample: returns the applied (saturated) command."""
+    def step(self, r: float, y: float, *, extra: float = 0.0) -> float:
+        """One sample: returns the applied (saturated) command. ``extra`` is added
+        before saturation (the internal-model PID's resonant terms)."""
         if not math.isfinite(y) or not math.isfinite(r):
             raise ValueError("PID input is not finite")
         g, ts = self.gains, self.ts_s
@@ -84,7 +85,7 @@ class PID:
         self._d = a * self._d - g.kd * (y - self._y_prev) / (g.tf_s + ts)
         self._y_prev = y
         i_next = self._i + g.ki * ts * e
-        u = i_next + g.kp * e + self._d
+        u = i_next + g.kp * e + self._d + extra
         if u > self.u_max:
             u = self.u_max
             if g.ki * e < 0:

@@ -3,7 +3,8 @@
 :class:`LoopSetup` is everything one run's controllers are built from (the
 glider's parameters, the period, the trim, the central poles); :func:`make_rs`
 and :func:`make_pid` build the RS (fixed, adaptive or central) and PID
-controllers from it. :class:`ScheduledRS` re-linearises the adaptive RS when
+controllers from it; :func:`make_impid` the internal-model PID for known tones (the
+fair baseline of the sweep). :class:`ScheduledRS` re-linearises the adaptive RS when
 the reference moves (gain scheduling).
 """
 
@@ -18,6 +19,7 @@ from numpy.typing import NDArray
 
 from controller.adaptive import METHODS, AdaptiveGuards, AdaptiveRS
 from controller.design import Plant, PoleSpec, central_poles, tone_w
+from controller.impid import IMPID, IMPIDTuning, design_impid
 from controller.pid import PID, PIDGains, tune_pid
 from controller.tones import TrackerConfig
 from plant_sim.glider import GliderParams, State, trim
@@ -165,3 +167,34 @@ def make_pid(setup: LoopSetup, gains: PIDGains | None = None) -> PID:
     lim = setup.params.slider
     g = gains or tune_pid(plant)
     return PID(g, setup.ts_s, u_min=lim.travel_min_m, u_max=lim.travel_max_m, u0=x0[2], y0=x0[0])
+
+
+_IMPID: dict[tuple[bytes, ...], tuple[PIDGains, IMPIDTuning]] = {}
+
+
+def make_impid(setup: LoopSetup, freqs_hz: tuple[float, ...]) -> tuple[IMPID, IMPIDTuning]:
+    """The internal-model PID told the true tones (Hz): a resonant term at each, tuned
+    with its PID part to 6 dB and one sample (:func:`controller.impid.design_impid`;
+    designs cached, a bounded few per process)."""
+    plant = setup.plant()
+    ws = tuple(sorted(tone_w(f, setup.ts_s) for f in freqs_hz))
+    key = (plant.a.tobytes(), plant.b.tobytes(), bytes([plant.d % 256]), np.asarray(ws).tobytes())
+    got = _IMPID.get(key)
+    if got is None:
+        got = design_impid(plant, ws)
+        if len(_IMPID) >= 32:
+            _IMPID.pop(next(iter(_IMPID)))
+        _IMPID[key] = got
+    gains, tuning = got
+    x0 = setup.x0()
+    lim = setup.params.slider
+    ctrl = IMPID(
+        gains,
+        setup.ts_s,
+        tuning.terms,
+        u_min=lim.travel_min_m,
+        u_max=lim.travel_max_m,
+        u0=x0[2],
+        y0=x0[0],
+    )
+    return ctrl, tuning

@@ -57,7 +57,7 @@ def test_every_key_is_parsed() -> None:
     assert true.k_q_kg_s == pytest.approx(1.2 * GliderParams().k_q_kg_s)
 
 
-def test_defaults_apply_and_rs_only_with_one_tone() -> None:
+def test_defaults_apply_rs_only_with_one_tone_impid_with_known_tones() -> None:
     specs = sweep.parse(
         {
             "defaults": {"ts_s": 0.5, "noise_deg": 0.02},
@@ -70,8 +70,11 @@ def test_defaults_apply_and_rs_only_with_one_tone() -> None:
     )
     assert [s.ts_s for s in specs] == [0.5, 0.5, 1.0]
     assert all(s.noise_deg == 0.02 for s in specs)
-    assert specs[0].runs() == ("pid", "adaptive", "rs")
-    assert specs[1].runs() == ("pid", "adaptive") and specs[2].runs() == ("pid", "adaptive")
+    assert specs[0].runs() == ("pid", "adaptive", "rs", "impid")
+    assert specs[1].runs() == ("pid", "adaptive", "impid")  # a resonant term per tone
+    assert specs[2].runs() == ("pid", "adaptive")  # no tone: nothing to tell the IMPID
+    with pytest.raises(ConfigError, match="impid"):
+        sweep.parse({"scenario": [{"name": "x", "controllers": ["pid", "impid"]}]})
 
 
 def test_grid_crosses_its_lists_into_named_scenarios() -> None:

@@ -54,11 +54,13 @@ def print_table(doc: dict[str, Any]) -> None:
     for sc in doc["scenarios"]:
         groups.setdefault(sc["group"], []).append(sc)
     tab = Table(title="hil sweep: by group (median Es in deg; stable runs of all)")
-    for col in ("group", "scenarios", "PID", "adaptive", "RS", "adaptive worse/unstable"):
+    for col in (
+        "group", "scenarios", "PID", "adaptive", "RS", "IMPID", "adaptive worse/unstable"
+    ):  # fmt: skip
         tab.add_column(col, justify="right")
     for group, scs in groups.items():
         cells = []
-        for kind in ("pid", "adaptive", "rs"):
+        for kind in ("pid", "adaptive", "rs", "impid"):
             rs = [sc["results"][kind] for sc in scs if kind in sc["results"]]
             ok = [r for r in rs if "failed" not in r]
             if not rs:

@@ -28,15 +28,16 @@ from typing import Any
 import numpy as np
 
 from controller.design import delay_margin_s, modulus_margin
+from controller.impid import IMPID
 from hil.config import ConfigError
-from hil.controllers import Controller, LoopSetup, ScheduledRS, make_pid, make_rs
+from hil.controllers import Controller, LoopSetup, ScheduledRS, make_impid, make_pid, make_rs
 from hil.study import metrics
 from hil.study.scenarios import REF_DEG, Disturbance, Tone, WaveSpectrum
 from hil.study.sim import SimResult, simulate
 from plant_sim.glider import GliderParams, ModelError, trim
 from protocols.codec import wire_pitch
 
-CONTROLLERS = ("pid", "adaptive", "rs")
+CONTROLLERS = ("pid", "adaptive", "rs", "impid")
 #: The glider parameters a scenario may perturb (factors on Table 1's values).
 PERTURBABLE = tuple(
     f.name
@@ -94,13 +95,22 @@ class ScenarioSpec:
     pitch_filter: str = "none"
 
     def runs(self) -> tuple[str, ...]:
-        """The controllers to run: as given, else all that apply (``rs`` needs one tone)."""
+        """The controllers to run: as given, else all that apply (``rs`` needs one tone,
+        ``impid`` known tones: one or more, no chirp)."""
         if self.controllers:
             return self.controllers
-        return CONTROLLERS if self.rs_applies() else ("pid", "adaptive")
+        out = ["pid", "adaptive"]
+        if self.rs_applies():
+            out.append("rs")
+        if self.impid_applies():
+            out.append("impid")
+        return tuple(out)
 
     def rs_applies(self) -> bool:
         return len(self.tones) == 1 and self.chirp is None
+
+    def impid_applies(self) -> bool:
+        return bool(self.tones) and self.chirp is None
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -280,6 +290,8 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
     )
     if "rs" in spec.controllers and not spec.rs_applies():
         raise _Bad("controllers: rs (the RS told the true tone) needs exactly one tone, no chirp")
+    if "impid" in spec.controllers and not spec.impid_applies():
+        raise _Bad("controllers: impid (the PID told the true tones) needs tones, no chirp")
     try:
         true_params(spec)
     except (ModelError, ValueError) as exc:
@@ -469,6 +481,9 @@ class _Margins:
 def _controller(kind: str, spec: ScenarioSpec, setup: LoopSetup) -> Controller:
     if kind == "pid":
         return make_pid(setup)
+    if kind == "impid":
+        freqs = tuple(sorted({t.freq_hz for t in spec.tones}))
+        return make_impid(setup, freqs)[0]
     if kind == "rs":
         tone = spec.tones[0]
         return make_rs(
@@ -602,6 +617,15 @@ def run_one(spec: ScenarioSpec, kind: str) -> dict[str, Any]:
             np.mean(np.abs(np.diff(res.u)) >= 0.999 * lim.speed_max_m_s * spec.ts_s)
         ),
     }
+    if isinstance(ctrl, IMPID):
+        tuning = make_impid(setup, tuple(sorted({t.freq_hz for t in spec.tones})))[1]
+        out.update(
+            modulus_margin_min=tuning.modulus_margin,
+            delay_margin_min_s=tuning.delay_margin_samples * spec.ts_s,
+            resonant_terms=len(tuning.terms),
+            refusals=len(tuning.refused),
+            last_refusal=tuning.refused[-1] if tuning.refused else "",
+        )
     if tracked is not None and isinstance(ctrl, ScheduledRS):
         if tracked.checked == 0 or ctrl.status.redesigns == 0:
             tracked.check()  # nothing installed: the central design's margins

@@ -17,7 +17,7 @@ import numpy as np
 
 from hil.study.sweep import verdict
 
-MARKERS = {"pid": "o", "adaptive": "s", "rs": "^"}
+MARKERS = {"pid": "o", "adaptive": "s", "rs": "^", "impid": "v"}
 
 
 def _axis(scenarios: list[dict[str, Any]]) -> tuple[str, list[float] | None]:
@@ -107,10 +107,10 @@ def write(out: Path, result: dict[str, Any]) -> list[Path]:
         files.append(png)
         parts.append(f"<h2>{html.escape(group)}</h2><img src='{png.name}' width='900'>")
         parts.append("<table><tr><th>scenario</th><th>PID Es</th><th>adaptive Es</th>")
-        parts.append("<th>RS Es</th><th>verdict</th></tr>")
+        parts.append("<th>RS Es</th><th>IMPID Es</th><th>verdict</th></tr>")
         for sc in scs:
             why = verdict(sc["results"])
-            cells = [_cell(sc["results"].get(k)) for k in ("pid", "adaptive", "rs")]
+            cells = [_cell(sc["results"].get(k)) for k in ("pid", "adaptive", "rs", "impid")]
             cls = " class='bad'" if why else ""
             parts.append(
                 f"<tr{cls}><td>{html.escape(sc['name'])}</td>"
