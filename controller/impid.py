@@ -18,10 +18,11 @@ controller ``R_b / S_b`` (the PID, then each resonator in turn):
 
     ``S = S_b D``,  ``R = R_b D + S_b N``,  ``T = T_b D + S_b N``.
 
-Tuning (:func:`tune_impid`): per tone in turn, the ``(k, phi)`` of a grid (k over five
+Tuning (:func:`tune_impid`): per tone, the ``(k, phi)`` of a grid (k over five
 decades about the loop's own scale, phi every 10 degrees, then finer about the best)
 whose loop is stable with max |Syp| <= ``max_syp`` and a delay margin >=
-``min_delay_samples``, and whose slowest closed-loop pole is fastest. A tone for which
+``min_delay_samples``, and whose slowest closed-loop pole is fastest (then the pole the
+term brings, the one nearest ``e^{jw}``). A tone for which
 no point of the grid keeps the margins is left without a resonator (and said so).
 
 The PID tuned alone sits on the 6 dB bound and leaves a resonator no room, so
@@ -112,7 +113,7 @@ def _check(
     return rad, float(np.nanmax(np.abs(syp))), loop_delay_margin(w, loop)
 
 
-_Best = tuple[float, Resonance, FloatArray, FloatArray]  # (speed, term, R, S)
+_Best = tuple[tuple[float, float], Resonance, FloatArray, FloatArray]  # (speed, term, R, S)
 
 
 def _consider(
@@ -126,18 +127,79 @@ def _consider(
     limits: tuple[float, float],
 ) -> _Best | None:
     """``best``, or ``term`` added to R/S if its loop is stable within ``limits`` (max
-    |Syp|, delay margin in samples) and its slowest mode is faster."""
+    |Syp|, delay margin in samples) and its loop is faster: its slowest mode, then the
+    mode the term brings."""
     n, d = term.num(), term.den()
     rn, sn = padd(mul(r, d), mul(s, n)), mul(s, d)
     pcl = padd(mul(plant.a, sn), mul(delay(plant.d), plant.b, rn))
-    radius = float(np.max(np.abs(roots(pcl))))
-    speed = 1.0 - radius  # the loop's slowest mode
-    if radius >= 1.0 - 1e-9 or (best is not None and speed <= best[0]):
+    poles = roots(pcl)
+    radius = float(np.max(np.abs(poles)))
+    if radius >= 1.0 - 1e-9:
+        return best
+    # the loop's slowest mode first (to 1e-4: ties are common when another mode is the
+    # slowest), then the mode the term brings, the pole nearest e^{jw}: without it, a
+    # tie kept the smallest gain on the grid and the tone was rejected slowly
+    near = float(abs(poles[np.argmin(np.abs(poles - np.exp(1j * term.w_rad)))]))
+    speed = (round(1.0 - radius, 4), 1.0 - near)
+    if best is not None and speed <= best[0]:
         return best
     _, peak, dm = _check(plant, rn, sn, w, ev)
     if peak <= limits[0] and dm >= limits[1]:
         return (speed, term, rn, sn)
     return best
+
+
+def _tune_one(
+    plant: Plant,
+    r: FloatArray,
+    s: FloatArray,
+    wt: float,
+    w: np.ndarray,
+    ev: dict[str, np.ndarray],
+    limits: tuple[float, float],
+) -> _Best | None:
+    """The best single resonant term at ``wt`` on the base controller ``R/S``."""
+    # the loop's own scale at the tone: the resonator's pole pair moves in by about
+    # k |G / (1 + C G)| / (2 sin w) (first order), so k is searched relative to it
+    z = np.array([wt])
+    gv = evaluate(mul(delay(plant.d), plant.b), z)[0] / evaluate(plant.a, z)[0]
+    cv = evaluate(r, z)[0] / evaluate(s, z)[0]
+    scale = 2.0 * math.sin(wt) * abs(1.0 + cv * gv) / max(abs(gv), 1e-300)
+    best: _Best | None = None
+    for k in GAINS * scale:  # the coarse grid, then finer about its best point
+        for phi in PHASES:
+            best = _consider(best, plant, r, s, Resonance(wt, float(k), float(phi)), w, ev, limits)
+    if best is not None:
+        k0, phi0 = best[1].k, best[1].phi
+        step_k = float(GAINS[1] / GAINS[0])
+        for k in k0 * step_k ** np.linspace(-1.0, 1.0, 9):
+            for phi in phi0 + np.radians(np.linspace(-PHASE_STEP, PHASE_STEP, 9)):
+                best = _consider(
+                    best, plant, r, s, Resonance(wt, float(k), float(phi)), w, ev, limits
+                )
+    return best
+
+
+def _loop_key(
+    plant: Plant,
+    gains: PIDGains,
+    terms: tuple[Resonance, ...],
+    w: np.ndarray,
+    ev: dict[str, np.ndarray],
+    limits: tuple[float, float],
+) -> tuple[float, float] | None:
+    """(speed of the slowest mode, of the slowest term's mode) of the loop with ``terms``,
+    or None if it is unstable or outside ``limits``."""
+    r, s, _ = impid_as_rst(gains, plant.ts_s, terms)
+    poles = roots(padd(mul(plant.a, s), mul(delay(plant.d), plant.b, r)))
+    radius = float(np.max(np.abs(poles)))
+    if radius >= 1.0 - 1e-9:
+        return None
+    _, peak, dm = _check(plant, r, s, w, ev)
+    if peak > limits[0] or dm < limits[1]:
+        return None
+    near = max(float(abs(poles[np.argmin(np.abs(poles - np.exp(1j * t.w_rad)))])) for t in terms)
+    return (round(1.0 - radius, 4), 1.0 - near)
 
 
 def tune_impid(
@@ -148,49 +210,64 @@ def tune_impid(
     max_syp: float = 2.0,
     min_delay_samples: float = 1.0,
 ) -> IMPIDTuning:
-    """Resonant terms at the tones ``ws`` (rad/sample) for the PID ``gains`` on ``plant``,
-    each the one on the grid whose loop's slowest mode is fastest while the loop keeps
-    max |Syp| <= ``max_syp`` (6 dB: modulus margin 0.5) and a delay margin of
-    ``min_delay_samples``."""
+    """Resonant terms at the tones ``ws`` (rad/sample) for the PID ``gains`` on ``plant``:
+    the loop whose slowest mode is fastest while it keeps max |Syp| <= ``max_syp`` (6 dB:
+    modulus margin 0.5) and a delay margin of ``min_delay_samples``.
+
+    Each tone's best term alone first (a grid); with several tones, their gains scaled
+    down together until the loop with all of them keeps the margins (the first tone
+    tuned alone takes all the room, and left the next a gain of 1e-5: a 1500 s mode),
+    then each term re-tuned about its point with the others in place, twice."""
     ts = plant.ts_s
     w = _grid()
     ev = {"a": evaluate(plant.a, w), "b": evaluate(mul(delay(plant.d), plant.b), w)}
-    r, s, _ = pid_as_rst(gains, ts)
+    r0, s0, _ = pid_as_rst(gains, ts)
+    limits = (max_syp, min_delay_samples)
     out = IMPIDTuning()
-    terms: list[Resonance] = []
+    singles: list[Resonance] = []
     for wt in sorted(float(v) for v in ws):
         if not 0.0 < wt < math.pi:
             out.refused.append(f"{wt / (2 * math.pi * ts):.4g} Hz: outside (0, Nyquist)")
             continue
-        # the loop's own scale at the tone: the resonator's pole pair moves in by about
-        # k |G / (1 + C G)| / (2 sin w) (first order), so k is searched relative to it
-        z = np.array([wt])
-        gv = evaluate(mul(delay(plant.d), plant.b), z)[0] / evaluate(plant.a, z)[0]
-        cv = evaluate(r, z)[0] / evaluate(s, z)[0]
-        scale = 2.0 * math.sin(wt) * abs(1.0 + cv * gv) / max(abs(gv), 1e-300)
-        best: _Best | None = None
-        limits = (max_syp, min_delay_samples)
-        for k in GAINS * scale:  # the coarse grid, then finer about its best point
-            for phi in PHASES:
-                best = _consider(
-                    best, plant, r, s, Resonance(wt, float(k), float(phi)), w, ev, limits
-                )
-        if best is not None:
-            k0, phi0 = best[1].k, best[1].phi
-            step_k = float(GAINS[1] / GAINS[0])
-            for k in k0 * step_k ** np.linspace(-1.0, 1.0, 9):
-                for phi in phi0 + np.radians(np.linspace(-PHASE_STEP, PHASE_STEP, 9)):
-                    term = Resonance(wt, float(k), float(phi))
-                    best = _consider(best, plant, r, s, term, w, ev, limits)
+        best = _tune_one(plant, r0, s0, wt, w, ev, limits)
         if best is None:
             out.refused.append(
                 f"{wt / (2 * math.pi * ts):.4g} Hz: no resonant term keeps |Syp| <= {max_syp:g}"
                 f" and {min_delay_samples:g} sample"
             )
             continue
-        terms.append(best[1])
-        r, s = best[2], best[3]
-    out.terms = tuple(terms)
+        singles.append(best[1])
+    terms = tuple(singles)
+    if len(terms) > 1:
+        chosen: tuple[tuple[float, float], tuple[Resonance, ...]] | None = None
+        for alpha in np.geomspace(1.0, 1e-3, 31):
+            cand = tuple(Resonance(t.w_rad, t.k * float(alpha), t.phi) for t in terms)
+            key = _loop_key(plant, gains, cand, w, ev, limits)
+            if key is not None and (chosen is None or key > chosen[0]):
+                chosen = (key, cand)
+        while chosen is None and len(terms) > 1:  # no common scale: the weakest goes
+            terms = terms[:-1]
+            out.refused.append("a tone left out: no common gain keeps the margins")
+            key = _loop_key(plant, gains, terms, w, ev, limits)
+            chosen = (key, terms) if key is not None else None
+        if chosen is not None and len(chosen[1]) > 1:
+            key_now, terms = chosen
+            for _ in range(2):
+                for i, t in enumerate(terms):
+                    for k in t.k * 2.0 ** np.linspace(-1.5, 1.5, 7):
+                        for phi in t.phi + np.radians(np.linspace(-30.0, 30.0, 7)):
+                            cand = (
+                                *terms[:i],
+                                Resonance(t.w_rad, float(k), float(phi)),
+                                *terms[i + 1 :],
+                            )
+                            key = _loop_key(plant, gains, cand, w, ev, limits)
+                            if key is not None and key > key_now:
+                                key_now, terms = key, cand
+        elif chosen is not None:
+            terms = chosen[1]
+    out.terms = terms
+    r, s, _ = impid_as_rst(gains, ts, terms)
     _, peak, dm = _check(plant, r, s, w, ev)
     out.modulus_margin, out.delay_margin_samples = 1.0 / peak, dm
     return out

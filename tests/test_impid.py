@@ -122,3 +122,20 @@ def test_it_rejects_the_tone_it_is_told_and_the_pid_does_not(ts_s: float) -> Non
     im_ctrl = IMPID(impid.pid.gains, ts_s, tuning.terms, u_min=-lim, u_max=lim)
     e_pid, e_im = run(pid_ctrl), run(im_ctrl)
     assert e_im < 0.05 * e_pid, (e_im, e_pid)
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 1.0])
+def test_two_tones_share_the_room_within_the_margins(ts_s: float) -> None:
+    """Two resonant terms tuned together: each tone's closed-loop mode decays within
+    100 s (tuned one after the other, the first took the whole 6 dB and left the second
+    a 1500 s mode at Ts = 1 s), and the loop keeps 6 dB and one sample."""
+    setup = _setup(ts_s)
+    ctrl, tuning = make_impid(setup, (0.05, 0.1))
+    assert len(tuning.terms) == 2
+    assert tuning.modulus_margin >= 0.5 - 1e-3 and tuning.delay_margin_samples >= 1.0
+    pl = setup.plant()
+    r, s, _ = impid_as_rst(ctrl.pid.gains, ts_s, tuning.terms)
+    poles = roots(padd(mul(pl.a, s), mul(delay(pl.d), pl.b, r)))
+    for f in (0.05, 0.1):
+        near = poles[np.argmin(np.abs(poles - np.exp(1j * tone_w(f, ts_s))))]
+        assert -ts_s / math.log(abs(near)) < 100.0
