@@ -213,6 +213,7 @@ class AdaptiveRS:
         self._rg2fix = self._rg2 * self._rfix
         self._rlocal = np.concatenate([-np.geomspace(8.0, 0.05, 12), np.geomspace(0.05, 8.0, 12)])
         self._local_cache: dict[tuple[int, float], tuple[np.ndarray, ...]] = {}
+        self._dense: tuple[np.ndarray, ...] | None = None  # the exact check's grid (lazy)
 
     def _p_level(self) -> float:
         """The output disturbance's level by the model now: mean(y) - G(1) mean(u) over the
@@ -494,7 +495,39 @@ class AdaptiveRS:
             return False
         delay = float(np.max(np.abs(1.0 - syp) * np.concatenate([self._rdelay, dl])))
         self._slack = mag.max() <= 0.99 * g.max_syp and delay <= 0.98
-        return delay <= 1.0
+        if delay <= 1.0:
+            return True
+        return self._exact_ok(ws, rho, c)
+
+    #: the exact check's delay margin must beat the demand by this factor (its grid)
+    EXACT_DM_FACTOR = 1.05
+
+    def _exact_ok(self, ws: list[float], rho: float, c: tuple[float, ...]) -> bool:
+        """The small-gain bound is sufficient, not necessary: it holds the loop stable for
+        any perturbation within the delay's gain envelope, and refused a 0.2 Hz notch at
+        Ts = 1 s whose loop has 0.66 of modulus margin and 1.15 samples of delay margin.
+        Where it fails, the delay margin itself (the crossovers' phase margins over their
+        frequencies, as ``hil design`` and the sweep report it) decides, on a dense grid,
+        with 5 % to spare; max |Syp| is checked on that grid too."""
+        if self._dense is None:
+            w = np.unique(np.concatenate([log_grid(4096), np.linspace(1e-4, math.pi, 4096)]))
+            g1, g2f, _ = self._curves(w)
+            self._dense = (w, np.exp(-1j * w), g1, g2f)
+        w, zi, g1, g2f = self._dense
+        extra = [self._local(t, max(1.0 - rho, 1e-6)) for t in ws]
+        if extra:
+            w = np.concatenate([w, *(e[0] for e in extra)])
+            zi = np.concatenate([zi, *(np.exp(-1j * e[0]) for e in extra)])
+            g1 = np.concatenate([g1, *(e[1] for e in extra)])
+            g2f = np.concatenate([g2f, *(e[2] for e in extra)])
+            order = np.argsort(w)
+            w, zi, g1, g2f = w[order], zi[order], g1[order], g2f[order]
+        q = resonator_basis(list(ws), rho, zi) @ np.asarray(c, dtype=float)
+        syp = g1 - g2f * q
+        mm, dm = margins_of_syp(w, syp)
+        self._slack = False  # a design on the edge of the bound: every move re-checked
+        g = self.guards
+        return bool(1.0 / mm <= g.max_syp and dm >= self.EXACT_DM_FACTOR * g.min_delay_samples)
 
     def _harm(self, r: float, y: float) -> None:
         """Robust scheme, do no harm: the tracking error's power (60 s) just before a new

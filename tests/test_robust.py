@@ -455,3 +455,24 @@ def test_a_staged_fall_back_survives_a_model_switch() -> None:
     a.set_plant(new, setup.p0(new))
     assert a.rst.resonators is None and a.status.fallback
     assert not a._staged
+
+
+def test_a_notch_the_small_gain_bound_refuses_is_judged_by_its_delay_margin() -> None:
+    """0.2 Hz at Ts = 1 s: the small-gain bound for one sample of delay fails (1.18 > 1),
+    yet the loop with the notch has 6 dB and more than one sample of delay margin (by
+    python-control's crossovers): the notch goes in (it was refused at stop 8, 0.69 deg)."""
+    control = pytest.importorskip("control")
+    ts = 1.0
+    a = make_rs(robust(ts), freq_hz=0.2, adaptive=False, amplitude_rad=math.radians(1.0)).ctrl
+    assert a.status.installed_tones, a.status.last_refusal
+    w, syp = a.syp(np.linspace(1e-4, math.pi, 8192))
+    assert np.max(np.abs(1 - syp) * small_gain_delay(w, 1.0)) > 1.0  # the bound alone: no
+    r, s, _ = a.current_rs()
+    pl = a.plant
+    num = np.convolve(np.concatenate([np.zeros(pl.d), pl.b]), r)
+    den = np.convolve(pl.a, s)
+    n = max(num.size, den.size)
+    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
+    _, _, sm, _, _, _ = control.stability_margins(control.tf(num, den, ts), returnall=True)
+    assert min(sm) >= 0.5
+    assert delay_margin_s(pl, r, s, n=65536) >= 1.0 * ts
