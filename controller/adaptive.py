@@ -172,7 +172,11 @@ class AdaptiveRS:
         self._perf = 0.0
         self._clock = 0
         self._refined = -(10**9)
-        self._trial: tuple[int, float, tuple[float, ...]] | None = None
+        # a new tone set on trial: (sample its error is measured from, sample the verdict
+        # falls, the error power before it, the tones it added); and the measurement
+        self._trial: tuple[int, int, float, tuple[float, ...]] | None = None
+        self._trial_sum = 0.0
+        self._trial_n = 0
         self._bans: list[tuple[float, int]] = []
         # the robust scheme learns after the command (act, then learn): what it decides
         # is staged and applied at the next sample, after that sample's observation
@@ -531,10 +535,13 @@ class AdaptiveRS:
 
     def _harm(self, r: float, y: float) -> None:
         """Robust scheme, do no harm: the tracking error's power (60 s) just before a new
-        tone set went in is compared with its power once the set has had its fade and
-        ``harm_window_s``; no better by ``harm_ratio`` and the new tones are taken out and
-        barred for ``harm_ban_s`` (a sea's wandering peak, or the loop's own resonance
-        under a wrong hull, is not a tone a notch can help with)."""
+        tone set went in is compared with its mean power over ``harm_window_s`` once the
+        set has had its fade and three time constants of its notch; no better by
+        ``harm_ratio`` and the new tones are taken out and barred for ``harm_ban_s`` (a
+        sea's wandering peak, or the loop's own resonance under a wrong hull, is not a
+        tone a notch can help with). The verdict's window starts after the settling:
+        an average that still remembered the install's transient took out notches that
+        were working (0.2 deg of noise at Ts = 0.1 s, stop 9)."""
         g = self.guards
         ts = self.plant.ts_s
         e = r - y
@@ -545,9 +552,15 @@ class AdaptiveRS:
         trial = self._trial
         if trial is None or self._clock < trial[0]:
             return
-        before, added = trial[1], trial[2]
+        if self._clock < trial[1]:
+            self._trial_sum += e * e
+            self._trial_n += 1
+            return
+        before, added = trial[2], trial[3]
+        after = self._trial_sum / self._trial_n if self._trial_n else self._perf
         self._trial = None
-        if self._perf > g.harm_ratio * before and added:
+        self._trial_sum, self._trial_n = 0.0, 0
+        if after > g.harm_ratio * before and added:
             until = self._clock + round(g.harm_ban_s / ts)
             self._bans.extend((w, until) for w in added)
             self.status.harm_trips += 1
@@ -604,9 +617,10 @@ class AdaptiveRS:
                 if added:  # a new tone: judge it once it has had its chance (its notch
                     # converges with time constant 1 / rate)
                     rate_now = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
-                    wait_s = g.fade_s + g.harm_window_s + 3.0 / rate_now
-                    wait = round(wait_s / self.plant.ts_s)
-                    self._trial = (self._clock + wait, self._perf, added)
+                    settle = round((g.fade_s + 3.0 / rate_now) / self.plant.ts_s)
+                    end = settle + round(g.harm_window_s / self.plant.ts_s)
+                    self._trial = (self._clock + settle, self._clock + end, self._perf, added)
+                    self._trial_sum, self._trial_n = 0.0, 0
 
     def _refuse(self, why: str) -> bool:
         st = self.status

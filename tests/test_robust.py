@@ -202,7 +202,7 @@ def test_the_harm_monitor_takes_out_a_tone_that_does_not_help() -> None:
 
     w = tone_w(0.1, 1.0)
     assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
-    a._trial = (a._clock + 5, 1e-8, (w,))  # before: almost no error
+    a._trial = (a._clock + 2, a._clock + 6, 1e-8, (w,))  # before: almost no error
     for _ in range(10):
         a._harm(THETA0, THETA0 + math.radians(1.0))  # after: 1 deg of error
     assert a.status.harm_trips == 1 and not a.status.installed_tones
@@ -476,3 +476,21 @@ def test_a_notch_the_small_gain_bound_refuses_is_judged_by_its_delay_margin() ->
     _, _, sm, _, _, _ = control.stability_margins(control.tf(num, den, ts), returnall=True)
     assert min(sm) >= 0.5
     assert delay_margin_s(pl, r, s, n=65536) >= 1.0 * ts
+
+
+def test_the_harm_verdict_ignores_the_install_transient() -> None:
+    """The error after a new tone set is measured from the end of its settling: a large
+    transient before that (an install under noise) does not take out a notch that then
+    works; the same error inside the window does."""
+    from controller.tones import Tone
+
+    w = tone_w(0.1, 1.0)
+    for spike_at, tripped in ((1, 0), (4, 1)):
+        a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+        a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
+        assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
+        a._trial = (a._clock + 3, a._clock + 8, 1e-6, (w,))  # before: 0.06 deg rms
+        for k in range(10):
+            big = k == spike_at  # 6 deg once: in the settling, or inside the window
+            a._harm(THETA0, THETA0 + math.radians(6.0 if big else 0.01))
+        assert a.status.harm_trips == tripped, spike_at
