@@ -131,7 +131,7 @@ class Recorder:
         sink: str = "rrd",
         path: str = "runs/recording.rrd",
         *,
-        maxsize: int = 20_000,
+        maxsize: int = 4096,  # ~70 s at 10 Hz; ~2 MB when full (a lockstep run fills it)
         max_file_mb: float | None = None,
         keep_files: int = 24,
     ) -> None:
