@@ -116,6 +116,8 @@ class ScheduledRS:
             self._theta = r
             key = round(r, 9)
             plant = self._cache.get(key) or self.setup.plant(r)
+            if key not in self._cache and len(self._cache) >= 32:  # bounded: an operator
+                self._cache.pop(next(iter(self._cache)))  # can ask for any reference
             self._cache[key] = plant
             self.ctrl.set_plant(plant, self.setup.p0(plant))
         return self.ctrl.act(r, y)

@@ -145,3 +145,18 @@ def test_rescheduled_model_keeps_the_identity_and_the_tone() -> None:
 
     assert residual(new.a, new.b, s, r, p, new.d) < 1e-9
     assert abs(output_sensitivity(new, r, s, p, [0.3])[0]) < 1e-6
+
+
+def test_the_gain_schedules_model_cache_is_bounded() -> None:
+    """An operator can ask for any reference: the linearisations kept for reuse are
+    bounded (32), the newest kept."""
+    from hil.controllers import make_rs
+
+    sched = make_rs(setup_at(1.0), freq_hz=None, adaptive=True)
+    y = sched.setup.theta0_rad
+    refs = [math.radians(-42.0 + 2.1 * k) for k in range(40)]  # each past the 2 deg step
+    for r in refs:
+        sched.act(r, y)
+        sched.learn()
+    assert len(sched._cache) == 32
+    assert round(refs[-1], 9) in sched._cache and round(refs[0], 9) not in sched._cache
