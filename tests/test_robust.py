@@ -58,6 +58,16 @@ def test_every_installed_tone_design_has_6_db_and_one_sample(ts_s: float, tone_h
         assert abs(syp[0]) < 1e-9
 
 
+def _stability_margins(control, pl, r, s):  # type: ignore[no-untyped-def]
+    """python-control's stability margins (one per crossing) of the loop q^-d B R / (A S)."""
+    num = np.convolve(np.concatenate([np.zeros(pl.d), pl.b]), r)
+    den = np.convolve(pl.a, s)
+    n = max(num.size, den.size)
+    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
+    _, _, sm, _, _, _ = control.stability_margins(control.tf(num, den, pl.ts_s), returnall=True)
+    return sm
+
+
 @pytest.mark.parametrize("ts_s", [0.5, 1.0])
 def test_margins_against_python_control(ts_s: float) -> None:
     """The installed design's expanded R and S, in python-control: its stability margin
@@ -67,12 +77,7 @@ def test_margins_against_python_control(ts_s: float) -> None:
     a = make_rs(robust(ts_s), freq_hz=0.05, adaptive=False).ctrl
     r, s, _ = a.current_rs()
     pl = a.plant
-    num = np.convolve(np.concatenate([np.zeros(pl.d), pl.b]), r)
-    den = np.convolve(pl.a, s)
-    n = max(num.size, den.size)
-    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
-    loop = control.tf(num, den, ts_s)
-    _, _, sm, _, _, _ = control.stability_margins(loop, returnall=True)
+    sm = _stability_margins(control, pl, r, s)
     mm, dm_s = a.margins()
     assert min(sm) == pytest.approx(mm, rel=2e-3)
     # the delay margin of the expanded polynomials (controller.design.delay_margin_s,
@@ -469,11 +474,7 @@ def test_a_notch_the_small_gain_bound_refuses_is_judged_by_its_delay_margin() ->
     assert np.max(np.abs(1 - syp) * small_gain_delay(w, 1.0)) > 1.0  # the bound alone: no
     r, s, _ = a.current_rs()
     pl = a.plant
-    num = np.convolve(np.concatenate([np.zeros(pl.d), pl.b]), r)
-    den = np.convolve(pl.a, s)
-    n = max(num.size, den.size)
-    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
-    _, _, sm, _, _, _ = control.stability_margins(control.tf(num, den, ts), returnall=True)
+    sm = _stability_margins(control, pl, r, s)
     assert min(sm) >= 0.5
     assert delay_margin_s(pl, r, s, n=65536) >= 1.0 * ts
 
