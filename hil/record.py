@@ -1,7 +1,9 @@
 """Rerun recording, from a queue, off the real-time path.
 
-The loop puts small tuples on a queue (never blocking: when the queue is full
-the event is counted as dropped); a consumer thread logs them in batches on
+The loop puts small tuples on a queue (in real time never blocking: when the
+queue is full the event is counted as dropped; on simulated time, where nothing
+waits for the loop, a put may wait a bounded ``block_s`` for room, so a lockstep
+run that outruns the writer loses nothing); a consumer thread logs them in batches on
 two timelines, ``sim_time`` (the loop's, i.e. the vehicle's, time: the
 default, the whole run in view) and ``wall`` (wall clock), with a blueprint
 of two tabs: the controller and the traffic (see :func:`blueprint`). Sinks: an .rrd file (default),
@@ -121,6 +123,8 @@ class RecorderStats:
     dropped: int = 0
     errors: int = 0  # disk full, a failing writer: counted, never raised
     pauses: int = 0  # times the recording stopped for want of disk, and resumed later
+    waits: int = 0  # puts that waited for room (block_s > 0, simulated time only)
+    stalls: int = 0  # waits that ran out (the writer stuck): drops follow until it drains
 
 
 class Recorder:
@@ -134,7 +138,15 @@ class Recorder:
         maxsize: int = 4096,  # ~70 s at 10 Hz; ~2 MB when full (a lockstep run fills it)
         max_file_mb: float | None = None,
         keep_files: int = 24,
+        block_s: float = 0.0,
     ) -> None:
+        if not (math.isfinite(block_s) and 0.0 <= block_s <= 60.0):
+            raise ValueError(f"block_s must be in [0, 60] s, got {block_s!r}")
+        #: How long a put may wait for room (0: never; the real-time loop's setting).
+        self.block_s = float(block_s)
+        # set when a bounded wait ran out (the writer is stuck): puts stop waiting
+        # until the queue has drained to half, so a stuck disk costs the loop one wait
+        self._stalled = False
         self.batching = _batching(sink)
         self.rec = rr.RecordingStream("petrel_hil", batcher_config=self.batching)
         self.recording_id = str(self.rec.get_recording_id())
@@ -217,12 +229,25 @@ class Recorder:
             static=True,
         )
 
-    # --- producer side (never blocks)
+    # --- producer side (never blocks in real time; bounded waits on simulated time)
     def put(self, *item: Any) -> None:
         try:
             self.q.put_nowait(item)
+            if self._stalled and self.q.qsize() <= self.q.maxsize // 2:
+                self._stalled = False  # the writer is back: waiting is worth it again
+            return
         except queue.Full:
-            self.stats.dropped += 1
+            pass
+        if self.block_s > 0.0:
+            if not self._stalled:
+                try:
+                    self.q.put(item, timeout=self.block_s)
+                    self.stats.waits += 1
+                    return
+                except queue.Full:
+                    self._stalled = True
+                    self.stats.stalls += 1
+        self.stats.dropped += 1
 
     def tick(
         self,

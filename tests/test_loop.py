@@ -195,6 +195,7 @@ def test_demo_writes_its_run_folder(tmp_path: Path) -> None:
         kinds.add(m.get_type())
     assert "HEARTBEAT" in kinds and "COMMAND_ACK" in kinds
     assert np.isfinite(summary["phases"][1]["segments"][0]["es_deg"])
+    assert summary["recording_dropped"] == 0  # lockstep: the recorder waits, loses nothing
     # the Rerun recording, read back: decoded CAN signals, MAVLink both ways, the
     # controller's internals and the designed poles, on both timelines
     rows: collections.Counter[str] = collections.Counter()

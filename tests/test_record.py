@@ -137,3 +137,60 @@ def test_a_file_is_flushed_on_loop_time_whatever_the_wall_clock(tmp_path: Path) 
     )
     rec.close()
     assert rows >= n - FLUSH_LOOP_S / 0.1 - 10, (rows, n)
+
+
+def test_on_simulated_time_a_full_queue_waits_and_loses_nothing(tmp_path: Path) -> None:
+    """A lockstep run outruns the writer: with ``block_s`` a put waits for room, so every
+    tick is in the file; in real time (``block_s`` 0) the same flood is dropped and counted."""
+    n = 3000
+    counts = {}
+    for block_s in (0.0, 1.0):
+        path = tmp_path / f"b{block_s}.rrd"
+        rec = Recorder("rrd", str(path), maxsize=64, block_s=block_s)
+        for k in range(n):
+            rec.tick(k * 0.1, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
+        rec.close()
+        _, rows = _read(path)
+        counts[block_s] = (rec.stats.dropped, rows["/pitch/measured"] - 1)
+    assert counts[1.0] == (0, n)
+    dropped, logged = counts[0.0]
+    assert dropped > 0 and dropped + logged == n
+
+
+def test_a_stuck_writer_costs_the_loop_one_bounded_wait(tmp_path: Path) -> None:
+    """When the writer is stuck (a disk that blocks), the first put that finds the queue
+    full waits ``block_s`` and gives up; later puts drop at once until the queue has drained
+    to half, then waiting resumes."""
+    import threading
+
+    gate = threading.Event()
+    rec = Recorder("rrd", str(tmp_path / "stuck.rrd"), maxsize=16, block_s=0.2)
+    real = rec._log_batch
+
+    def stuck(batch: list) -> None:  # type: ignore[type-arg]
+        gate.wait(10.0)
+        real(batch)
+
+    rec._log_batch = stuck  # type: ignore[method-assign]
+    t0 = time.monotonic()
+    for k in range(200):
+        rec.tick(k * 0.1, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
+    waited = time.monotonic() - t0
+    assert rec.stats.stalls == 1
+    assert rec.stats.dropped >= 200 - 2 * 16 - 2
+    assert waited < 0.2 * 5  # one wait, not one per put (200 x 0.2 s)
+    gate.set()  # the writer comes back: the queue drains, and puts wait again
+    deadline = time.monotonic() + 5.0
+    while rec.q.qsize() > 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    dropped = rec.stats.dropped
+    for k in range(200, 400):
+        rec.tick(k * 0.1, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
+    rec.close()
+    assert rec.stats.dropped == dropped  # nothing more lost once it drained
+
+
+def test_block_s_is_checked() -> None:
+    for bad in (-1.0, float("nan"), float("inf"), 61.0):
+        with pytest.raises(ValueError, match="block_s"):
+            Recorder("rrd", "/nonexistent/never.rrd", block_s=bad)

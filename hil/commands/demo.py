@@ -168,7 +168,7 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
         )
         gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
         stack.callback(gcs.close)
-        recorder = Recorder("rrd", str(out / "recording.rrd"))
+        recorder = Recorder("rrd", str(out / "recording.rrd"), block_s=1.0)
         stack.callback(recorder.close)
 
         def collect(t_s: float, ps: Any, res: Any) -> None:

@@ -90,6 +90,7 @@ class Soak:
         self.requests = {"mode": 0, "mode_accepted": 0, "param": 0, "param_accepted": 0}
         self.junk = {"can_frames": 0, "mavlink_datagrams": 0}
         self.record = record
+        self._recorder: Recorder | None = None
         self._rows: list[tuple[float, int, bool, float]] = []  # t, mode, clean, |e| (sampled)
         self._rss: list[tuple[float, float]] = []  # (loop s, MB): one a simulated hour
 
@@ -117,8 +118,11 @@ class Soak:
             node = BoardNode(board_bus, core, clock="lockstep", lockstep_timeout_s=0.2)
             recorder = None
             if self.record:
-                recorder = Recorder("rrd", self.record)
+                # lockstep: a put may wait a little for the writer (well inside the
+                # board's 0.2 s), so the file holds the whole run
+                recorder = Recorder("rrd", self.record, block_s=0.05)
                 stack.callback(recorder.close)
+            self._recorder = recorder
             loop = build_loop(cfg, ctrl_bus, recorder=recorder, mav_url="udpout:127.0.0.1:9")
             if loop.ground is not None:
                 stack.callback(loop.ground.link.close)
@@ -299,6 +303,9 @@ class Soak:
             "rss_growth_mb_per_h_second_half": late,
             "rss_mb_by_hour": [round(mb, 2) for _, mb in self._rss] + [round(rss1, 2)],
             "recording": self.record,
+            "recording_stats": (
+                dataclasses.asdict(self._recorder.stats) if self._recorder is not None else None
+            ),
             "es_deg_by_mode": self._es_by_mode(),
             "wall_s": wall_s,
         }
