@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import cmath
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from controller.broadband import SpectrumMonitor
 from controller.design import (
     Plant,
     SensitivityGrid,
@@ -36,7 +38,18 @@ from controller.design import (
 from controller.poly import DesignError, FloatArray, delay, evaluate, mul
 from controller.rls import RLSConfig, ToneEstimator
 from controller.rst import YoulaRST
-from controller.shaping import Shaped, ShapingSpec, laguerre, log_grid, shape, small_gain_delay
+from controller.shaping import (
+    BroadbandDesign,
+    BroadbandSpec,
+    Shaped,
+    ShapingSpec,
+    laguerre,
+    laguerre_at,
+    log_grid,
+    shape,
+    shape_for_spectrum,
+    small_gain_delay,
+)
 from controller.tones import Tone, ToneTracker, TrackerConfig
 
 #: the adaptive schemes: the seed's (reproduces its Table 2) and the robust one (default)
@@ -86,6 +99,21 @@ class AdaptiveGuards:
     #: or by ``refine_tol_frac`` once the tone has settled (its wander below 1e-3)
     redesign_tol_frac: float = 0.03
     refine_tol_frac: float = 0.003
+    #: robust scheme, broadband (a sea): every ``broadband_every_s`` of loop time, once
+    #: ``broadband_min_s`` of the observer's past is in the spectrum monitor, the loop is
+    #: shaped for the measured spectrum (controller.broadband) unless the tones the
+    #: tracker shows hold at least ``narrowband_fraction`` of the disturbance's power (then
+    #: the notches do the work), and only when the spectrum predicts it better than the
+    #: loop in force by ``BroadbandSpec.min_gain``; a shaping is kept only if, after
+    #: ``broadband_trial_s``, the tracking error's power is below what it was before
+    broadband: bool = True
+    broadband_every_s: float = 120.0
+    broadband_min_s: float = 512.0
+    narrowband_fraction: float = 0.95
+    broadband_trial_s: float = 120.0
+    #: after a re-linearisation (a reference step) the spectrum takes nothing in for this
+    #: long: the new trim's transient in the observer is no sea
+    broadband_hold_s: float = 300.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_modulus_margin < 1.0:
@@ -108,6 +136,10 @@ class AdaptiveStatus:
     shaping: str = ""
     redesigns: int = 0
     harm_trips: int = 0
+    #: the broadband shaping in force, and its predicted RMS against the loop without it
+    broadband: bool = False
+    broadband_rms_ratio: float | None = None
+    broadband_designs: int = 0
     refusals: int = 0
     last_refusal: str = ""
     fallback: bool = True
@@ -183,6 +215,19 @@ class AdaptiveRS:
         self._staging = False
         self._staged: list[tuple[str, tuple[Any, ...]]] = []
         self._to_learn: tuple[float, float, float] | None = None  # (r, y, w) of act
+        # broadband (a sea): the observer's spectrum, the shaping for it, its trial
+        self.broadband_spec = BroadbandSpec()
+        self.spectrum = SpectrumMonitor(plant.ts_s) if self.robust else None
+        self._bb: BroadbandDesign | None = None
+        self._bb_next = 0
+        self._bb_trial: tuple[int, int, float] | None = None
+        self._bb_sum, self._bb_n = 0.0, 0
+        self._bb_ban_until = 0
+        self._epoch = 0  # the central design's generation: a design for an older one is void
+        #: solve the broadband shaping (0.1-0.3 s) in a worker thread, applied when done:
+        #: the real-time loop's setting; offline (the sweep) it is solved in line
+        self.design_in_background = False
+        self._bb_future: Any = None
         self._set_central(plant)
         self.fixed_w_rad = fixed_w_rad
         self.adapt = fixed_w_rad is None
@@ -218,6 +263,7 @@ class AdaptiveRS:
         self._rlocal = np.concatenate([-np.geomspace(8.0, 0.05, 12), np.geomspace(0.05, 8.0, 12)])
         self._local_cache: dict[tuple[int, float], tuple[np.ndarray, ...]] = {}
         self._dense: tuple[np.ndarray, ...] | None = None  # the exact check's grid (lazy)
+        self._epoch = getattr(self, "_epoch", 0) + 1
 
     def _p_level(self) -> float:
         """The output disturbance's level by the model now: mean(y) - G(1) mean(u) over the
@@ -254,6 +300,9 @@ class AdaptiveRS:
         av, pv = evaluate(self.plant.a, wa), evaluate(self.p0, wa)
         g2 = av * evaluate(mul(delay(self.plant.d), self.plant.b), wa) / pv
         q0 = self.shaped.at(wa) if self.shaped is not None else 0.0
+        bb = self.rst.broadband
+        if bb is not None:
+            q0 = q0 + evaluate(bb[2], wa) * (laguerre_at(bb[0], len(bb[1]), wa) @ np.asarray(bb[1]))
         q = evaluate(bq, wa) / evaluate(aq, wa)
         res = self.rst.resonators
         if res is not None:
@@ -282,6 +331,10 @@ class AdaptiveRS:
         self.plant, self.p0, self.s0, self.r0 = plant, p0a, s0, r0
         self.rst.set_model(plant, r0, s0, t)
         self._set_central(plant)
+        if self.spectrum is not None:  # p is another signal on the new model
+            self.spectrum.clear(hold_s=self.guards.broadband_hold_s)
+            if self.status.broadband:  # designed for the old central loop: faded out
+                self._bb_remove()
         if isinstance(self.estimator, ToneTracker):
             self.estimator.set_model(plant.a, level=self._p_level())
         else:
@@ -307,20 +360,21 @@ class AdaptiveRS:
         if res is not None:
             num, aqr = resonator_polynomials(list(res[0]), res[1], res[2])
             bq, aq = _padd(mul(bq, aqr), mul(self._qfixed, num, aq)), mul(aq, aqr)
-        r, s = apply_q(self.plant, self.r0, self.s0, bq, aq)
-        p = mul(aq, self.p0)
+        terms = []
         sh = self.shaped
         if sh is not None and sh.coef:
-            den, nums = laguerre(sh.pole, len(sh.coef))
-            num = np.zeros(len(sh.coef))
-            for c, n in zip(sh.coef, nums, strict=True):
+            terms.append((sh.pole, sh.coef, sh.fixed))
+        if self.rst.broadband is not None:
+            terms.append(self.rst.broadband)
+        for pole, coef, fixed in terms:
+            den, nums = laguerre(pole, len(coef))
+            num = np.zeros(len(coef))
+            for c, n in zip(coef, nums, strict=True):
                 num[: n.size] += c * n
-            bq0 = mul(sh.fixed, num)
-            # Q0 = bq0 / den beside Q = bq / aq: the sum over the common denominator
-            bsum = _padd(mul(bq0, aq), mul(bq, den))
-            r, s = apply_q(self.plant, self.r0, self.s0, bsum, mul(aq, den))
-            p = mul(aq, den, self.p0)
-        return r, s, p
+            # Q0 (and Qb) = fixed num / den beside Q = bq / aq: over the common denominator
+            bq, aq = _padd(mul(mul(fixed, num), aq), mul(bq, den)), mul(aq, den)
+        r, s = apply_q(self.plant, self.r0, self.s0, bq, aq)
+        return r, s, mul(aq, self.p0)
 
     def required_rate(self, w_rad: float, amplitude: float) -> float:
         """Command rate (units/s) that cancelling ``amplitude`` at ``w_rad`` needs."""
@@ -583,6 +637,8 @@ class AdaptiveRS:
         """Robust scheme: follow the tracker's significant tones (guards in install_tones)."""
         est = self.estimator
         assert isinstance(est, ToneTracker)
+        if self.status.broadband:
+            return  # the loop is shaped for the measured spectrum: _broadband_step decides
         found = tuple(t for t in est.tones() if not self._banned(t.w_rad))
         g = self.guards
         rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
@@ -621,6 +677,204 @@ class AdaptiveRS:
                     end = settle + round(g.harm_window_s / self.plant.ts_s)
                     self._trial = (self._clock + settle, self._clock + end, self._perf, added)
                     self._trial_sum, self._trial_n = 0.0, 0
+
+    # -- broadband (a sea) -----------------------------------------------------------
+
+    def _central_curves(self) -> tuple[Any, Any, Any, Any]:
+        """(g1, g2, h1, h2) of the central loop (its shaping Q0 in, no tone):
+        ``Syp = g1 - g2 Qb`` and ``Sup = h1 + h2 Qb`` for a broadband parameter Qb."""
+        pl, p0, r0, s0 = self.plant, self.p0, self.r0, self.s0
+        sh = self.shaped
+
+        def q0(w: np.ndarray) -> np.ndarray:
+            return sh.at(w) if sh is not None else np.zeros(np.shape(w), dtype=complex)
+
+        def g2(w: np.ndarray) -> np.ndarray:
+            return evaluate(pl.a, w) * evaluate(mul(delay(pl.d), pl.b), w) / evaluate(p0, w)
+
+        def g1(w: np.ndarray) -> np.ndarray:
+            return evaluate(pl.a, w) * evaluate(s0, w) / evaluate(p0, w) - g2(w) * q0(w)
+
+        def h1(w: np.ndarray) -> np.ndarray:
+            av = evaluate(pl.a, w)
+            return -av * (evaluate(r0, w) + av * q0(w)) / evaluate(p0, w)
+
+        def h2(w: np.ndarray) -> np.ndarray:
+            return -(evaluate(pl.a, w) ** 2) / evaluate(p0, w)
+
+        return g1, g2, h1, h2
+
+    def _broadband_step(self, e: float) -> None:
+        """Robust scheme, broadband: judge a shaping on trial; every ``broadband_every_s``
+        measure the spectrum and decide between the notches (the tracker's tones hold the
+        disturbance's power), the shaping for the spectrum (they do not), or neither."""
+        g = self.guards
+        mon = self.spectrum
+        if mon is None:
+            return
+        if self._bb_future is not None:
+            self._bb_collect()
+        trial = self._bb_trial
+        if trial is not None and self._clock >= trial[0]:
+            if self._clock < trial[1]:
+                self._bb_sum += e * e
+                self._bb_n += 1
+            else:
+                self._bb_trial = None
+                after = self._bb_sum / max(self._bb_n, 1)
+                if self.status.broadband and after > g.harm_ratio * trial[2]:
+                    self.status.harm_trips += 1
+                    self._refuse("no better with the broadband shaping: taken out")
+                    self._bb_ban_until = self._clock + round(g.harm_ban_s / self.plant.ts_s)
+                    self._bb_remove()
+        if self._clock < self._bb_next or mon.seconds < g.broadband_min_s:
+            return
+        self._bb_next = self._clock + round(g.broadband_every_s / self.plant.ts_s)
+        if self._clock < self._bb_ban_until or self._bb_future is not None:
+            return
+        spec = mon.spectrum()
+        if spec.total <= 0.0:
+            if self.status.broadband:
+                self._bb_remove()
+            return
+        ts = self.plant.ts_s
+        est = self.estimator
+        assert isinstance(est, ToneTracker)  # the robust scheme's (the monitor is its)
+        tones = [t.w_rad for t in est.tones() if not self._banned(t.w_rad)]
+        # what a notch rejects, on this spectrum: a tone's Welch bins (a Hann window puts
+        # a line within two bins of its frequency)
+        width = max(2.0 * 2.0 * math.pi * ts / (mon.nperseg * mon.te_s), 0.01 * ts)
+        args = (spec, tones, width, self._bb, self._epoch)
+        if self.design_in_background:
+            self._bb_future = _executor().submit(self._bb_design, *args)
+        else:
+            self._bb_apply(self._bb_design(*args))
+
+    def _bb_design(
+        self,
+        spec: Any,
+        tones: list[float],
+        width: float,
+        now: BroadbandDesign | None,
+        epoch: int,
+    ) -> dict[str, Any]:
+        """The decision's numbers, on the measured spectrum (a pure function: it may run
+        in the worker thread). The predicted output variance of three loops: the notches
+        on the tracker's tones (their bins rejected, the rest through the central loop),
+        the broadband shaping in force, and a new one."""
+        g1, g2, h1, h2 = self._central_curves()
+        w, phi = spec.w_rad, spec.phi
+        uni = np.linspace(math.pi / 256, math.pi, 256)
+        nv = spec.noise_var
+        g1w, g2w, g1u, g2u = g1(w), g2(w), g1(uni), g2(uni)
+
+        def cost(q_w: Any, q_u: Any, mask: Any = None) -> float:
+            """Predicted output variance: the disturbance through Syp, the sensor noise
+            through Typ = 1 - Syp (``mask``: the bins that count)."""
+            sw = np.abs(g1w - g2w * q_w) ** 2
+            dist = float(np.sum(phi * sw)) if mask is None else float(np.sum(phi[mask] * sw[mask]))
+            return dist + nv * float(np.mean(np.abs(1.0 - (g1u - g2u * q_u)) ** 2))
+
+        near = np.zeros(w.shape, dtype=bool)
+        for wt in tones:
+            near |= np.abs(w - wt) <= width
+        line = float(np.sum(phi[near]) / spec.total) if spec.total > 0 else 0.0
+        j_central = cost(0.0, 0.0)
+        j_notch = cost(0.0, 0.0, ~near)
+        j_now = cost(now.at(w), now.at(uni)) if now is not None else None
+        # broadband shaping is for a disturbance, not for the sensor noise alone: the
+        # disturbance's part of the central loop's variance must be the larger, and its
+        # power at least a quarter of the noise's (a few bins of noise's own scatter are
+        # not a sea)
+        noise_part = nv * float(np.mean(np.abs(1.0 - g1u) ** 2))
+        if now is None and tones and line >= self.guards.narrowband_fraction:  # no solve
+            d = BroadbandDesign(0.0, (), self._qfixed, j_central, j_central, "tonal")
+        elif j_central - noise_part < 2.0 * noise_part or spec.total < 0.25 * nv:
+            d = BroadbandDesign(0.0, (), self._qfixed, j_central, j_central, "noise, no sea")
+        else:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # cvxpy's "may be inaccurate": checked below
+                d = shape_for_spectrum(
+                    g1, g2, h1, h2, self.plant.ts_s, w, phi, nv,
+                    fixed=self._qfixed, spec=self.broadband_spec,
+                )  # fmt: skip
+        j_new = cost(d.at(w), d.at(uni)) if d.coef else None
+        return {
+            "design": d, "epoch": epoch, "tones": bool(tones), "line": line, "j_notch": j_notch,
+            "j_now": j_now, "j_new": j_new, "j_central": j_central,
+        }  # fmt: skip
+
+    def _bb_collect(self) -> None:
+        fut = self._bb_future
+        if not fut.done():
+            return
+        self._bb_future = None
+        try:
+            got = fut.result()
+        except Exception as exc:  # a failed solve keeps the loop as it is
+            self._refuse(f"broadband shaping failed: {type(exc).__name__}")
+            return
+        self._bb_apply(got)
+
+    def _bb_apply(self, got: dict[str, Any]) -> None:
+        """Notches, the shaping in force, a new shaping, or the central loop: whichever the
+        spectrum predicts best, by a clear margin (``min_gain``) over the loop in force."""
+        if got["epoch"] != self._epoch:
+            return  # designed for a central loop that has since changed
+        st = self.status
+        k = self.broadband_spec.min_gain
+        d: BroadbandDesign = got["design"]
+        j_new, j_now, j_notch = got["j_new"], got["j_now"], got["j_notch"]
+        # the loop in force: the shaping, or else the notches on the tones (or the central)
+        j_in_force = j_now if (st.broadband and j_now is not None) else j_notch
+        # tones that hold (nearly) all the disturbance's power are the notches' work: an
+        # internal model rejects a line exactly and follows it as it moves, where a
+        # shaping designed on 17 minutes of spectrum only dents it
+        # (hysteresis: a shaping in force gives way only to a spectrum that is all line, or
+        # that the notches are predicted to do clearly better on; a sea with a strong tone
+        # in it sits near the threshold, and each switch cost it a degree, measured)
+        tonal = got["tones"] and got["line"] >= self.guards.narrowband_fraction
+        if st.broadband:
+            if got["tones"] and (got["line"] >= 0.99 or j_notch < k * j_in_force):
+                self._bb_remove()  # a tone's world now: the notches take over
+                return
+        elif tonal:
+            return
+        if j_new is None:
+            quiet = d.status in ("tonal", "noise, no sea") or d.status.startswith("no disturb")
+            if not st.broadband and not quiet:  # a failure worth saying (solver, infeasible)
+                self._refuse(f"broadband shaping: {d.status}")
+            return
+        if not j_new < (0.9 if st.broadband else k) * j_in_force:
+            return
+        newly = not st.broadband
+        if self._tones:  # the sea's peaks were notched: the shaping replaces them
+            self.fall_back()
+            self._tried = ()
+            self._trial = None
+        self._rst_do("set_broadband", d.pole, d.coef, d.fixed)
+        self._bb = d
+        st.broadband = True
+        st.broadband_designs += 1
+        st.redesigns += 1
+        jc = got["j_central"]
+        st.broadband_rms_ratio = math.sqrt(j_new / jc) if jc > 0 else None
+        st.fallback = False
+        if newly:  # on trial: judged once faded in and settled
+            g = self.guards
+            ts = self.plant.ts_s
+            start = self._clock + round((g.fade_s + 30.0) / ts)
+            self._bb_trial = (start, start + round(g.broadband_trial_s / ts), self._perf)
+            self._bb_sum, self._bb_n = 0.0, 0
+
+    def _bb_remove(self) -> None:
+        self._rst_do("set_broadband", 0.0, (), ())
+        self._bb = None
+        self._bb_trial = None
+        st = self.status
+        st.broadband = False
+        st.broadband_rms_ratio = None
+        st.fallback = not self._tones
 
     def _refuse(self, why: str) -> bool:
         st = self.status
@@ -706,9 +960,13 @@ class AdaptiveRS:
         self._staging = True
         try:
             self.estimator.update(w)
+            if self.spectrum is not None and isinstance(self.estimator, ToneTracker):
+                self.spectrum.push(self.estimator.last_p)
             if self.adapt:
                 self._harm(r, y)
                 self._robust_step()
+                if self.guards.broadband and self.fixed_w_rad is None:
+                    self._broadband_step(r - y)
         finally:
             self._staging = False
 
@@ -718,6 +976,19 @@ class AdaptiveRS:
         self.rst.reset(y0=y0, u0=u0)
         if isinstance(self.estimator, ToneTracker):  # its filters restart at this level
             self.estimator.set_model(self.plant.a, level=self._p_level())
+
+
+_EXECUTOR: Any = None
+
+
+def _executor() -> Any:
+    """One worker thread for the broadband solves of every controller in the process."""
+    global _EXECUTOR
+    if _EXECUTOR is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _EXECUTOR = ThreadPoolExecutor(max_workers=1, thread_name_prefix="broadband")
+    return _EXECUTOR
 
 
 def _padd(x: FloatArray, y: FloatArray) -> FloatArray:

@@ -102,6 +102,9 @@ class YoulaRST:
         self._u = _History(_HISTORY, u0)
         self._w = _History(16, 0.0)
         self._shape: _Laguerre | None = None
+        #: the broadband Youla parameter Qb (a sea's shaping), beside Q0; faded in and out
+        self._broad: _Laguerre | None = None
+        self._broad_retiring = False
         self._res: _Resonators | None = None
         self._retiring: list[_Resonators] = []
         #: the observer's longer past: a resonator installed mid-run is run over it, so
@@ -157,6 +160,8 @@ class YoulaRST:
         delta = self._w_level() - before
         if self._shape is not None:
             self._shape.shift(delta)
+        if self._broad is not None:
+            self._broad.shift(delta)
         if self._res is not None:
             self._res.shift(delta)
         for bank in self._retiring:
@@ -193,6 +198,36 @@ class YoulaRST:
             self._shape.take_state(old)  # a re-linearisation: the filter's state carries on
         elif self._shape is not None:
             self._shape.shift(self._w_level())
+
+    def set_broadband(self, pole: float, coef: tuple[float, ...], fixed: tuple[float, ...]) -> None:
+        """The broadband Youla parameter ``Qb = fixed * sum_i coef_i L_i`` beside Q0 (a
+        sea's shaping, :mod:`controller.broadband`); ``coef = ()`` removes it. Changes are
+        faded over ``fade_samples``: a new bank starts in the state it would have had (run
+        over the observer's past) with zero weights, and its weights move to ``coef``."""
+        n = self.fade_samples
+        old = self._broad
+        if not coef:
+            if old is not None and not self._broad_retiring:
+                old.fade_to(tuple(0.0 for _ in old.coef), n)
+                self._broad_retiring = True
+            return
+        cand = _Laguerre(pole, tuple(0.0 for _ in coef), fixed)
+        if old is not None and old.same_basis(cand):
+            old.fade_to(tuple(coef), n)
+            self._broad_retiring = False
+            return
+        past = list(self._w_long)[:-1]  # up to t-1: the present sample is peeked next
+        cand.replay(past[-2048:])
+        cand.fade_to(tuple(coef), n)
+        self._broad, self._broad_retiring = cand, False
+
+    @property
+    def broadband(self) -> tuple[float, tuple[float, ...], tuple[float, ...]] | None:
+        """(pole, coefficients, fixed) of Qb now in force (or faded to), or None."""
+        b = self._broad
+        if b is None or self._broad_retiring:
+            return None
+        return b._a, b.coef, b._fixed
 
     def _w_level(self) -> float:
         """The observer's present level (the mean of its history: noise averages out)."""
@@ -248,6 +283,9 @@ class YoulaRST:
         if self._shape is not None:
             self._shape.clear()
             self._shape.shift(w0)
+        if self._broad is not None:
+            self._broad.clear()
+            self._broad.shift(w0)
         if self._res is not None:
             self._res.clear()
             self._res.shift(w0)
@@ -272,6 +310,8 @@ class YoulaRST:
         qv = self._xi.dot(self._bq)
         self._qv = qv
         q0 = self._shape.peek(self._w) if self._shape is not None else 0.0
+        if self._broad is not None:
+            q0 += self._broad.peek(self._w)
         if self._res is not None:
             q0 += self._res.peek(self._w)
         for bank in self._retiring:
@@ -294,6 +334,10 @@ class YoulaRST:
         self._u.push(u_applied)
         if self._shape is not None:
             self._shape.advance()
+        if self._broad is not None:
+            self._broad.advance()
+            if self._broad_retiring and not self._broad.fading:
+                self._broad, self._broad_retiring = None, False
         if self._res is not None:
             self._res.advance()
         if self._retiring:
@@ -324,7 +368,7 @@ class _Laguerre:
     the pitch is ``B(1) / P0(1)``, some 10^4 rad/m at Ts = 0.1 s.
     """
 
-    __slots__ = ("_a", "_c0", "_coef", "_fixed", "_hist", "_new")
+    __slots__ = ("_a", "_c0", "_coef", "_fixed", "_from", "_hist", "_k", "_n", "_new")
 
     def __init__(self, pole: float, coef: tuple[float, ...], fixed: tuple[float, ...]) -> None:
         if not 0.0 <= pole < 1.0:
@@ -333,7 +377,47 @@ class _Laguerre:
             raise ValueError("shaping Q0 needs 1-12 Laguerre terms and a fixed part of 1-8")
         self._a, self._c0 = pole, math.sqrt(1.0 - pole * pole)
         self._coef, self._fixed = coef, fixed
+        self._from, self._k, self._n = coef, 0, 0  # a coefficient fade (none)
         self.clear()
+
+    @property
+    def coef(self) -> tuple[float, ...]:
+        """The coefficients faded towards (those in force once a fade has run)."""
+        return self._coef
+
+    @property
+    def fading(self) -> bool:
+        return self._k < self._n
+
+    def fade_to(self, coef: tuple[float, ...], samples: int) -> None:
+        """Move the weights linearly to ``coef`` over ``samples`` (the states, which depend
+        on w only, carry on): a redesign in the same basis is bumpless."""
+        if len(coef) != len(self._coef):
+            raise ValueError("a fade keeps the basis: as many coefficients")
+        self._from, self._coef = self._weights(), tuple(coef)
+        self._k, self._n = 0, max(1, int(samples))
+
+    def _weights(self) -> tuple[float, ...]:
+        if self._k >= self._n:
+            return self._coef
+        f = self._k / self._n
+        return tuple(a + f * (b - a) for a, b in zip(self._from, self._coef, strict=True))
+
+    def replay(self, past: list[float]) -> None:
+        """Run the ladder over ``past`` (oldest first), from rest at its first value: the
+        state it would have had, had it always run."""
+        if not past:
+            return
+        self.clear()
+        self.shift(past[0])
+        a, c0 = self._a, self._c0
+        for x in past:
+            g = self._hist[0]
+            new = [a * g[0] + c0 * x]
+            for i in range(1, len(g)):
+                new.append(a * g[i] + g[i - 1] - a * new[i - 1])
+            self._hist.appendleft(new)
+        self._new = self._hist[0]
 
     def clear(self) -> None:
         zero = [0.0] * len(self._coef)
@@ -373,10 +457,12 @@ class _Laguerre:
             gj = self._hist[j - 1]
             for i in range(len(acc)):
                 acc[i] += fx[j] * gj[i]
-        return sum(map(operator.mul, self._coef, acc))
+        return sum(map(operator.mul, self._coef if self._k >= self._n else self._weights(), acc))
 
     def advance(self) -> None:
         self._hist.appendleft(self._new)
+        if self._k < self._n:
+            self._k += 1
 
 
 class _Resonators:

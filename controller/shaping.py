@@ -44,6 +44,7 @@ Wahlberg, B. (1991). System identification using Laguerre models. IEEE TAC 36(5)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -275,3 +276,173 @@ def _solve(
     if prob.status not in ("optimal", "optimal_inaccurate") or x.value is None:
         return f"shaping {prob.status}"
     return tuple(float(v) for v in np.asarray(x.value, dtype=float) / scale)
+
+
+# --- broadband: shaping for a measured disturbance spectrum -------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class BroadbandSpec:
+    """The broadband (sea) shaping: a second Youla parameter ``Qb`` on top of the central
+    design, chosen for the disturbance spectrum the loop measures.
+
+    ms, tau_samples : the bounds every installed design keeps (max |Syp| under 6 dB, one
+        sample of extra delay by the small-gain bound), with a little room.
+    laguerre_rate_rad_s, order : the basis of Qb (ten terms: six could not follow a 20 s
+        sea's peak at Ts = 1 s, measured: 0.89 deg against 0.66 with ten).
+    min_gain : Qb is installed only when the predicted output variance falls below this
+        fraction of the present loop's (on the same measured spectrum).
+    """
+
+    ms: float = 1.95
+    tau_samples: float = 1.05
+    laguerre_rate_rad_s: float = 1.0
+    order: int = 10
+    sup_factor: float = 10.0
+    sup_from_hz: float = 0.15
+    min_gain: float = 0.7
+    grid: int = 500
+
+    def __post_init__(self) -> None:
+        if not 1.0 < self.ms < 2.0:
+            raise ValueError("broadband.ms must lie in (1, 2): max |Syp| under 6 dB")
+        if not 1.0 <= self.tau_samples <= 10.0:
+            raise ValueError("broadband.tau_samples must lie in [1, 10]")
+        if not self.laguerre_rate_rad_s > 0 or not 1 <= self.order <= 12:
+            raise ValueError("broadband needs laguerre_rate_rad_s > 0 and 1 <= order <= 12")
+        if not 0.0 < self.min_gain < 1.0 or self.grid < 50 or not self.sup_factor > 0:
+            raise ValueError("broadband needs 0 < min_gain < 1, grid >= 50, sup_factor > 0")
+
+
+@dataclass(frozen=True, slots=True)
+class BroadbandDesign:
+    """``Qb = fixed * sum_i coef_i L_i`` (pole ``pole``) and what it is predicted to do:
+    ``j_before`` / ``j_after``, the output variance (rad^2) on the measured spectrum with
+    the present loop and with Qb added. ``coef = ()``: none (``status`` says why)."""
+
+    pole: float
+    coef: tuple[float, ...]
+    fixed: tuple[float, ...]
+    j_before: float
+    j_after: float
+    status: str
+
+    def at(self, w: FloatArray) -> np.ndarray:
+        w = np.asarray(w, dtype=float)
+        if not self.coef:
+            return np.zeros(w.shape, dtype=complex)
+        return evaluate(self.fixed, w) * (laguerre_at(self.pole, len(self.coef), w) @ self.coef)
+
+
+def shape_for_spectrum(
+    g1: Any,
+    g2: Any,
+    h1: Any,
+    h2: Any,
+    ts_s: float,
+    w_d: FloatArray,
+    phi_d: FloatArray,
+    noise_var: float,
+    *,
+    fixed: tuple[float, ...],
+    spec: BroadbandSpec | None = None,
+) -> BroadbandDesign:
+    """The Qb that minimises the predicted output variance
+    ``sum_k phi_k |Syp(w_k)|^2 + noise_var mean_w |Typ(w)|^2`` (the disturbance's
+    power ``phi_k`` at ``w_k`` rad/sample, white sensor noise of variance ``noise_var``
+    reaching the pitch through ``Typ = 1 - Syp``), subject to ``|Syp| <= ms``, the
+    small-gain delay bound and ``|Sup| <= sup_factor |Sup|`` of the present loop above
+    ``sup_from_hz``; checked on a grid eight times finer, as :func:`shape`.
+
+    ``g1(w)``, ``g2(w)``: the present loop's ``Syp = g1 - g2 Qb``; ``h1, h2``: its
+    ``Sup = h1 + h2 Qb``. Never raises: a failure returns no design and says why.
+    """
+    sp = spec or BroadbandSpec()
+    pole = math.exp(-sp.laguerre_rate_rad_s * ts_s)
+    w_d = np.asarray(w_d, dtype=float)
+    phi_d = np.asarray(phi_d, dtype=float)
+    ok = (w_d > 0) & (w_d < math.pi) & np.isfinite(phi_d) & (phi_d > 0)
+    w_d, phi_d = w_d[ok], phi_d[ok]
+    noise_var = float(noise_var) if math.isfinite(noise_var) and noise_var > 0 else 0.0
+    uniform = np.linspace(math.pi / sp.grid, math.pi, sp.grid)
+    g1u = g1(uniform)
+
+    def predicted(syp_d: np.ndarray, syp_u: np.ndarray) -> float:
+        return float(
+            np.sum(phi_d * np.abs(syp_d) ** 2) + noise_var * np.mean(np.abs(1 - syp_u) ** 2)
+        )
+
+    j0 = predicted(g1(w_d), g1u) if w_d.size else 0.0
+    none = BroadbandDesign(pole, (), fixed, j0, j0, "")
+    if not w_d.size:
+        return dataclasses.replace(none, status="no disturbance above the noise")
+    try:
+        import cvxpy as cp
+    except ImportError:  # pragma: no cover - a core dependency
+        return dataclasses.replace(none, status="cvxpy is not installed")
+    grid = np.unique(np.concatenate([log_grid(sp.grid), uniform]))
+    fine = log_grid(8 * sp.grid)
+    lim_from = 2.0 * math.pi * sp.sup_from_hz * ts_s
+    bf = evaluate(fixed, fine)[:, None] * laguerre_at(pole, sp.order, fine)
+    g1f, g2f, h1f, h2f = g1(fine), g2(fine), h1(fine), h2(fine)
+    bd = evaluate(fixed, w_d)[:, None] * laguerre_at(pole, sp.order, w_d)
+    bu = evaluate(fixed, uniform)[:, None] * laguerre_at(pole, sp.order, uniform)
+    md, mu = -g2(w_d)[:, None] * bd, -g2(uniform)[:, None] * bu
+    scale = np.linalg.norm(np.vstack([md, mu]), axis=0)
+    if not np.all(np.isfinite(scale)) or np.any(scale == 0):
+        return dataclasses.replace(none, status="the Youla basis is degenerate for this plant")
+    why = ""
+    for _ in range(4):
+        b = evaluate(fixed, grid)[:, None] * laguerre_at(pole, sp.order, grid)
+        m = -g2(grid)[:, None] * b / scale
+        x = cp.Variable(sp.order)
+        g1g = g1(grid)
+        s_re, s_im = np.real(g1g) + np.real(m) @ x, np.imag(g1g) + np.imag(m) @ x
+        mag_s = cp.norm(cp.vstack([s_re, s_im]), 2, axis=0)
+        mag_t = cp.norm(cp.vstack([1.0 - s_re, -s_im]), 2, axis=0)
+        d_re = np.real(g1(w_d)) + np.real(md / scale) @ x
+        d_im = np.imag(g1(w_d)) + np.imag(md / scale) @ x
+        u_re = 1.0 - (np.real(g1u) + np.real(mu / scale) @ x)
+        u_im = -(np.imag(g1u) + np.imag(mu / scale) @ x)
+        sw = np.sqrt(phi_d / j0)
+        objective = cp.sum_squares(cp.hstack([cp.multiply(sw, d_re), cp.multiply(sw, d_im)]))
+        if noise_var > 0:
+            k = math.sqrt(noise_var / j0 / uniform.size)
+            objective = objective + cp.sum_squares(cp.hstack([k * u_re, k * u_im]))
+        cons = [
+            mag_s <= 0.995 * sp.ms,
+            cp.multiply(small_gain_delay(grid, sp.tau_samples), mag_t) <= 0.995,
+        ]
+        lim = grid > lim_from
+        if lim.any():
+            h1g = h1(grid[lim])
+            hm = h2(grid[lim])[:, None] * b[lim] / scale
+            cons.append(
+                cp.norm(
+                    cp.vstack([np.real(h1g) + np.real(hm) @ x, np.imag(h1g) + np.imag(hm) @ x]),
+                    2,
+                    axis=0,
+                )
+                <= 0.995 * sp.sup_factor * np.abs(h1g)
+            )
+        prob = cp.Problem(cp.Minimize(objective), cons)
+        try:
+            prob.solve(solver="CLARABEL")
+        except Exception as exc:  # a solver failure keeps the present loop
+            return dataclasses.replace(none, status=f"solver failed: {type(exc).__name__}")
+        if prob.status not in ("optimal", "optimal_inaccurate") or x.value is None:
+            return dataclasses.replace(none, status=f"broadband shaping {prob.status}")
+        coef = np.asarray(x.value, dtype=float) / scale
+        qf = bf @ coef
+        syp = g1f - g2f * qf
+        bad = violations(syp, fine, ms=sp.ms, tau_samples=sp.tau_samples)
+        sup = (fine > lim_from) & (np.abs(h1f + h2f * qf) > 1.01 * sp.sup_factor * np.abs(h1f))
+        bad = np.concatenate([bad, fine[sup][:40]])
+        if bad.size == 0:
+            cand = BroadbandDesign(pole, tuple(float(v) for v in coef), fixed, j0, 0.0, "optimal")
+            qd, qu = cand.at(w_d), cand.at(uniform)
+            j1 = predicted(g1(w_d) - g2(w_d) * qd, g1u - g2(uniform) * qu)
+            return dataclasses.replace(cand, j_after=j1)
+        grid = np.unique(np.concatenate([grid, bad]))
+        why = "the broadband design fails its check on the fine grid"
+    return dataclasses.replace(none, status=why)

@@ -212,6 +212,7 @@ class ToneTracker:
         if abs(self._a[0] - 1.0) > 1e-12:
             raise ValueError("A must be monic")
         self._ph: list[float] = [0.0] * (len(self._a) - 1)
+        self.last_p = 0.0
         self._prime = True
         self._level = 0.0 if level is None else float(level)
 
@@ -243,6 +244,7 @@ class ToneTracker:
         # the tone stands out; w itself carries the noise through A's high-pass shape
         ph = self._ph
         x = w - sum(map(operator.mul, a[1:], ph))
+        self.last_p = x  # the output disturbance (plus the sensor noise): the spectrum's input
         if ph:
             ph.pop()
             ph.insert(0, x)

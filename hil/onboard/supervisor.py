@@ -78,6 +78,9 @@ class Supervisor:
     _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
     design_errors: dict[Mode, str] = field(default_factory=dict)
     _learner: ScheduledRS | None = None  # a controller whose learning waits for after_command
+    #: the adaptive RS solves its broadband (sea) shaping in a worker thread, applied when
+    #: done (0.1-0.3 s of convex solve must not hold a sample)
+    background_design: bool = True
 
     def __post_init__(self) -> None:
         x0 = self.setup.x0()
@@ -98,9 +101,14 @@ class Supervisor:
         self.design_errors: dict[Mode, str] = {}
         for mode, make in makers.items():
             try:
-                self._controllers[mode] = make()
+                self._controllers[mode] = self._prepared(make())
             except DesignError as exc:
                 self.design_errors[mode] = str(exc)
+
+    def _prepared(self, ctrl: ScheduledRS | PID) -> ScheduledRS | PID:
+        if isinstance(ctrl, ScheduledRS):
+            ctrl.ctrl.design_in_background = self.background_design
+        return ctrl
 
     # --- the operator's side
     def report(self, t_s: float, severity: str, text: str) -> None:
@@ -286,7 +294,7 @@ class Supervisor:
                 y0=self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0,
                 u0=self.last_command_m,
             )
-            self._controllers[mode] = ctrl
+            self._controllers[mode] = self._prepared(ctrl)
             self.design_errors.pop(mode, None)
 
     def poles_z(self) -> list[complex]:

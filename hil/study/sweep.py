@@ -471,7 +471,8 @@ class _Margins:
     def step(self, r: float, y: float) -> float:
         u = self.ctrl.step(r, y)
         red = self.ctrl.status.redesigns
-        if red != self.seen and self.k % self.every == 0:  # a new design since the last look
+        staged = bool(getattr(self.ctrl.ctrl, "_staged", None))  # not in force until next
+        if red != self.seen and self.k % self.every == 0 and not staged:  # a new design
             self.seen = red
             self.check()
         self.k += 1
