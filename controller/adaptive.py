@@ -228,6 +228,8 @@ class AdaptiveRS:
         #: the real-time loop's setting; offline (the sweep) it is solved in line
         self.design_in_background = False
         self._bb_future: Any = None
+        est = self.estimator
+        self._min_tone = est.cfg.min_amplitude if isinstance(est, ToneTracker) else 0.0
         self._set_central(plant)
         self.fixed_w_rad = fixed_w_rad
         self.adapt = fixed_w_rad is None
@@ -785,11 +787,16 @@ class AdaptiveRS:
         # broadband shaping is for a disturbance, not for the sensor noise alone: the
         # disturbance's part of the central loop's variance must be the larger, and its
         # power at least a quarter of the noise's (a few bins of noise's own scatter are
-        # not a sea)
+        # not a sea) and that of a tone the tracker would report (without a disturbance, a
+        # reference step's rounding was shaped for)
         noise_part = nv * float(np.mean(np.abs(1.0 - g1u) ** 2))
         if now is None and tones and line >= self.guards.narrowband_fraction:  # no solve
             d = BroadbandDesign(0.0, (), self._qfixed, j_central, j_central, "tonal")
-        elif j_central - noise_part < 2.0 * noise_part or spec.total < 0.25 * nv:
+        elif (
+            j_central - noise_part < 2.0 * noise_part
+            or spec.total < 0.25 * nv
+            or spec.total < 0.5 * self._min_tone**2  # nothing to speak of
+        ):
             d = BroadbandDesign(0.0, (), self._qfixed, j_central, j_central, "noise, no sea")
         else:
             with warnings.catch_warnings():

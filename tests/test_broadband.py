@@ -206,10 +206,11 @@ def test_a_pure_tone_stays_with_the_notches() -> None:
     assert out["es_deg"] < 0.02
 
 
-@pytest.mark.parametrize(("ts_s", "noise_deg"), [(1.0, 0.2), (0.1, 0.05)])
+@pytest.mark.parametrize(("ts_s", "noise_deg"), [(1.0, 0.2), (0.1, 0.05), (0.1, 0.0), (1.0, 0.0)])
 def test_sensor_noise_alone_gets_no_shaping(ts_s: float, noise_deg: float) -> None:
     """Before and after the reference step: the new trim's slow transient in the observer
-    (p is measured again from the step on) was once shaped for, at Ts = 0.1 s."""
+    (p is measured again from the step on) was once shaped for, at Ts = 0.1 s; and with
+    neither noise nor disturbance, the step's rounding was."""
     _, a = _run({"ts_s": ts_s, "duration_s": 4000.0, "noise_deg": noise_deg})
     assert a.status.broadband_designs == 0 and not a.status.broadband
 

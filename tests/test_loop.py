@@ -505,3 +505,33 @@ def test_the_setpoint_goes_out_before_the_controller_learns() -> None:
         assert sched.status.installed_tones  # and it still learns: the tone went in
     finally:
         rig.close()
+
+
+def test_onboard_the_sea_shaping_is_solved_off_the_loop_and_lands() -> None:
+    """The onboard loop (lockstep, Ts = 1 s) on a 20 s sea in ADAPTIVE_RS: the broadband
+    design is solved in the worker thread (Supervisor.background_design) and installed by
+    a later learn; no tick is missed and nothing raises."""
+    import numpy as np
+
+    from hil.study.scenarios import WaveSpectrum
+
+    rig = Rig(period_s=1.0)
+    sea = WaveSpectrum(peak_period_s=20.0, hs_deg=2.0)
+    rig.core.disturbance = lambda t: float(sea.at(np.array([t]))[0])
+    try:
+        rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
+        ctrl = rig.loop.sup._controllers[Mode.ADAPTIVE_RS].ctrl  # type: ignore[union-attr]
+        # lockstep outruns the solve (a few hundred ticks a second of wall time against
+        # 0.2-0.5 s of solve): the design lands some ticks after its decision, at most
+        # one decision period (120 ticks) later when the machine is idle
+        rig.loop.run(ticks=560)
+        for _ in range(60):
+            if ctrl.status.broadband:
+                break
+            rig.loop.run(ticks=25)
+        assert rig.loop.sup.mode == Mode.ADAPTIVE_RS
+        assert ctrl.design_in_background
+        assert ctrl.status.broadband and ctrl.status.broadband_designs >= 1
+        assert rig.loop.stats.tick_errors == 0 and rig.loop.stats.missed_ticks == 0
+    finally:
+        rig.close()
