@@ -140,6 +140,7 @@ class AdaptiveStatus:
     broadband: bool = False
     broadband_rms_ratio: float | None = None
     broadband_designs: int = 0
+    broadband_solves: int = 0  # convex solves run (installed or not)
     refusals: int = 0
     last_refusal: str = ""
     fallback: bool = True
@@ -799,6 +800,7 @@ class AdaptiveRS:
         ):
             d = BroadbandDesign(0.0, (), self._qfixed, j_central, j_central, "noise, no sea")
         else:
+            self.status.broadband_solves += 1  # (only the worker, or the loop, writes it)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # cvxpy's "may be inaccurate": checked below
                 d = shape_for_spectrum(

@@ -225,25 +225,37 @@ def test_a_shaping_that_does_not_help_is_taken_out_and_barred() -> None:
     assert "broadband" in a.status.last_refusal or a.status.harm_trips >= 1
 
 
-def test_in_the_background_the_solve_lands_later_and_the_same_way() -> None:
-    # (the solve takes ~0.2 s of wall time, some hundreds of simulated samples: a design
-    # that lands after the reference step at half time is void, so the run is long)
-    spec = {"ts_s": 1.0, "duration_s": 2400.0, "sea": {"peak_period_s": 20.0, "hs_deg": 2.0}}
-    orig = make_rs
+def test_in_the_background_the_solve_lands_at_the_first_learn_after_it_is_done() -> None:
+    """design_in_background: the learn that decides submits the solve and changes nothing;
+    the first learn after the solve has finished installs it (driven here sample by sample
+    on the linear model, the test waiting for the worker: no race with the clock)."""
+    import scipy.signal
 
-    import hil.study.sweep as sw
-
-    def bg(setup, **kw):  # type: ignore[no-untyped-def]
-        c = orig(setup, **kw)
-        c.ctrl.design_in_background = True
-        return c
-
-    sw.make_rs = bg
-    try:
-        _, a = _run(spec)
-    finally:
-        sw.make_rs = orig
-    assert a.design_in_background and a.status.broadband_designs >= 1
+    setup = LoopSetup(GliderParams(), 1.0, THETA0)
+    plant = setup.plant()
+    sched = make_rs(setup, freq_hz=None, adaptive=True)
+    a = sched.ctrl
+    a.design_in_background = True
+    sea = WaveSpectrum(peak_period_s=20.0, hs_deg=2.0)
+    dist = sea.at(np.arange(900.0))
+    nb = np.concatenate([np.zeros(plant.d), plant.b])[1:]
+    zi = np.zeros(max(plant.a.size, nb.size) - 1)
+    x0 = setup.x0()
+    u = x0[2]
+    submitted_at = landed_at = None
+    for k in range(900):
+        yk, zi = scipy.signal.lfilter(nb, plant.a, [u - x0[2]], zi=zi)
+        u = sched.act(THETA0, x0[0] + float(yk[0]) + float(dist[k]))
+        sched.learn()
+        fut = a._bb_future
+        if fut is not None and submitted_at is None:
+            submitted_at = k
+            assert not a.status.broadband  # nothing changes in the deciding sample
+            fut.result(timeout=30)  # the worker's solve, whatever the machine's load
+        if a.status.broadband and landed_at is None:
+            landed_at = k
+    assert submitted_at is not None and landed_at == submitted_at + 1
+    assert a.status.broadband_solves >= 1 and a.status.broadband_designs >= 1
 
 
 def test_guards_switch_it_off() -> None:

@@ -262,8 +262,15 @@ def bench_can(
     return out
 
 
-def _loop_run(rate_hz: float, seconds: float) -> dict[str, Any]:
-    """The onboard loop in real time against the board simulator (a thread, virtual bus)."""
+def _loop_run(
+    rate_hz: float, seconds: float, *, sea_solve_every_s: float | None = None
+) -> dict[str, Any]:
+    """The onboard loop in real time against the board simulator (a thread, virtual bus).
+
+    ``sea_solve_every_s``: the board adds a 12 s sea, and the adaptive controller's spectrum
+    monitor is shortened (64 s, 32 s segments) so that its broadband shaping is solved in
+    the worker thread every ``sea_solve_every_s`` while the loop runs: the solve's share of
+    the interpreter against the loop's deadlines."""
     import dataclasses
     import threading
 
@@ -285,11 +292,25 @@ def _loop_run(rate_hz: float, seconds: float) -> dict[str, Any]:
     bb = can.Bus(interface="virtual", channel=ch)
     cb = can.Bus(interface="virtual", channel=ch)
     core = BoardCore(cfg.glider, BoardConfig(period_s=period, watchdog_s=max(0.5, 3 * period)))
+    if sea_solve_every_s is not None:
+        from hil.study.scenarios import WaveSpectrum
+
+        sea = WaveSpectrum(peak_period_s=12.0, hs_deg=2.0)
+        core.disturbance = lambda t: float(sea.at(np.array([t]))[0])
     node = BoardNode(bb, core, clock="realtime")
     stop = threading.Event()
     board = threading.Thread(target=lambda: node.run(duration_s=1e9, stop=stop.is_set), daemon=True)
     loop = build_loop(cfg, cb, mav_url="udpout:127.0.0.1:9")  # discard port on loopback
     loop.sup.auto_mode = Mode.ADAPTIVE_RS
+    ctrl = None
+    if sea_solve_every_s is not None:
+        from controller.broadband import SpectrumMonitor
+
+        ctrl = loop.sup._controllers[Mode.ADAPTIVE_RS].ctrl  # type: ignore[union-attr]
+        ctrl.spectrum = SpectrumMonitor(period, window_s=64.0, segment_s=32.0)
+        ctrl.guards = dataclasses.replace(
+            ctrl.guards, broadband_min_s=40.0, broadband_every_s=sea_solve_every_s
+        )
     rt = try_realtime(10)
     board.start()
     try:
@@ -318,20 +339,31 @@ def _loop_run(rate_hz: float, seconds: float) -> dict[str, Any]:
         "overruns": stats.overruns,
         "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
         "realtime": rt,
+        "sea": sea_solve_every_s is not None,
+        "broadband_solves": ctrl.status.broadband_solves if ctrl is not None else 0,
+        "background_design": bool(ctrl.design_in_background) if ctrl is not None else None,
     }
 
 
 def bench_loop(
-    *, seconds: float = 60.0, rates: tuple[float, ...] = (10.0, 100.0), phase: Phase = _quiet
+    *,
+    seconds: float = 60.0,
+    rates: tuple[float, ...] = (10.0, 100.0),
+    sea: bool = True,
+    phase: Phase = _quiet,
 ) -> list[dict[str, Any]]:
     """Wake-up lateness (sample sent -> loop awake), missed deadlines and the latency from a
-    pitch frame's arrival to the answering setpoint's transmission, per loop rate."""
+    pitch frame's arrival to the answering setpoint's transmission, per loop rate; and
+    (``sea``) at 10 Hz while the broadband shaping is solved in the worker thread."""
     if seconds < 1.0:
         raise ValueError("the loop bench needs at least 1 s a rate")
     rows = []
     for r in rates:
         phase(f"the loop at {r:g} Hz for {seconds:g} s of real time")
         rows.append(_loop_run(r, seconds))
+    if sea:
+        phase(f"the loop at 10 Hz on a sea, a broadband solve every 5 s, {seconds:g} s")
+        rows.append(_loop_run(10.0, seconds, sea_solve_every_s=5.0))
     return rows
 
 
@@ -391,7 +423,8 @@ def main(args: argparse.Namespace) -> int:
         for r in rows:
             la, lt = r["lateness_us"], r["latency_us"]
             tab.add_row(
-                f"{r['rate_hz']:g} Hz",
+                f"{r['rate_hz']:g} Hz"
+                + (f", sea ({r['broadband_solves']} solves)" if r.get("sea") else ""),
                 f"{la['median']:.0f} / {la['p99']:.0f} / {la['max']:.0f}",
                 str(r["missed_deadlines"]),
                 f"{lt['median']:.0f} / {lt['p99']:.0f}",
