@@ -144,8 +144,11 @@ class Recorder:
             raise ValueError(f"block_s must be in [0, 60] s, got {block_s!r}")
         #: How long a put may wait for room (0: never; the real-time loop's setting).
         self.block_s = float(block_s)
-        # set when a bounded wait ran out (the writer is stuck): puts stop waiting
-        # until the queue has drained to half, so a stuck disk costs the loop one wait
+        # set when a bounded wait ran out (the writer is stuck): puts stop waiting until
+        # the writer has logged a batch again, so a stuck disk costs the loop one wait (a
+        # writer that is only slow, a flush, resumes the waiting at its next batch; cleared
+        # at half-empty instead, a slow writer kept the queue near full and the soak
+        # dropped two events in three, measured)
         self._stalled = False
         self.batching = _batching(sink)
         self.rec = rr.RecordingStream("petrel_hil", batcher_config=self.batching)
@@ -233,8 +236,6 @@ class Recorder:
     def put(self, *item: Any) -> None:
         try:
             self.q.put_nowait(item)
-            if self._stalled and self.q.qsize() <= self.q.maxsize // 2:
-                self._stalled = False  # the writer is back: waiting is worth it again
             return
         except queue.Full:
             pass
@@ -359,6 +360,7 @@ class Recorder:
         try:
             for it in batch:
                 self._log_one(it)
+            self._stalled = False  # the writer is back: waiting is worth it again
             self._flush_on_loop_time(batch[-1][1])
             self._maybe_rotate()
         except Exception as exc:

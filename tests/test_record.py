@@ -159,8 +159,8 @@ def test_on_simulated_time_a_full_queue_waits_and_loses_nothing(tmp_path: Path) 
 
 def test_a_stuck_writer_costs_the_loop_one_bounded_wait(tmp_path: Path) -> None:
     """When the writer is stuck (a disk that blocks), the first put that finds the queue
-    full waits ``block_s`` and gives up; later puts drop at once until the queue has drained
-    to half, then waiting resumes."""
+    full waits ``block_s`` and gives up; later puts drop at once until the writer has logged
+    a batch again, then waiting resumes."""
     import threading
 
     gate = threading.Event()
