@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -38,6 +39,7 @@ class FakeSystemd:
         self.sock.bind(self.path)
         self.sock.settimeout(0.05)
         self.got: list[tuple[float, str]] = []
+        self._arrived = threading.Condition()
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._recv, daemon=True)
         self._t.start()
@@ -50,7 +52,14 @@ class FakeSystemd:
                 continue
             except OSError:
                 return
-            self.got.append((time.monotonic(), data.decode()))
+            with self._arrived:
+                self.got.append((time.monotonic(), data.decode()))
+                self._arrived.notify_all()
+
+    def wait_for(self, what: Callable[[], bool], timeout_s: float) -> bool:
+        """Until ``what()`` holds for the datagrams received (woken by each arrival)."""
+        with self._arrived:
+            return self._arrived.wait_for(what, timeout=timeout_s)
 
     def pings(self, since: float = 0.0, until: float = float("inf")) -> list[float]:
         return [t for t, m in self.got if "WATCHDOG=1" in m.split("\n") and since <= t < until]
@@ -74,9 +83,7 @@ def test_notifier_speaks_the_sd_notify_protocol(tmp_path: Path) -> None:
         for t in (0.0, 0.05, 0.12, 0.13, 0.25, 0.4):  # at most one ping per 0.1 s
             n.watchdog(now_s=100.0 + t)
         n.stopping()
-        deadline = time.monotonic() + 2.0
-        while len(sd.got) < 6 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        sd.wait_for(lambda: len(sd.got) >= 6, 2.0)
         msgs = [m for _, m in sd.got]
         assert msgs[0] == "READY=1\nSTATUS=starting"
         assert msgs.count("WATCHDOG=1") == 4  # t = 0, 0.12, 0.25, 0.4
@@ -122,12 +129,12 @@ def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> Non
     runner = threading.Thread(target=loop.run, kwargs={"duration_s": 1e9}, name="control-loop")
     try:
         runner.start()
-        time.sleep(0.6)  # wall time is what the watchdog measures
+        sd.wait_for(lambda: len(sd.pings()) >= 6, 10.0)  # the loop runs and feeds it
         stall.set()
-        time.sleep(1.0)
+        time.sleep(1.0)  # the stall itself: wall time is what the watchdog measures
         ground_alive.append(loop._ground_thread is not None and loop._ground_thread.is_alive())
         release.set()
-        time.sleep(0.6)
+        sd.wait_for(lambda: len(stalled_at) == 2 and len(sd.pings(since=stalled_at[1])) >= 6, 10.0)
     finally:
         release.set()
         loop.stop_requested = True
@@ -174,13 +181,13 @@ def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) ->
         while not sd.has("READY=1") and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
         assert sd.has("READY=1"), proc.communicate(timeout=10)[0] if proc.poll() else "no READY"
-        time.sleep(1.0)
+        sd.wait_for(lambda: len(sd.pings()) >= 6, 10.0)
         proc.send_signal(signal.SIGSTOP)
         t_stop = time.monotonic()
         time.sleep(1.0)
         t_cont = time.monotonic()
         proc.send_signal(signal.SIGCONT)
-        time.sleep(1.0)
+        sd.wait_for(lambda: len(sd.pings(since=t_cont)) >= 6, 10.0)
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=30)
     finally:
