@@ -778,10 +778,8 @@ class AdaptiveRS:
             dist = float(np.sum(phi * sw)) if mask is None else float(np.sum(phi[mask] * sw[mask]))
             return dist + nv * float(np.mean(np.abs(1.0 - (g1u - g2u * q_u)) ** 2))
 
-        near = np.zeros(w.shape, dtype=bool)
-        for wt in tones:
-            near |= np.abs(w - wt) <= width
-        line = float(np.sum(phi[near]) / spec.total) if spec.total > 0 else 0.0
+        near = spec.near(tones, width)
+        line = spec.fraction_near(tones, width)
         j_central = cost(0.0, 0.0)
         j_notch = cost(0.0, 0.0, ~near)
         j_now = cost(now.at(w), now.at(uni)) if now is not None else None

@@ -37,14 +37,18 @@ class MeasuredSpectrum:
     noise_var: float
     total: float
 
+    def near(self, ws: list[float], width_rad: float) -> np.ndarray:
+        """The bins within ``width_rad`` of any of ``ws`` (a mask)."""
+        mask = np.zeros(self.w_rad.shape, dtype=bool)
+        for w in ws:
+            mask |= np.abs(self.w_rad - w) <= width_rad
+        return mask
+
     def fraction_near(self, ws: list[float], width_rad: float) -> float:
         """The share of the disturbance's power within ``width_rad`` of any of ``ws``."""
         if self.total <= 0 or not ws:
             return 0.0
-        near = np.zeros(self.w_rad.shape, dtype=bool)
-        for w in ws:
-            near |= np.abs(self.w_rad - w) <= width_rad
-        return float(np.sum(self.phi[near]) / self.total)
+        return float(np.sum(self.phi[self.near(ws, width_rad)]) / self.total)
 
 
 class SpectrumMonitor:
