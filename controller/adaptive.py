@@ -224,6 +224,7 @@ class AdaptiveRS:
         self._bb_trial: tuple[int, int, float] | None = None
         self._bb_sum, self._bb_n = 0.0, 0
         self._bb_ban_until = 0
+        self._jumps = 0  # the tracker's count of tones replaced at once, last seen
         self._epoch = 0  # the central design's generation: a design for an older one is void
         #: solve the broadband shaping (0.1-0.3 s) in a worker thread, applied when done:
         #: the real-time loop's setting; offline (the sweep) it is solved in line
@@ -966,9 +967,13 @@ class AdaptiveRS:
         r, y, w = todo
         self._staging = True
         try:
-            self.estimator.update(w)
-            if self.spectrum is not None and isinstance(self.estimator, ToneTracker):
-                self.spectrum.push(self.estimator.last_p)
+            est = self.estimator
+            est.update(w)
+            if self.spectrum is not None and isinstance(est, ToneTracker):
+                if est.jumps != self._jumps:  # the disturbance changed at once: the
+                    self._jumps = est.jumps  # spectrum of its past describes another one
+                    self.spectrum.clear()
+                self.spectrum.push(est.last_p)
             if self.adapt:
                 self._harm(r, y)
                 self._robust_step()

@@ -47,6 +47,7 @@ from __future__ import annotations
 import cmath
 import math
 import operator
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,6 +96,13 @@ class TrackerConfig:
     min_relative: float = 0.05
     confirm_s: float = 10.0
     max_wander: float = 0.01
+    #: acquisition: every ``seed_every_s``, a stage whose input over the last
+    #: ``seed_window_s`` is one clean sinusoid (the batch least-squares fit of
+    #: ``x(t) + x(t-2) = alpha x(t-1)`` leaves at most ``seed_residual`` of its power) is
+    #: set to it, in the steady state it would have reached (0: off)
+    seed_window_s: float = 30.0
+    seed_every_s: float = 5.0
+    seed_residual: float = 1e-3
 
     def __post_init__(self) -> None:
         if not 1 <= self.tones <= 3:
@@ -109,6 +117,10 @@ class TrackerConfig:
             raise ValueError("adaptive needs 0 < notch_end_rad_s <= notch_start_rad_s")
         if not self.min_amplitude > 0:
             raise ValueError("adaptive.min_amplitude must be > 0")
+        for name in ("seed_window_s", "seed_every_s", "seed_residual"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"adaptive.{name} must be a finite number >= 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,6 +151,7 @@ class _Stage:
         "ms_e",
         "ms_fast",
         "ms_phi",
+        "past",
         "rho",
         "s1",
         "s2",
@@ -157,6 +170,7 @@ class _Stage:
         self.w_slow = math.acos(max(-1.0, min(1.0, alpha0 / 2.0)))
         self.dev = 1.0
         self.shown = False
+        self.past: deque[float] = deque()
 
 
 class ToneTracker:
@@ -200,6 +214,8 @@ class ToneTracker:
         self._rho_end = math.exp(-c.notch_end_rad_s * te)
         self._rho_start = math.exp(-c.notch_start_rad_s * te)
         self._confirm = max(1, round(c.confirm_s / te))
+        self._seed_n = round(c.seed_window_s / te) if c.seed_residual > 0 else 0
+        self._seed_every = max(1, round(c.seed_every_s / te))
         self.set_model(a)
         self.reset()
 
@@ -224,10 +240,15 @@ class ToneTracker:
         self._stages = [_Stage(lo + f * (hi - lo), lo, hi) for f in starts]
         for st in self._stages:
             st.rho = self._rho_start
+            st.past = deque(maxlen=max(self._seed_n, 1))
         self._k = 0
         self._n = 0
         self._prime = True
         self._tones: tuple[Tone, ...] = ()
+        #: acquisitions (stages set to a clean tone), and of those the jumps (a stage
+        #: showing a tone found another in its place): the disturbance changed at once
+        self.seeds = 0
+        self.jumps = 0
 
     # -- per sample -------------------------------------------------------------------
 
@@ -277,8 +298,88 @@ class ToneTracker:
                 rho = self._rho_start
                 st.held = 0  # it holds nothing now: whatever it showed has gone
                 st.shown = False
+            x_in = xn
             xn = _notch_step(st, xn, rho, lam, avg, fast)
+            if self._seed_n >= 8:
+                st.past.append(x_in)
+                if self._n % self._seed_every == 0 and len(st.past) == self._seed_n:
+                    self._seed(st)
         self._judge()
+
+    def _seed(self, st: _Stage) -> None:
+        """Acquisition. The notch's estimate converges over periods of its tone: a clean
+        0.01 Hz tone took 300 s to be reported. When the stage's input over the window
+        is one sinusoid (the batch fit's residual tiny: no noise, no second tone, no
+        transient; a decaying level fits alpha >= 2, outside the band), the stage is set
+        to it, its resonator in the steady state it would have reached, its powers to the
+        window's. A stage already on that tone (within its notch's width) is left alone;
+        one showing another tone has lost it (a jump): it shows nothing until the new
+        one is confirmed. With sensor noise the residual fails and the notch's own
+        (unbiased) estimate does the work."""
+        x = np.fromiter(st.past, dtype=float, count=len(st.past))
+        a, b = x[2:] + x[:-2], x[1:-1]
+        bb = float(b @ b)
+        if not bb > QUIET * b.size:
+            return
+        alpha = float(a @ b) / bb
+        if not st.lo <= alpha <= st.hi:
+            return
+        # the residual against the second difference's power (x(t) - 2 x(t-1) + x(t-2) =
+        # (alpha - 2) x(t-1)): against x's own power any slow signal would fit alpha ~ 2
+        r = a - alpha * b
+        d2 = a - 2.0 * b
+        if float(r @ r) > self.cfg.seed_residual * float(d2 @ d2):
+            return
+        w = math.acos(alpha / 2.0)
+        w_now = math.acos(max(-1.0, min(1.0, st.alpha / 2.0)))
+        if abs(w - w_now) <= max(1.0 - st.rho, 0.01 * w):
+            return
+        i = self._stages.index(st)
+        power = float(x @ x) / x.size
+        first = self._stages[0].past
+        if i > 0:
+            # a tone, not the residue of one an earlier stage is taking out: a tenth of
+            # the tracker's input at least, and no earlier stage on (nearly) it
+            x0 = np.fromiter(first, dtype=float, count=len(first))
+            if power < 0.05 * float(x0 @ x0) / max(x0.size, 1):
+                return
+            for other in self._stages[:i]:
+                wo = math.acos(max(-1.0, min(1.0, other.alpha / 2.0)))
+                if abs(wo - w) <= 0.05 * w:
+                    return
+        # the tone's phasor over each half of the window: one amplitude (a ringing that
+        # decays, or a tone that is coming in, fits alpha as well as a tone does)
+        k = np.arange(x.size, dtype=float)
+        basis = np.column_stack([np.cos(w * k), np.sin(w * k)])
+        h = x.size // 2
+        (c1a, c1b), *_ = np.linalg.lstsq(basis[:h], x[:h], rcond=None)
+        (c2a, c2b), *_ = np.linalg.lstsq(basis[h:], x[h:], rcond=None)
+        m1, m2 = math.hypot(c1a, c1b), math.hypot(c2a, c2b)
+        if not (m1 > 0 and 0.9 <= m2 / m1 <= 1.1):
+            return
+        if self._output_amplitude(w, m2) < self.cfg.min_amplitude:
+            return
+        ca, cb = c2a, c2b
+        ph = complex(ca, -cb) * cmath.exp(1j * w * (x.size - 1))  # x(t) = Re(ph e^{jw0})
+        # at its narrowest at once: a notch still narrowing grows its resonator's output,
+        # and that growth biases the regression (most for a slow tone)
+        st.rho = rho = self._rho_end
+        z = cmath.exp(-1j * w)
+        gain = 1.0 / (1.0 - rho * alpha * z + rho * rho * z * z)
+        st.s1 = (gain * ph).real
+        st.s2 = (gain * ph * z).real
+        st.alpha = alpha
+        st.ms_bp = st.bp_fast = power
+        st.ms_e = st.e_fast = float(r @ r) / r.size
+        st.ms_phi = st.ms_fast = power * abs(gain) ** 2
+        st.info = st.ms_fast / (1.0 - self.lam)
+        st.w_slow = w
+        st.dev = 0.0
+        self.seeds += 1
+        if st.shown:  # the tone it showed is gone: the new one must be confirmed
+            st.shown = False
+            st.held = 0
+            self.jumps += 1
 
     def _judge(self) -> None:
         """Which stages hold a significant tone now (after ``confirm_s``)."""

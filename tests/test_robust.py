@@ -495,3 +495,101 @@ def test_the_harm_verdict_ignores_the_install_transient() -> None:
             big = k == spike_at  # 6 deg once: in the settling, or inside the window
             a._harm(THETA0, THETA0 + math.radians(6.0 if big else 0.01))
         assert a.status.harm_trips == tripped, spike_at
+
+
+# --- acquisition: a clean tone is taken from a window fit, not waited for -------------------
+
+
+def _first_report(tr: ToneTracker, w: np.ndarray, ts_s: float, f_hz: float) -> float | None:
+    """Loop time (s) at which the tracker first reports ``f_hz`` within 2 %."""
+    for k, v in enumerate(w):
+        tr.update(float(v))
+        if any(abs(t.w_rad / (2 * math.pi * ts_s) - f_hz) <= 0.02 * f_hz for t in tr.tones()):
+            return k * ts_s
+    return None
+
+
+@pytest.mark.parametrize("ts_s", [0.5, 1.0])
+def test_a_clean_slow_tone_is_acquired_within_a_period(ts_s: float) -> None:
+    """A noise-free 0.01 Hz tone (one period in 100 s): the notch's own estimate converges
+    over periods (300-350 s in the sweep of stop 10); the window fit sets the stage to it
+    in well under a period. Off (seed_residual = 0) it is not reported in 150 s."""
+    a, w = _observer(ts_s, [(0.01, 1.0)], 0.0, seed=1)
+    tr = ToneTracker(a, ts_s)
+    got = _first_report(tr, w, ts_s, 0.01)
+    assert got is not None and got <= 90.0
+    assert tr.seeds >= 1 and tr.jumps == 0
+    off = ToneTracker(a, ts_s, TrackerConfig(seed_residual=0.0))
+    late = _first_report(off, w[: round(150.0 / ts_s)], ts_s, 0.01)
+    assert late is None and off.seeds == 0
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 1.0])
+def test_a_tone_that_jumps_is_let_go_and_the_new_one_found(ts_s: float) -> None:
+    """0.05 Hz for 600 s, then 0.1 Hz: the old tone is no longer reported within 45 s of
+    the jump (the notch's band power held it for 160 s), the new one within 60 s."""
+    a = robust(ts_s).plant().a
+    n = round(900 / ts_s)
+    t = np.arange(n) * ts_s
+    p = np.where(t < 600.0, np.sin(2 * math.pi * 0.05 * t), np.sin(2 * math.pi * 0.1 * t))
+    w = np.convolve(math.radians(1.0) * p, a)[:n]
+    tr = ToneTracker(a, ts_s)
+    gone = new = None
+    for k, v in enumerate(w):
+        tr.update(float(v))
+        if k * ts_s < 600.0:
+            continue
+        hz = [x.w_rad / (2 * math.pi * ts_s) for x in tr.tones()]
+        if gone is None and not any(abs(f - 0.05) < 0.005 for f in hz):
+            gone = k * ts_s - 600.0
+        if new is None and any(abs(f - 0.1) < 0.002 for f in hz):
+            new = k * ts_s - 600.0
+    assert gone is not None and gone <= 45.0
+    assert new is not None and new <= 60.0
+    assert tr.jumps == 1
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 1.0])
+def test_noise_or_a_decaying_ringing_is_not_acquired(ts_s: float) -> None:
+    """The window fit is taken only for one clean, steady sinusoid: with 0.02 deg of
+    sensor noise the residual refuses it (the notch's unbiased estimate works alone),
+    and a ringing that decays (a transient, time constant 60 s) fits alpha as well as a
+    tone does, but its amplitude is not one over the window."""
+    a, w = _observer(ts_s, [(0.03, 1.0), (0.1, 0.5)], 0.02, seed=5)
+    tr = ToneTracker(a, ts_s)
+    for v in w:
+        tr.update(float(v))
+    assert tr.seeds == 0 and len(tr.tones()) == 2
+    n = round(600 / ts_s)
+    t = np.arange(n) * ts_s
+    ring = math.radians(1.0) * np.exp(-t / 60.0) * np.sin(2 * math.pi * 0.05 * t)
+    tr = ToneTracker(a, ts_s)
+    for v in np.convolve(ring, a)[:n]:
+        tr.update(float(v))
+    assert tr.seeds == 0
+
+
+def test_a_jump_in_closed_loop_is_followed_and_the_spectrum_forgets_the_old_tone() -> None:
+    """The sweep's jump (0.05 -> 0.1 Hz at 1000 s) at Ts = 0.1 s: the new tone is rejected
+    (back within 10 % of its amplitude) in 150 s. Before, the spectrum monitor, which
+    still held the old tone, put in a broadband shaping over the new tone's notch (239 s)."""
+    from hil.study import sweep
+
+    spec = sweep.parse(
+        {
+            "scenario": [
+                {
+                    "name": "jump",
+                    "ts_s": 0.1,
+                    "duration_s": 2600.0,
+                    "tones": [
+                        {"hz": 0.05, "deg": 1.0, "t1_s": 1000.0},
+                        {"hz": 0.1, "deg": 1.0, "t0_s": 1000.0},
+                    ],
+                }
+            ]
+        }
+    )[0]
+    out = sweep.run_one(spec, "adaptive")
+    assert out["stable"]
+    assert out["transient_s"] is not None and out["transient_s"] <= 150.0

@@ -137,9 +137,17 @@ def test_new_poles_redesign_the_rs_modes_bumplessly_or_are_refused() -> None:
     rig.run(2)
     rig.sup.request_mode(int(Mode.ADAPTIVE_RS), rig.t)
     rig.run(200)
-    before = [abs(z) for z in rig.sup.poles_z()]
+
+    def central() -> list[float]:  # poles_z() also holds the poles of a tone's notch
+        from controller.poly import roots
+
+        ctrl = rig.sup._controllers[Mode.ADAPTIVE_RS]
+        return [abs(complex(z)) for z in roots(ctrl.ctrl.p0)]  # type: ignore[union-attr]
+
+    before = central()
+    assert len(rig.sup.poles_z()) >= len(before)
     rig.sup.set_poles(aux_rate_rad_s=1.0)
-    after = [abs(z) for z in rig.sup.poles_z()]
+    after = central()
     assert max(after) > max(before) - 1e-9 and sorted(after) != sorted(before)
     u_prev = rig.u[-1]
     rig.run(1)

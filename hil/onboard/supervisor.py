@@ -298,7 +298,8 @@ class Supervisor:
             self.design_errors.pop(mode, None)
 
     def poles_z(self) -> list[complex]:
-        """The central closed-loop poles of the adaptive design now (z-plane)."""
+        """The closed-loop poles of the adaptive design now (z-plane): the central ones and
+        those of the tone and broadband models it has in."""
         from controller.poly import roots
 
         ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
