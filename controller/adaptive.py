@@ -114,6 +114,10 @@ class AdaptiveGuards:
     #: after a re-linearisation (a reference step) the spectrum takes nothing in for this
     #: long: the new trim's transient in the observer is no sea
     broadband_hold_s: float = 300.0
+    #: robust scheme: a single tone that no full notch can take within the margins gets
+    #: the deepest partial notch that keeps them, if it takes out at least this fraction
+    #: of the tone (1: never; the tone is refused and the central loop runs)
+    min_partial_depth: float = 0.25
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_modulus_margin < 1.0:
@@ -122,6 +126,8 @@ class AdaptiveGuards:
             raise ValueError("adaptive needs 0 < w_min_rad < w_max_rad <= pi")
         if self.redesign_tol_rad < 0 or self.redesign_tol_frac < 0 or self.refine_tol_frac < 0:
             raise ValueError("adaptive redesign tolerances must be >= 0")
+        if not 0.0 < self.min_partial_depth <= 1.0:
+            raise ValueError("adaptive.min_partial_depth must lie in (0, 1]")
         if self.max_rate_per_s is not None and not self.max_rate_per_s > 0:
             raise ValueError("adaptive.max_rate_per_s must be > 0")
 
@@ -133,6 +139,9 @@ class AdaptiveStatus:
     installed_w_rad: float | None = None
     installed_tones: tuple[float, ...] = ()
     notch_rate_rad_s: float | None = None
+    #: the fraction of the tone(s) the notch takes out at the tone: 1 for an internal
+    #: model, less for a partial notch where no full one keeps the margins
+    notch_depth: float = 1.0
     shaping: str = ""
     redesigns: int = 0
     harm_trips: int = 0
@@ -472,17 +481,67 @@ class AdaptiveRS:
                     st.installed_w_rad = cand[0].w_rad
                     st.installed_tones = tuple(ws)
                     st.notch_rate_rad_s = rate
+                    st.notch_depth = 1.0
                     st.redesigns += 1
                     st.fallback = False
                     self._tones = tuple(cand)
                     return True
             else:
                 why = f"no notch keeps |Syp| <= {g.max_syp:g} and {g.min_delay_samples:g} sample"
+                if len(cand) == 1 and self._install_partial(cand[0], s0_at):
+                    return True
             cand = cand[:-1]
         if why:
             self._refuse(why)
         self.fall_back()
         return False
+
+    def _install_partial(self, tone: Tone, s0_at: list[complex]) -> bool:
+        """A tone no full internal model can take within the margins (0.4 Hz at Ts = 1 s,
+        0.1 Hz from Nyquist): the deepest *partial* notch that keeps them. With the
+        resonators scaled by ``kappa``, ``Syp = g1 - kappa g2 Q`` is ``(1 - kappa)`` times
+        the central loop's at the tone, and at every frequency an affine function of
+        ``kappa``: |Syp| and the small-gain delay bound are convex in it, so the feasible
+        depths are an interval from 0 (the central loop, which meets both) and bisection
+        finds its end. The widest notch with the deepest feasible ``kappa`` is installed
+        if it takes out at least ``min_partial_depth`` of the tone."""
+        g = self.guards
+        if g.min_partial_depth >= 1.0:
+            return False
+        ts = self.plant.ts_s
+        ws = [tone.w_rad]
+        best: tuple[float, float, float, tuple[float, ...]] | None = None
+        for rate in g.notch_rates_rad_s:
+            rho = math.exp(-rate * ts)
+            try:
+                c = resonator_q(self._b, self.plant.d, s0_at, ws, hr=self.hr, rho=rho)
+            except DesignError:
+                continue
+            lo, hi = 0.0, 1.0
+            for _ in range(8):
+                mid = 0.5 * (lo + hi)
+                self._last_ok = None
+                if self._robust_ok(ws, rho, tuple(mid * v for v in c)):
+                    lo = mid
+                else:
+                    hi = mid
+            if lo >= g.min_partial_depth and (best is None or lo > best[0] + 1e-9):
+                best = (lo, rate, rho, tuple(lo * v for v in c))
+        self._last_ok = None
+        self._slack = False  # on the edge by construction: every move is checked again
+        if best is None:
+            return False
+        kappa, rate, rho, ck = best
+        self._rst_do("set_resonators", tuple(ws), rho, ck, self._qfixed)
+        st = self.status
+        st.installed_w_rad = tone.w_rad
+        st.installed_tones = tuple(ws)
+        st.notch_rate_rad_s = rate
+        st.notch_depth = kappa
+        st.redesigns += 1
+        st.fallback = False
+        self._tones = (tone,)
+        return True
 
     def _spacing(self, w: float) -> float:
         """The fixed check grid's spacing near ``w`` (rad/sample)."""

@@ -52,10 +52,18 @@ def test_every_installed_tone_design_has_6_db_and_one_sample(ts_s: float, tone_h
     mm, dm_s = a.margins()
     assert 20 * math.log10(1 / mm) <= 6.0
     assert dm_s >= ts_s
-    # the tone is in S: |Syp| vanishes at it
+    # the tone is in S: |Syp| vanishes at it (or, for a partial notch where no full one
+    # keeps the margins, 0.3 Hz at Ts = 1 s, is cut by the notch's depth)
     if a.status.installed_tones:
         _, syp = a.syp(np.array([tone_w(tone_hz, ts_s)]))
-        assert abs(syp[0]) < 1e-9
+        depth = a.status.notch_depth
+        if depth == 1.0:
+            assert abs(syp[0]) < 1e-9
+        else:
+            assert a.guards.min_partial_depth <= depth < 1.0
+            central = make_rs(robust(ts_s), freq_hz=None, adaptive=True).ctrl
+            _, s0 = central.syp(np.array([tone_w(tone_hz, ts_s)]))
+            assert abs(syp[0]) == pytest.approx((1.0 - depth) * abs(s0[0]), rel=1e-9)
 
 
 def _stability_margins(control, pl, r, s):  # type: ignore[no-untyped-def]
@@ -593,3 +601,59 @@ def test_a_jump_in_closed_loop_is_followed_and_the_spectrum_forgets_the_old_tone
     out = sweep.run_one(spec, "adaptive")
     assert out["stable"]
     assert out["transient_s"] is not None and out["transient_s"] <= 150.0
+
+
+# --- a partial notch where no full one keeps the margins ------------------------------------
+
+
+def test_a_tone_no_full_notch_can_take_gets_the_deepest_partial_one() -> None:
+    """0.4 Hz at Ts = 1 s (0.1 Hz from Nyquist): no full internal model keeps 6 dB and one
+    sample, so the resonators are scaled by kappa, the deepest that does. At the tone
+    Syp is (1 - kappa) times the central loop's (an identity of the scaling), and the
+    installed loop's margins, from python-control on the expanded R and S, hold."""
+    from controller.tones import Tone
+
+    control = pytest.importorskip("control")
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    w = tone_w(0.4, 1.0)
+    _, central = a.syp([w])
+    assert a.install_tones((Tone(w, math.radians(1.0), 100.0),))
+    kappa = a.status.notch_depth
+    assert a.guards.min_partial_depth <= kappa < 1.0
+    assert a.status.installed_tones == (w,)
+    _, now = a.syp([w])
+    assert abs(now[0]) == pytest.approx((1.0 - kappa) * abs(central[0]), rel=1e-9)
+    r, s, _ = a.current_rs()
+    sm = _stability_margins(control, a.plant, r, s)
+    assert min(sm) >= 1.0 / a.guards.max_syp - 1e-6
+    assert delay_margin_s(a.plant, r, s, n=65536) >= a.guards.min_delay_samples * 1.0 - 1e-6
+    # the full depth is what the check refused: a full notch has not got the margins
+    res = a.rst.resonators
+    assert res is not None
+    ws, rho, c = res
+    full = tuple(v / kappa for v in c)
+    a.rst.set_resonators(ws, rho, full, a._qfixed)
+    mm, dm_s = a.margins()
+    assert 1.0 / mm > a.guards.max_syp or dm_s < a.EXACT_DM_FACTOR * a.guards.min_delay_samples
+
+
+def test_the_partial_notch_beats_the_refusal_in_closed_loop(monkeypatch) -> None:
+    """The same tone in the sweep's closed loop: with the partial notch Es falls below 0.7
+    of PID's; refused (``min_partial_depth = 1``), the central loop's 0.9 of PID's."""
+    import functools
+
+    import hil.controllers as hc
+    from hil.study import sweep
+
+    spec = sweep.parse(
+        {"scenario": [{"name": "x", "ts_s": 1.0, "tones": [{"hz": 0.4, "deg": 1.0}]}]}
+    )[0]
+    pid = sweep.run_one(spec, "pid")["es_deg"]
+    got = sweep.run_one(spec, "adaptive")
+    assert got["stable"] and got["es_deg"] < 0.7 * pid
+    assert 0.25 <= got["notch_depth_min"] < 1.0
+    assert got["modulus_margin_min"] >= 1 / 1.99 - 1e-6 and got["delay_margin_min_s"] >= 1.0
+    off = functools.partial(AdaptiveGuards, min_partial_depth=1.0)
+    monkeypatch.setattr(hc, "AdaptiveGuards", off)
+    refused = sweep.run_one(spec, "adaptive")
+    assert refused["es_deg"] > 0.85 * pid

@@ -455,6 +455,7 @@ class _Margins:
         self.seen = -1
         self.mm = math.inf
         self.dm_s = math.inf
+        self.depth = 1.0  # the shallowest notch installed (1: every one a full model)
         self.checked = 0
 
     def check(self) -> None:
@@ -466,6 +467,8 @@ class _Margins:
             mm, dm_s = modulus_margin(a.plant, r, s, p), delay_margin_s(a.plant, r, s, n=1024)
         self.mm = min(self.mm, mm)
         self.dm_s = min(self.dm_s, dm_s)
+        if a.robust and a.status.installed_tones:
+            self.depth = min(self.depth, a.status.notch_depth)
         self.checked += 1
 
     def step(self, r: float, y: float) -> float:
@@ -639,6 +642,7 @@ def run_one(spec: ScenarioSpec, kind: str) -> dict[str, Any]:
             last_refusal=ctrl.status.last_refusal,
             modulus_margin_min=tracked.mm,
             delay_margin_min_s=tracked.dm_s,
+            notch_depth_min=tracked.depth,
         )
     return out
 
