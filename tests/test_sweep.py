@@ -348,3 +348,24 @@ def test_the_verdict_marks_worse_but_not_rounding() -> None:
     assert not sweep.verdict({"pid": {**ok, "es_deg": 1.9e-14}, "adaptive": {**ok, "es_deg": 7e-7}})
     bad = {"stable": False, "unstable_because": "diverged", "es_deg": 0.0}
     assert "unstable" in sweep.verdict({"pid": {**ok, "es_deg": 1.0}, "adaptive": bad})
+
+
+@pytest.mark.parametrize("name", ["robustness.toml", "noise-seeds.toml"])
+def test_the_shipped_scenario_files_parse(name: str) -> None:
+    """The files docs/robustness.md measures with: every scenario valid, names unique, and
+    what the issue's targets name is in them (every rate with noise and CAN resolution, the
+    hull at every rate, 0.3 Hz at every rate)."""
+    from hil.study.sweep import load
+
+    root = Path(__file__).resolve().parent.parent
+    specs = load(root / "configs" / "sweeps" / name)
+    assert specs and len({s.name for s in specs}) == len(specs)
+    if name == "robustness.toml":
+        rates = {0.1, 0.2, 0.5, 1.0}
+        noisy = {s.ts_s for s in specs if s.noise_deg == 0.05 and s.quantise and not s.tones}
+        assert noisy == rates
+        assert {s.ts_s for s in specs if s.group == "hull"} == rates
+        edge = {s.ts_s for s in specs if len(s.tones) == 1 and s.tones[0].freq_hz == 0.3}
+        assert rates <= edge
+    else:
+        assert len({s.seed for s in specs}) == 12
