@@ -476,15 +476,7 @@ class AdaptiveRS:
                     break
                 if self._checked_recently(ws, rate) or self._robust_ok(ws, rho, c):
                     self._last_ok = (tuple(ws), rate)
-                    self._rst_do("set_resonators", tuple(ws), rho, c, self._qfixed)
-                    st = self.status
-                    st.installed_w_rad = cand[0].w_rad
-                    st.installed_tones = tuple(ws)
-                    st.notch_rate_rad_s = rate
-                    st.notch_depth = 1.0
-                    st.redesigns += 1
-                    st.fallback = False
-                    self._tones = tuple(cand)
+                    self._put_in(tuple(cand), tuple(ws), rate, rho, c, depth=1.0)
                     return True
             else:
                 why = f"no notch keeps |Syp| <= {g.max_syp:g} and {g.min_delay_samples:g} sample"
@@ -520,7 +512,6 @@ class AdaptiveRS:
             lo, hi = 0.0, 1.0
             for _ in range(8):
                 mid = 0.5 * (lo + hi)
-                self._last_ok = None
                 if self._robust_ok(ws, rho, tuple(mid * v for v in c)):
                     lo = mid
                 else:
@@ -532,16 +523,30 @@ class AdaptiveRS:
         if best is None:
             return False
         kappa, rate, rho, ck = best
-        self._rst_do("set_resonators", tuple(ws), rho, ck, self._qfixed)
+        self._put_in((tone,), tuple(ws), rate, rho, ck, depth=kappa)
+        return True
+
+    def _put_in(
+        self,
+        tones: tuple[Tone, ...],
+        ws: tuple[float, ...],
+        rate: float,
+        rho: float,
+        c: tuple[float, ...],
+        *,
+        depth: float,
+    ) -> None:
+        """Install the resonators for ``tones`` (the largest first; ``ws`` sorted) and
+        say so in the status."""
+        self._rst_do("set_resonators", ws, rho, c, self._qfixed)
         st = self.status
-        st.installed_w_rad = tone.w_rad
-        st.installed_tones = tuple(ws)
+        st.installed_w_rad = tones[0].w_rad
+        st.installed_tones = ws
         st.notch_rate_rad_s = rate
-        st.notch_depth = kappa
+        st.notch_depth = depth
         st.redesigns += 1
         st.fallback = False
-        self._tones = (tone,)
-        return True
+        self._tones = tones
 
     def _spacing(self, w: float) -> float:
         """The fixed check grid's spacing near ``w`` (rad/sample)."""

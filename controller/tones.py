@@ -61,6 +61,11 @@ from controller.rls import ToneEstimate
 QUIET = 1e-16
 
 
+def _w_of(alpha: float) -> float:
+    """The frequency (rad/sample) of ``alpha = 2 cos w``, alpha clamped to [-2, 2]."""
+    return math.acos(max(-1.0, min(1.0, alpha / 2.0)))
+
+
 @dataclass(frozen=True, slots=True)
 class TrackerConfig:
     """The tone tracker's settings (times in seconds, frequencies in Hz: rate-free).
@@ -167,7 +172,7 @@ class _Stage:
         self.s1 = self.s2 = 0.0
         self.ms_bp = self.ms_e = self.ms_phi = self.ms_fast = self.bp_fast = self.e_fast = 0.0
         self.held = 0
-        self.w_slow = math.acos(max(-1.0, min(1.0, alpha0 / 2.0)))
+        self.w_slow = _w_of(alpha0)
         self.dev = 1.0
         self.shown = False
         self.past: deque[float] = deque()
@@ -285,7 +290,7 @@ class ToneTracker:
         # no normalisation is needed: the information-form update is scale-free
         xn = x
         lam, nar, end, te = self.lam, self._narrow, self._rho_end, self.te_s
-        for st in self._stages:
+        for i, st in enumerate(self._stages):
             # power averages over at least one period of the stage's tone (20 s and 5 s
             # at least): a 0.01 Hz tone's band power, averaged over 5 s, swings with it
             period = 2.0 * math.pi * te / max(st.w_slow, 1e-6)
@@ -303,10 +308,10 @@ class ToneTracker:
             if self._seed_n >= 8:
                 st.past.append(x_in)
                 if self._n % self._seed_every == 0 and len(st.past) == self._seed_n:
-                    self._seed(st)
+                    self._seed(i, st)
         self._judge()
 
-    def _seed(self, st: _Stage) -> None:
+    def _seed(self, i: int, st: _Stage) -> None:
         """Acquisition. The notch's estimate converges over periods of its tone: a clean
         0.01 Hz tone took 300 s to be reported. When the stage's input over the window
         is one sinusoid (the batch fit's residual tiny: no noise, no second tone, no
@@ -331,20 +336,19 @@ class ToneTracker:
         if float(r @ r) > self.cfg.seed_residual * float(d2 @ d2):
             return
         w = math.acos(alpha / 2.0)
-        w_now = math.acos(max(-1.0, min(1.0, st.alpha / 2.0)))
+        w_now = _w_of(st.alpha)
         if abs(w - w_now) <= max(1.0 - st.rho, 0.01 * w):
             return
-        i = self._stages.index(st)
         power = float(x @ x) / x.size
-        first = self._stages[0].past
         if i > 0:
-            # a tone, not the residue of one an earlier stage is taking out: a tenth of
-            # the tracker's input at least, and no earlier stage on (nearly) it
+            # a tone, not the residue of one an earlier stage is taking out: a twentieth
+            # of the tracker's input at least, and no earlier stage on (nearly) it
+            first = self._stages[0].past
             x0 = np.fromiter(first, dtype=float, count=len(first))
             if power < 0.05 * float(x0 @ x0) / max(x0.size, 1):
                 return
             for other in self._stages[:i]:
-                wo = math.acos(max(-1.0, min(1.0, other.alpha / 2.0)))
+                wo = _w_of(other.alpha)
                 if abs(wo - w) <= 0.05 * w:
                     return
         # the tone's phasor over each half of the window: one amplitude (a ringing that
@@ -353,13 +357,12 @@ class ToneTracker:
         basis = np.column_stack([np.cos(w * k), np.sin(w * k)])
         h = x.size // 2
         (c1a, c1b), *_ = np.linalg.lstsq(basis[:h], x[:h], rcond=None)
-        (c2a, c2b), *_ = np.linalg.lstsq(basis[h:], x[h:], rcond=None)
-        m1, m2 = math.hypot(c1a, c1b), math.hypot(c2a, c2b)
+        (ca, cb), *_ = np.linalg.lstsq(basis[h:], x[h:], rcond=None)
+        m1, m2 = math.hypot(c1a, c1b), math.hypot(ca, cb)
         if not (m1 > 0 and 0.9 <= m2 / m1 <= 1.1):
             return
         if self._output_amplitude(w, m2) < self.cfg.min_amplitude:
             return
-        ca, cb = c2a, c2b
         ph = complex(ca, -cb) * cmath.exp(1j * w * (x.size - 1))  # x(t) = Re(ph e^{jw0})
         # at its narrowest at once: a notch still narrowing grows its resonator's output,
         # and that growth biases the regression (most for a slow tone)
@@ -389,7 +392,7 @@ class ToneTracker:
         slow = self._slow
         for st in self._stages:
             snr = st.ms_bp / ((1.0 - st.rho) * st.ms_e + 1e-300)
-            w_e = math.acos(max(-1.0, min(1.0, st.alpha / 2.0)))
+            w_e = _w_of(st.alpha)
             st.w_slow = slow * st.w_slow + (1.0 - slow) * w_e
             st.dev = slow * st.dev + (1.0 - slow) * abs(w_e - st.w_slow) / max(w_e, 1e-9)
             # hysteresis: a tone shown stays while it keeps half the margin
@@ -455,7 +458,7 @@ class ToneTracker:
         """The largest tone, in the form the telemetry uses."""
         if not self._tones:
             st = self._stages[0]
-            w = math.acos(max(-1.0, min(1.0, st.alpha / 2.0))) / self.m
+            w = _w_of(st.alpha) / self.m
             return ToneEstimate(2 * math.cos(w), w, w / (2 * math.pi * self.ts_s), 0.0, False)
         t = self._tones[0]
         return ToneEstimate(
@@ -464,7 +467,7 @@ class ToneTracker:
 
     def stage_w_rad(self) -> list[float]:
         """Every stage's current frequency (rad/sample at the loop rate), significant or not."""
-        return [math.acos(max(-1.0, min(1.0, s.alpha / 2.0))) / self.m for s in self._stages]
+        return [_w_of(s.alpha) / self.m for s in self._stages]
 
 
 def _notch_step(st: _Stage, x: float, rho: float, lam: float, avg: float, fast: float) -> float:
