@@ -188,6 +188,7 @@ class Recorder:
         self._frame_counts: dict[str, int] = {}
         self._rate_t0: float | None = None
         self._static()
+        self._batch_done = threading.Condition()  # notified after each batch the writer takes
         self._thread = threading.Thread(target=self._consume, daemon=True, name="rerun")
         self._thread.start()
 
@@ -333,22 +334,33 @@ class Recorder:
     RESUME_FREE_BYTES = 8 << 20
     DISK_CHECK_S = 2.0
 
+    def wait_for(self, what: Any, timeout_s: float) -> bool:
+        """Until ``what()`` holds, re-checked each time the writer has taken a batch (the
+        queue drained, so many events logged), or ``timeout_s`` of wall time; its value."""
+        with self._batch_done:
+            return bool(self._batch_done.wait_for(what, timeout=timeout_s))
+
     def _consume(self) -> None:
         while True:
             item = self.q.get()
             if item is None:
                 return
             batch = [item]
+            end = False
             while len(batch) < 256:
                 try:
                     nxt = self.q.get_nowait()
                 except queue.Empty:
                     break
                 if nxt is None:
-                    self._log_batch(batch)
-                    return
+                    end = True
+                    break
                 batch.append(nxt)
             self._log_batch(batch)
+            with self._batch_done:
+                self._batch_done.notify_all()
+            if end:
+                return
 
     def _log_batch(self, batch: list[tuple[Any, ...]]) -> None:
         """Log, unless the disk is full (then drop and count); never raises: the thread

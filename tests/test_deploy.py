@@ -177,9 +177,8 @@ def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) ->
         text=True,
     )
     try:
-        deadline = time.monotonic() + 60
-        while not sd.has("READY=1") and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
+        # woken by each datagram; a process that died before READY is seen at the timeout
+        sd.wait_for(lambda: sd.has("READY=1") or proc.poll() is not None, 60.0)
         assert sd.has("READY=1"), proc.communicate(timeout=10)[0] if proc.poll() else "no READY"
         sd.wait_for(lambda: len(sd.pings()) >= 6, 10.0)
         proc.send_signal(signal.SIGSTOP)

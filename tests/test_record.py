@@ -124,9 +124,7 @@ def test_a_file_is_flushed_on_loop_time_whatever_the_wall_clock(tmp_path: Path) 
     n = int(6 * FLUSH_LOOP_S / 0.1)  # a minute of loop time, logged in well under a second
     for k in range(n):
         rec.tick(k * 0.1, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
-    deadline = time.monotonic() + 5.0  # the consumer thread drains the queue
-    while rec.stats.logged < n and time.monotonic() < deadline:
-        time.sleep(0.01)
+    rec.wait_for(lambda: rec.stats.logged >= n, 5.0)  # the consumer thread drains the queue
     assert rec.stats.logged == n
     # read while the recording is still open: the loop-time flushes put the ticks there
     # (all but the last FLUSH_LOOP_S), long before the batcher's 10 s of wall time
@@ -180,9 +178,7 @@ def test_a_stuck_writer_costs_the_loop_one_bounded_wait(tmp_path: Path) -> None:
     assert rec.stats.dropped >= 200 - 2 * 16 - 2
     assert waited < 0.2 * 5  # one wait, not one per put (200 x 0.2 s)
     gate.set()  # the writer comes back: the queue drains, and puts wait again
-    deadline = time.monotonic() + 5.0
-    while rec.q.qsize() > 0 and time.monotonic() < deadline:
-        time.sleep(0.01)
+    rec.wait_for(lambda: rec.q.qsize() == 0, 5.0)
     dropped = rec.stats.dropped
     for k in range(200, 400):
         rec.tick(k * 0.1, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
