@@ -35,6 +35,7 @@ from controller.design import (
     resonator_q,
     youla_q_tuples,
 )
+from controller.intersample import Intersample
 from controller.poly import DesignError, FloatArray, delay, evaluate, mul
 from controller.rls import RLSConfig, ToneEstimator
 from controller.rst import YoulaRST
@@ -94,6 +95,10 @@ class AdaptiveGuards:
     harm_window_s: float = 60.0
     harm_ratio: float = 1.0
     harm_ban_s: float = 600.0
+    #: a tone set's verdict allows this much more (a tie is no harm): notches on real
+    #: tones beside a larger one not yet found leave the power as it was (0.25 and 0.1 Hz
+    #: beside 1 deg at 0.03 Hz at Ts = 0.5 s: 1.003 of it), and were taken out
+    harm_tolerance: float = 0.05
     #: robust scheme: redesign when a tone moved by this fraction of the installed notch's
     #: width (the rejection at the tone is then within about this fraction of perfect),
     #: or by ``refine_tol_frac`` once the tone has settled (its wander below 1e-3)
@@ -118,16 +123,29 @@ class AdaptiveGuards:
     #: the deepest partial notch that keeps them, if it takes out at least this fraction
     #: of the tone (1: never; the tone is refused and the central loop runs)
     min_partial_depth: float = 0.25
+    #: robust scheme: a tone set that no notch on its tones can take within the margins is
+    #: tried with a *detuned* notch first (each pole pair moved off its tone, a fixed
+    #: numerator factor of this degree beside them, searched for the margins); 0: never
+    detune_degree: int = 3
+    #: a detuned notch's search (0.1-1.4 s of CPU) runs at most once per this much loop
+    #: time; a tracked tone's small moves re-use the last solution and cost 10 ms
+    detune_every_s: float = 30.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_modulus_margin < 1.0:
             raise ValueError("adaptive.min_modulus_margin must lie in (0, 1)")
         if not 0.0 < self.w_min_rad < self.w_max_rad <= math.pi:
             raise ValueError("adaptive needs 0 < w_min_rad < w_max_rad <= pi")
+        if not (math.isfinite(self.harm_tolerance) and 0.0 <= self.harm_tolerance < 1.0):
+            raise ValueError("adaptive.harm_tolerance must lie in [0, 1)")
         if self.redesign_tol_rad < 0 or self.redesign_tol_frac < 0 or self.refine_tol_frac < 0:
             raise ValueError("adaptive redesign tolerances must be >= 0")
         if not 0.0 < self.min_partial_depth <= 1.0:
             raise ValueError("adaptive.min_partial_depth must lie in (0, 1]")
+        if not 0 <= self.detune_degree <= 4:
+            raise ValueError("adaptive.detune_degree must be an integer in 0-4")
+        if not (math.isfinite(self.detune_every_s) and self.detune_every_s >= 0):
+            raise ValueError("adaptive.detune_every_s must be a finite time >= 0")
         if self.max_rate_per_s is not None and not self.max_rate_per_s > 0:
             raise ValueError("adaptive.max_rate_per_s must be > 0")
 
@@ -142,6 +160,12 @@ class AdaptiveStatus:
     #: the fraction of the tone(s) the notch takes out at the tone: 1 for an internal
     #: model, less for a partial notch where no full one keeps the margins
     notch_depth: float = 1.0
+    #: a detuned notch: its pole pair's angle minus the tone's (rad/sample); 0 on the tone
+    notch_detune_rad: float = 0.0
+    #: |Syp| at the (largest) tone the design leaves: the sampled error that leaves the
+    #: least error between samples (controller.intersample); 0 for a plain internal model
+    tone_residual: float = 0.0
+    detune_searches: int = 0  # detuned-notch searches run
     shaping: str = ""
     redesigns: int = 0
     harm_trips: int = 0
@@ -182,6 +206,7 @@ class AdaptiveRS:
         method: str = "paper",
         tracker: TrackerConfig | None = None,
         shaping: ShapingSpec | None = None,
+        intersample: Intersample | None = None,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"adaptive.method must be one of {', '.join(METHODS)}")
@@ -189,6 +214,9 @@ class AdaptiveRS:
         self.robust = method == "robust"
         self._qfixed = tuple(float(v) for v in np.convolve((1.0, -1.0), np.asarray(hr, float)))
         self._shaping_spec = shaping
+        #: the continuous model's error between samples: the robust scheme's tone target
+        #: is the sampled error that leaves the least of it (controller.intersample)
+        self.intersample = intersample
         self.plant = plant
         self.hr = tuple(float(v) for v in np.asarray(hr, dtype=float))
         self.rho = rho
@@ -211,7 +239,9 @@ class AdaptiveRS:
         self._tried: tuple[float, ...] = ()
         self._last_ok: tuple[tuple[float, ...], float] | None = None
         self._slack = False
-        self._perf = 0.0
+        self._perf = 0.0  # the tracking error's power (60 s), bias-corrected below
+        self._perf_raw = 0.0
+        self._perf_seen = 0.0  # 1 - k^n: the weight the average has had
         self._clock = 0
         self._refined = -(10**9)
         # a new tone set on trial: (sample its error is measured from, sample the verdict
@@ -219,6 +249,7 @@ class AdaptiveRS:
         self._trial: tuple[int, int, float, tuple[float, ...]] | None = None
         self._trial_sum = 0.0
         self._trial_n = 0
+        self._trial_grown = 0  # tones added to the set on trial
         self._bans: list[tuple[float, int]] = []
         # the robust scheme learns after the command (act, then learn): what it decides
         # is staged and applied at the next sample, after that sample's observation
@@ -234,6 +265,14 @@ class AdaptiveRS:
         self._bb_sum, self._bb_n = 0.0, 0
         self._bb_ban_until = 0
         self._jumps = 0  # the tracker's count of tones replaced at once, last seen
+        #: the last detuned notch found for each number of tones: (width rad/s, the poles'
+        #: offsets in widths, F), the warm start of the next design (a set of two tones
+        #: for a while, a spurious one after a reference step, kept the single tone's)
+        self._warm: dict[int, tuple[float, tuple[float, ...], tuple[float, ...]]] = {}
+        self._detune_retry = False  # a search was put off: design again once it may run
+        self._detune_next = -(10**9)  # the sample before which no new search runs
+        self._dt_future: Any = None  # a detuned-notch search in the worker thread
+        self._dt_epoch = 0
         self._epoch = 0  # the central design's generation: a design for an older one is void
         #: solve the broadband shaping (0.1-0.3 s) in a worker thread, applied when done:
         #: the real-time loop's setting; offline (the sweep) it is solved in line
@@ -304,6 +343,23 @@ class AdaptiveRS:
         q0 = horner(sh.fixed, zi) * acc
         return s0 - zi**self.plant.d * horner(self._b, zi) * q0
 
+    def kappa(self, w_rad: float) -> complex:
+        """Syp at the tone ``w_rad`` that the robust scheme's design puts there: the
+        inter-sample optimum if the continuous model is known, else 0."""
+        if self.intersample is None or not self.robust:
+            return 0j
+        return self.intersample.kappa(w_rad)
+
+    def tone_target(self, w_rad: float) -> complex:
+        """``(q^-d B Q)(e^{-jw})`` that puts ``Syp = kappa(w)`` at the tone: the central
+        ``S0`` less ``kappa P0 / A`` (``Syp = A (S0 - q^-d B Q) / P0``)."""
+        k = self.kappa(w_rad)
+        s0 = self.s0_at(w_rad)
+        if k == 0:
+            return s0
+        zi = cmath.exp(-1j * w_rad)
+        return s0 - k * horner(as_floats(self.p0), zi) / horner(self._a, zi)
+
     def syp(self, w: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(w, Syp(e^{-jw})) of the loop now running, in factored (well-conditioned) form."""
         bq, aq = self.rst.q
@@ -320,7 +376,7 @@ class AdaptiveRS:
         res = self.rst.resonators
         if res is not None:
             ws, rho, c = res
-            q = q + evaluate(self._qfixed, wa) * (
+            q = q + evaluate(self.rst.resonator_fixed or self._qfixed, wa) * (
                 resonator_basis(list(ws), rho, np.exp(-1j * wa)) @ np.asarray(c)
             )
         return wa, av * evaluate(self.s0, wa) / pv - g2 * (q0 + q)
@@ -331,12 +387,16 @@ class AdaptiveRS:
         mm, dm = margins_of_syp(w, syp)
         return mm, dm * self.plant.ts_s
 
-    def set_plant(self, plant: Plant, p0: ArrayLike) -> None:
+    def set_plant(
+        self, plant: Plant, p0: ArrayLike, intersample: Intersample | None = None
+    ) -> None:
         """Re-linearised model (gain scheduling): new central design, same signals.
 
         The tone estimate is kept; the installed tone is re-designed on the new
-        model so the internal model stays in S across the switch.
+        model so the internal model stays in S across the switch. ``intersample``: the
+        new model's continuous form (None: none known, the plain internal model).
         """
+        self.intersample = intersample
         p0a = np.asarray(p0, dtype=float)
         s0, r0, t = central_design(plant, p0a, hr=self.hr)
         # a decision staged on the old model is realised below, on the new one
@@ -372,7 +432,8 @@ class AdaptiveRS:
         res = self.rst.resonators
         if res is not None:
             num, aqr = resonator_polynomials(list(res[0]), res[1], res[2])
-            bq, aq = _padd(mul(bq, aqr), mul(self._qfixed, num, aq)), mul(aq, aqr)
+            fixed = self.rst.resonator_fixed or self._qfixed
+            bq, aq = _padd(mul(bq, aqr), mul(fixed, num, aq)), mul(aq, aqr)
         terms = []
         sh = self.shaped
         if sh is not None and sh.coef:
@@ -458,7 +519,7 @@ class AdaptiveRS:
         cand = merged
         while cand:
             ws = sorted(t.w_rad for t in cand)
-            s0_at = [self.s0_at(w) for w in ws]
+            s0_at = [self.tone_target(w) for w in ws]
             # the notch width now in use first (for the same number of tones): switching
             # widths cross-fades the whole bank, and a tone near a width's limit would
             # flip between two widths at every small move
@@ -480,7 +541,9 @@ class AdaptiveRS:
                     return True
             else:
                 why = f"no notch keeps |Syp| <= {g.max_syp:g} and {g.min_delay_samples:g} sample"
-                if len(cand) == 1 and self._install_partial(cand[0], s0_at):
+                if self._install_detuned(tuple(cand), s0_at) or (
+                    len(cand) == 1 and self._install_partial(cand[0], s0_at)
+                ):
                     return True
             cand = cand[:-1]
         if why:
@@ -526,6 +589,227 @@ class AdaptiveRS:
         self._put_in((tone,), tuple(ws), rate, rho, ck, depth=kappa)
         return True
 
+    def _install_detuned(self, tones: tuple[Tone, ...], s0_at: list[complex]) -> bool:
+        """A tone set that no notch *on* its tones can take within the margins: a full
+        internal model with each resonator's pole pair at an angle ``phi_i`` off its tone
+        and a fixed numerator factor ``F`` (monic, degree ``detune_degree``) beside them,
+        ``Q = (1 - q^-1) Hr F sum c_i x_i``, with ``c`` interpolating every tone exactly.
+        ``s0_at``: the tone targets, in the order of the sorted tones.
+
+        Why it helps: the resonator on the tone puts the loop's new pole pair at
+        ``rho e^{+-j w}``; an internal model at 0.3 Hz at Ts = 1 s then makes two gain
+        crossovers beside the tone whose phase no width can lift to one sample of delay
+        margin (0.62-0.66 samples). The internal-model PID rejects that tone with one
+        sample because its gain and phase place the pair freely; ``phi`` and ``F`` are
+        that freedom in the Youla parameter.
+
+        Per notch width (widest first), the offsets ``(phi_i - w_i) / (1 - rho)`` and ``F``
+        maximise ``min(mm / mm_req, dm / dm_req)`` on the check grid (Nelder-Mead, from
+        the last solution when there is one, else from offsets of -1 and ``F = 1``); a
+        design that scores 5 % above both demands there must then pass the exact check on
+        the dense grid. The tones (not the ``phi``) are what the status shows."""
+        g = self.guards
+        if g.detune_degree <= 0 or not self.robust:
+            return False
+        ts = self.plant.ts_s
+        ws = sorted(t.w_rad for t in tones)
+        self._last_ok = None
+        self._slack = False  # every move is checked again
+        warm = self._warm.get(len(ws))
+        # the last solution moved with the tones: the cheap case, tracked tones
+        if warm is not None:
+            rate, offs, f = warm
+            rho = math.exp(-rate * ts)
+            phis = [w + o * (1.0 - rho) for w, o in zip(ws, offs, strict=True)]
+            got = self._detuned_design(ws, s0_at, rho, phis, f)
+            if got is not None and self._detuned_ok(ws, rho, *got):
+                self._put_detuned(tones, ws, rate, rho, offs, f, got)
+                return True
+        if self._clock < self._detune_next or self._dt_future is not None:
+            # searched lately, or a search under way: the partial notch meanwhile, and the
+            # tones designed again once a search may run (they may not move till then)
+            self._detune_retry = True
+            return False
+        self._detune_next = self._clock + round(g.detune_every_s / ts)
+        self.status.detune_searches += 1
+        if self.design_in_background:  # the real-time loop: 0.1-1.4 s of CPU, off the loop
+            self._dt_future = _executor().submit(self._detune_all, ws, s0_at, warm)
+            self._dt_epoch = self._epoch
+            return False
+        got_all = self._detune_all(ws, s0_at, warm)
+        if got_all is None:
+            self._warm.pop(len(ws), None)
+            return False
+        rate, offs, f, got = got_all
+        self._put_detuned(tones, ws, rate, rho_of(rate, ts), offs, f, got)
+        return True
+
+    def _detune_all(
+        self,
+        ws: list[float],
+        s0_at: list[complex],
+        warm: tuple[float, tuple[float, ...], tuple[float, ...]] | None,
+    ) -> tuple[float, tuple[float, ...], tuple[float, ...], Any] | None:
+        """The search over the notch widths (the one in use first): (width, offsets, F,
+        the design) of the first that passes the exact check, or None. Pure: it may run in
+        the worker thread."""
+        ts = self.plant.ts_s
+        rates = list(self.guards.notch_rates_rad_s)
+        if warm is not None and warm[0] in rates:  # the width in use first
+            rates.remove(warm[0])
+            rates.insert(0, warm[0])
+        for rate in rates:
+            rho = rho_of(rate, ts)
+            found = self._detune_search(ws, s0_at, rho, warm if warm and warm[0] == rate else None)
+            if found is None:
+                continue
+            offs, f = found
+            phis = [w + o * (1.0 - rho) for w, o in zip(ws, offs, strict=True)]
+            got = self._detuned_design(ws, s0_at, rho, phis, f)
+            if got is not None and self._detuned_ok(ws, rho, *got):
+                return rate, offs, f, got
+        return None
+
+    def _detune_collect(self) -> None:
+        """A background search has ended: its solution becomes the warm start, and the
+        tracker's tones are designed again at this step (the warm path installs it)."""
+        done, got = self._worker_result("_dt_future", "detuned notch search")
+        if not done or got is None or self._dt_epoch != self._epoch:
+            return
+        self._warm[len(got[1])] = (got[0], got[1], got[2])
+        self._tried = ()  # the same tones, designed again now
+
+    def _detuned_design(
+        self,
+        ws: list[float],
+        s0_at: list[complex],
+        rho: float,
+        phis: list[float],
+        f: tuple[float, ...],
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]] | None:
+        """(phis, c, the bank's fixed factor) of the detuned notch, or None."""
+        if not all(0.0 < p < math.pi for p in phis):
+            return None
+        hr_f = tuple(float(v) for v in mul(self.hr, (1.0, *f)))
+        try:
+            c = resonator_q(self._b, self.plant.d, s0_at, phis, hr=hr_f, rho=rho, at=ws)
+        except DesignError:
+            return None
+        fixed = tuple(float(v) for v in mul(self._qfixed, (1.0, *f)))
+        return tuple(phis), c, fixed
+
+    def _detuned_syp(
+        self, w: np.ndarray, g1: np.ndarray, g2f: np.ndarray, rho: float,
+        phis: tuple[float, ...], c: tuple[float, ...], fixed: tuple[float, ...],
+    ) -> np.ndarray:  # fmt: skip
+        """Syp on ``w`` of the detuned notch (``g2f`` holds the plain fixed factor)."""
+        zi = np.exp(-1j * w)
+        extra = evaluate(fixed, w) / evaluate(self._qfixed, w)
+        q = resonator_basis(list(phis), rho, zi) @ np.asarray(c, dtype=float)
+        return g1 - g2f * extra * q
+
+    def _detune_grid(self, ws: list[float], width: float) -> tuple[np.ndarray, ...]:
+        """The search's grid: the check grid and 24 points within 8 widths of each tone
+        and of where its pole pair may go (two widths below it)."""
+        pts = [self._rw]
+        for w0 in ws:
+            for centre in (w0, w0 - 2.0 * width):
+                pts.append(centre + width * self._rlocal)
+        w = np.unique(np.concatenate(pts))
+        w = w[(w > 0.0) & (w < math.pi)]
+        g1, g2f, _ = self._curves(w)
+        return w, g1, g2f
+
+    def _detune_search(
+        self,
+        ws: list[float],
+        s0_at: list[complex],
+        rho: float,
+        warm: tuple[float, tuple[float, ...], tuple[float, ...]] | None,
+    ) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        """(the poles' offsets in notch widths, F) that score >= 1.05 on the search grid."""
+        from scipy.optimize import minimize
+
+        g = self.guards
+        n, k = g.detune_degree, len(ws)
+        width = 1.0 - rho
+        w, g1, g2f = self._detune_grid(ws, width)
+        mm_req = 1.0 / g.max_syp
+        dm_req = self.EXACT_DM_FACTOR * g.min_delay_samples
+
+        def score(x: np.ndarray) -> float:
+            phis = [wi + o * width for wi, o in zip(ws, x[:k], strict=True)]
+            got = self._detuned_design(ws, s0_at, rho, phis, tuple(x[k:]))
+            if got is None:
+                return 10.0
+            syp = self._detuned_syp(w, g1, g2f, rho, *got)
+            if not np.all(np.isfinite(syp)):
+                return 10.0
+            mm, dm = margins_of_syp(w, syp)
+            return -min(mm / mm_req, dm / dm_req)
+
+        starts = [np.array([-1.0] * k + [0.0] * n)]
+        if warm is not None:
+            starts.insert(0, np.array([*warm[1], *warm[2]]))
+        best: tuple[float, np.ndarray] | None = None
+        for x0 in starts:
+            simplex = np.vstack([x0, x0 + np.diag([0.5] * k + [0.3] * n)])
+            o = minimize(
+                score, x0, method="Nelder-Mead",
+                options={"maxiter": 300 * (n + k), "xatol": 1e-4, "fatol": 1e-4,
+                         "initial_simplex": simplex},
+            )  # fmt: skip
+            if best is None or o.fun < best[0]:
+                best = (float(o.fun), o.x)
+            if best[0] <= -1.05:
+                break
+        if best is None or best[0] > -1.05:
+            return None
+        x = best[1]
+        return tuple(float(v) for v in x[:k]), tuple(float(v) for v in x[k:])
+
+    def _detuned_ok(
+        self,
+        ws: list[float],
+        rho: float,
+        phis: tuple[float, ...],
+        c: tuple[float, ...],
+        fixed: tuple[float, ...],
+    ) -> bool:
+        """The exact check of a detuned notch: on the dense grid with points around each
+        tone and pole pair, max |Syp| <= ``max_syp`` and the delay margin 5 % above the
+        demand; and Syp at every tone its target."""
+        width = 1.0 - rho
+        w = np.concatenate(
+            [self._dense_grid()[0], *(c0 + width * self._rlocal for c0 in (*ws, *phis))]
+        )
+        w = np.unique(w[(w > 0.0) & (w < math.pi)])
+        g1, g2f, _ = self._curves(w)
+        syp = self._detuned_syp(w, g1, g2f, rho, phis, c, fixed)
+        wt = np.asarray(ws)
+        g1t, g2ft, _ = self._curves(wt)
+        at = self._detuned_syp(wt, g1t, g2ft, rho, phis, c, fixed)
+        want = np.array([self.kappa(x) for x in ws])
+        if not np.all(np.isfinite(syp)) or np.max(np.abs(at - want)) > 1e-6:
+            return False
+        mm, dm = margins_of_syp(w, syp)
+        g = self.guards
+        return bool(1.0 / mm <= g.max_syp and dm >= self.EXACT_DM_FACTOR * g.min_delay_samples)
+
+    def _put_detuned(
+        self,
+        tones: tuple[Tone, ...],
+        ws: list[float],
+        rate: float,
+        rho: float,
+        offs: tuple[float, ...],
+        f: tuple[float, ...],
+        got: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]],
+    ) -> None:
+        phis, c, fixed = got
+        self._warm[len(ws)] = (rate, offs, f)
+        self._put_in(tones, tuple(ws), rate, rho, c, depth=1.0, poles=phis, fixed=fixed)
+
     def _put_in(
         self,
         tones: tuple[Tone, ...],
@@ -535,11 +819,18 @@ class AdaptiveRS:
         c: tuple[float, ...],
         *,
         depth: float,
+        poles: tuple[float, ...] | None = None,
+        fixed: tuple[float, ...] | None = None,
     ) -> None:
         """Install the resonators for ``tones`` (the largest first; ``ws`` sorted) and
-        say so in the status."""
-        self._rst_do("set_resonators", ws, rho, c, self._qfixed)
+        say so in the status. ``poles``, ``fixed``: a detuned notch's resonator angles
+        and numerator factor (default: on the tones, the plain fixed factor)."""
+        self._rst_do("set_resonators", poles or ws, rho, c, fixed or self._qfixed)
         st = self.status
+        st.notch_detune_rad = (
+            0.0 if poles is None else max((p - w for p, w in zip(poles, ws, strict=True)), key=abs)
+        )
+        st.tone_residual = abs(self.kappa(tones[0].w_rad))
         st.installed_w_rad = tones[0].w_rad
         st.installed_tones = ws
         st.notch_rate_rad_s = rate
@@ -635,11 +926,7 @@ class AdaptiveRS:
         Where it fails, the delay margin itself (the crossovers' phase margins over their
         frequencies, as ``hil design`` and the sweep report it) decides, on a dense grid,
         with 5 % to spare; max |Syp| is checked on that grid too."""
-        if self._dense is None:
-            w = np.unique(np.concatenate([log_grid(4096), np.linspace(1e-4, math.pi, 4096)]))
-            g1, g2f, _ = self._curves(w)
-            self._dense = (w, np.exp(-1j * w), g1, g2f)
-        w, zi, g1, g2f = self._dense
+        w, zi, g1, g2f = self._dense_grid()
         extra = [self._local(t, max(1.0 - rho, 1e-6)) for t in ws]
         if extra:
             w = np.concatenate([w, *(e[0] for e in extra)])
@@ -655,6 +942,14 @@ class AdaptiveRS:
         g = self.guards
         return bool(1.0 / mm <= g.max_syp and dm >= self.EXACT_DM_FACTOR * g.min_delay_samples)
 
+    def _dense_grid(self) -> tuple[np.ndarray, ...]:
+        """(w, e^{-jw}, g1, g2 times the fixed factor) on the exact check's grid (lazy)."""
+        if self._dense is None:
+            w = np.unique(np.concatenate([log_grid(4096), np.linspace(1e-4, math.pi, 4096)]))
+            g1, g2f, _ = self._curves(w)
+            self._dense = (w, np.exp(-1j * w), g1, g2f)
+        return self._dense
+
     def _harm(self, r: float, y: float) -> None:
         """Robust scheme, do no harm: the tracking error's power (60 s) just before a new
         tone set went in is compared with its mean power over ``harm_window_s`` once the
@@ -668,7 +963,12 @@ class AdaptiveRS:
         ts = self.plant.ts_s
         e = r - y
         k = math.exp(-ts / g.harm_window_s)
-        self._perf = k * self._perf + (1.0 - k) * e * e
+        # an exponential average from zero is biased low for its first minutes (at 80 s
+        # it read 74 % of the power): a baseline taken then made a working set of notches
+        # look no better; divided by the weight it has had, it is unbiased from the start
+        self._perf_raw = k * self._perf_raw + (1.0 - k) * e * e
+        self._perf_seen = k * self._perf_seen + (1.0 - k)
+        self._perf = self._perf_raw / self._perf_seen
         self._clock += 1
         self._bans = [(w, until) for w, until in self._bans if until > self._clock]
         trial = self._trial
@@ -682,7 +982,7 @@ class AdaptiveRS:
         after = self._trial_sum / self._trial_n if self._trial_n else self._perf
         self._trial = None
         self._trial_sum, self._trial_n = 0.0, 0
-        if after > g.harm_ratio * before and added:
+        if after > g.harm_ratio * (1.0 + g.harm_tolerance) * before and added:
             until = self._clock + round(g.harm_ban_s / ts)
             self._bans.extend((w, until) for w in added)
             self.status.harm_trips += 1
@@ -707,6 +1007,11 @@ class AdaptiveRS:
         assert isinstance(est, ToneTracker)
         if self.status.broadband:
             return  # the loop is shaped for the measured spectrum: _broadband_step decides
+        if self._dt_future is not None:
+            self._detune_collect()
+        elif self._detune_retry and self._clock >= self._detune_next:
+            self._detune_retry = False
+            self._tried = ()  # the put-off search may run now: the same tones again
         found = tuple(t for t in est.tones() if not self._banned(t.w_rad))
         g = self.guards
         rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
@@ -732,7 +1037,8 @@ class AdaptiveRS:
             if refine:
                 self._refined = self._clock
             before = self._tones
-            if self.install_tones(found) and self._trial is None:
+            trial = self._trial
+            if self.install_tones(found) and (trial is None or self._trial_grown < 2):
                 added = tuple(
                     t.w_rad
                     for t in self._tones
@@ -743,7 +1049,23 @@ class AdaptiveRS:
                     rate_now = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
                     settle = round((g.fade_s + 3.0 / rate_now) / self.plant.ts_s)
                     end = settle + round(g.harm_window_s / self.plant.ts_s)
-                    self._trial = (self._clock + settle, self._clock + end, self._perf, added)
+                    # a tone added while another is on trial: the whole set is judged,
+                    # from now, against the loop before the first (judged alone, the
+                    # first's window held the second tone coming in and its notch's
+                    # transient: 0.2 Hz beside 0.05 Hz was taken out at every rate);
+                    # at most twice, or a flickering tone would put the verdict off
+                    # a verdict held for the set it judged: a tone barred beside an
+                    # unmodelled larger one (0.2 Hz, whose notch's waterbed raised 1 deg
+                    # at 0.05 Hz by 12 % at Ts = 1 s) is tried again with the new set
+                    self._bans = []
+                    prev: tuple[float, ...] = ()
+                    if trial is None:
+                        self._trial_grown = 0
+                        base = self._perf
+                    else:
+                        self._trial_grown += 1
+                        base, prev = trial[2], trial[3]
+                    self._trial = (self._clock + settle, self._clock + end, base, prev + added)
                     self._trial_sum, self._trial_n = 0.0, 0
 
     # -- broadband (a sea) -----------------------------------------------------------
@@ -877,16 +1199,23 @@ class AdaptiveRS:
         }  # fmt: skip
 
     def _bb_collect(self) -> None:
-        fut = self._bb_future
-        if not fut.done():
-            return
-        self._bb_future = None
+        done, got = self._worker_result("_bb_future", "broadband shaping")
+        if done:
+            self._bb_apply(got)
+
+    def _worker_result(self, attr: str, what: str) -> tuple[bool, Any]:
+        """(ended, its result) of the worker's job in ``self.<attr>``; the job is let go
+        once ended. One that raised keeps the loop as it is: (False, None), refused once
+        with its reason."""
+        fut = getattr(self, attr)
+        if fut is None or not fut.done():
+            return False, None
+        setattr(self, attr, None)
         try:
-            got = fut.result()
-        except Exception as exc:  # a failed solve keeps the loop as it is
-            self._refuse(f"broadband shaping failed: {type(exc).__name__}")
-            return
-        self._bb_apply(got)
+            return True, fut.result()
+        except Exception as exc:
+            self._refuse(f"{what} failed: {type(exc).__name__}")
+            return False, None
 
     def _bb_apply(self, got: dict[str, Any]) -> None:
         """Notches, the shaping in force, a new shaping, or the central loop: whichever the
@@ -1055,6 +1384,11 @@ class AdaptiveRS:
 
 
 _EXECUTOR: Any = None
+
+
+def rho_of(rate_rad_s: float, ts_s: float) -> float:
+    """A notch's pole radius for its width (rad/s) at the period ``ts_s``."""
+    return math.exp(-rate_rad_s * ts_s)
 
 
 def _executor() -> Any:

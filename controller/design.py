@@ -317,10 +317,17 @@ def resonator_q(
     *,
     hr: tuple[float, ...],
     rho: float,
+    at: list[float] | None = None,
 ) -> tuple[float, ...]:
     """Output weights ``c`` of the Youla parameter ``Q = (1 - q^-1) Hr sum_i c_i x_i``
     (coupled-form resonators at ``ws``, radius ``rho``) putting every tone into S:
     ``Q(e^{-j w_j}) = S0(e^{-j w_j}) / (e^{-j d w_j} B(e^{-j w_j}))``, 2k real equations.
+
+    The tones are ``at`` (default: the resonators' own angles ``ws``). A *detuned* notch
+    has its resonator's poles at another angle than the tone it interpolates: the loop's
+    pole pair is then free to move off the tone, which keeps the margins where a pair on
+    the tone cannot (0.3 Hz at Ts = 1 s; see ``AdaptiveRS._install_detuned``). ``hr``
+    holds any further fixed numerator factor.
 
     The same family of Q as the direct form ``B_Q / A_Q`` (a numerator of degree 2k - 1 over
     ``prod D_i``), but a state that a moved tone only rotates: the controller can be
@@ -330,17 +337,18 @@ def resonator_q(
     k = len(ws)
     if k == 0:
         return ()
-    if len(s0_at) != k:
-        raise DesignError("one S0 value per tone")
+    tones = list(ws) if at is None else list(at)
+    if len(s0_at) != k or len(tones) != k:
+        raise DesignError("one S0 value and one tone per resonator")
     if not 0.0 < rho < 1.0:
         raise DesignError("a notch radius must lie in (0, 1)")
-    for w in ws:
+    for w in (*ws, *tones):
         if not 0.0 < w < math.pi:
             raise DesignError("a tone must lie in (0, pi) rad/sample")
     rows = np.zeros((2 * k, 2 * k))
     rhs = np.zeros(2 * k)
     trig = [(math.cos(w), math.sin(w)) for w in ws]
-    for j, wj in enumerate(ws):
+    for j, wj in enumerate(tones):
         zi = cmath.exp(-1j * wj)
         den = horner(b, zi) * zi**d * (1.0 - zi) * horner(hr, zi)
         if abs(den) < 1e-12:

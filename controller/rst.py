@@ -265,8 +265,15 @@ class YoulaRST:
 
     @property
     def resonators(self) -> tuple[tuple[float, ...], float, tuple[float, ...]] | None:
+        """(the resonators' angles, radius, weights) of the bank in force, or None."""
         r = self._res
         return None if r is None else (r.ws, r.rho, r.c)
+
+    @property
+    def resonator_fixed(self) -> tuple[float, ...] | None:
+        """The fixed numerator factor the bank in force applies to its states."""
+        r = self._res
+        return None if r is None else r.fixed
 
     def reset(self, *, y0: float, u0: float) -> None:
         """Re-initialise every history to the steady state (y0, u0): a bumpless start."""

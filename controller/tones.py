@@ -254,6 +254,8 @@ class ToneTracker:
         #: showing a tone found another in its place): the disturbance changed at once
         self.seeds = 0
         self.jumps = 0
+        #: stages released from a tone an earlier stage holds (they search again)
+        self.released = 0
 
     # -- per sample -------------------------------------------------------------------
 
@@ -303,6 +305,8 @@ class ToneTracker:
                 rho = self._rho_start
                 st.held = 0  # it holds nothing now: whatever it showed has gone
                 st.shown = False
+            if i > 0:
+                self._release_duplicate(i, st)
             x_in = xn
             xn = _notch_step(st, xn, rho, lam, avg, fast)
             if self._seed_n >= 8:
@@ -310,6 +314,36 @@ class ToneTracker:
                 if self._n % self._seed_every == 0 and len(st.past) == self._seed_n:
                     self._seed(i, st)
         self._judge()
+
+    def _release_duplicate(self, i: int, st: _Stage) -> None:
+        """Two stages on one tone: the later lets it go at once and searches again, from
+        the middle of the widest gap the other stages leave in the band. A later stage can
+        lock on a tone before the earlier one that should hold it has converged; once the
+        earlier one has, the later one's input holds none of it, and its power took 400 s
+        to fade (1 deg at 0.03 Hz beside 0.1 and 0.25 Hz at Ts = 1 s was found at 1000 s).
+        It is a duplicate when an earlier stage within 5 % of its frequency is shown and
+        settled (wander under 1e-3): a sea's wandering peaks are left to fade as before
+        (released, they moved when the seas' shaping came in: a tone in a sea 0.42 ->
+        0.75 deg)."""
+        if st.rho <= self._rho_start:
+            return
+        w = _w_of(st.alpha)
+        for other in self._stages[:i]:
+            if abs(_w_of(other.alpha) - w) <= 0.05 * w and other.shown and other.dev <= 1e-3:
+                break
+        else:
+            return
+        taken = sorted([st.lo, st.hi, *(o.alpha for o in self._stages if o is not st)])
+        gap = max(range(len(taken) - 1), key=lambda k: taken[k + 1] - taken[k])
+        st.alpha = 0.5 * (taken[gap] + taken[gap + 1])
+        st.rho = self._rho_start
+        st.s1 = st.s2 = 0.0
+        st.info = 0.0
+        st.held = 0
+        st.shown = False
+        st.dev = 1.0
+        st.w_slow = _w_of(st.alpha)
+        self.released += 1
 
     def _seed(self, i: int, st: _Stage) -> None:
         """Acquisition. The notch's estimate converges over periods of its tone: a clean
@@ -341,16 +375,23 @@ class ToneTracker:
             return
         power = float(x @ x) / x.size
         if i > 0:
-            # a tone, not the residue of one an earlier stage is taking out: a twentieth
-            # of the tracker's input at least, and no earlier stage on (nearly) it
-            first = self._stages[0].past
-            x0 = np.fromiter(first, dtype=float, count=len(first))
-            if power < 0.05 * float(x0 @ x0) / max(x0.size, 1):
-                return
+            # a tone, not the residue of one an earlier stage is taking out: no earlier
+            # stage on (nearly) it, and at the plant output (where the tones are compared:
+            # the pre-filter's difference shrinks a slow tone) a twentieth at least of the
+            # largest an earlier stage holds. Measured in the pre-filtered signal, a 1 deg
+            # 0.03 Hz tone beside 0.7 deg at 0.1 Hz and 0.5 deg at 0.25 Hz was 4.9 % of the
+            # input's power and waited 1200 s at Ts = 1 s
             for other in self._stages[:i]:
                 wo = _w_of(other.alpha)
                 if abs(wo - w) <= 0.05 * w:
                     return
+            top = max(
+                self._output_amplitude(_w_of(o.alpha), math.sqrt(2.0 * o.ms_bp))
+                for o in self._stages[:i]
+            )
+            amp_here = self._output_amplitude(w, math.sqrt(2.0 * power))
+            if amp_here < self.cfg.min_relative * top:
+                return
         # the tone's phasor over each half of the window: one amplitude (a ringing that
         # decays, or a tone that is coming in, fits alpha as well as a tone does)
         k = np.arange(x.size, dtype=float)

@@ -20,10 +20,11 @@ from numpy.typing import NDArray
 from controller.adaptive import METHODS, AdaptiveGuards, AdaptiveRS
 from controller.design import Plant, PoleSpec, central_poles, tone_w
 from controller.impid import IMPID, IMPIDTuning, design_impid
+from controller.intersample import Intersample
 from controller.pid import PID, PIDGains, tune_pid
 from controller.tones import TrackerConfig
 from plant_sim.glider import GliderParams, State, trim
-from plant_sim.linear import discrete_model
+from plant_sim.linear import discrete_model, linearise
 
 FloatArray = NDArray[np.float64]
 
@@ -80,6 +81,16 @@ class LoopSetup:
         )
         return Plant(dm.a, dm.b, dm.d, self.ts_s)
 
+    def intersample(self, theta_rad: float | None = None) -> Intersample | None:
+        """The continuous model at the trim for ``theta_rad``, for the robust scheme's
+        tone target (the least error between samples); None for the paper's scheme and
+        with a modelled input delay (its held command is not the model's)."""
+        if self.method != "robust" or self.delay_s:
+            return None
+        th = self.theta0_rad if theta_rad is None else theta_rad
+        m = linearise(self.params, th)
+        return Intersample(m.a, m.b, m.c, self.ts_s, sensor=self.pitch_filter)
+
     def p0(self, plant: Plant) -> FloatArray:
         """The central closed-loop poles for ``plant``."""
         return central_poles(plant, self.poles, n_hr=len(self.hr) - 1)
@@ -103,7 +114,7 @@ class ScheduledRS:
         self.status = ctrl.status
         self.schedule_tol_rad = schedule_tol_rad
         self._theta = setup.theta0_rad
-        self._cache: dict[float, Plant] = {}
+        self._cache: dict[float, tuple[Plant, Intersample | None]] = {}
 
     def step(self, r: float, y: float) -> float:
         u = self.act(r, y)
@@ -115,11 +126,14 @@ class ScheduledRS:
         if abs(r - self._theta) > self.schedule_tol_rad:
             self._theta = r
             key = round(r, 9)
-            plant = self._cache.get(key) or self.setup.plant(r)
-            if key not in self._cache and len(self._cache) >= 32:  # bounded: an operator
-                self._cache.pop(next(iter(self._cache)))  # can ask for any reference
-            self._cache[key] = plant
-            self.ctrl.set_plant(plant, self.setup.p0(plant))
+            got = self._cache.get(key)
+            if got is None:
+                got = (self.setup.plant(r), self.setup.intersample(r))
+                if len(self._cache) >= 32:  # bounded: an operator can ask for any reference
+                    self._cache.pop(next(iter(self._cache)))
+            self._cache[key] = got
+            plant, inter = got
+            self.ctrl.set_plant(plant, self.setup.p0(plant), inter)
         return self.ctrl.act(r, y)
 
     def learn(self) -> None:
@@ -156,6 +170,7 @@ def make_rs(
         du_max=lim.speed_max_m_s * setup.ts_s,
         method=setup.method,
         tracker=TrackerConfig(tones=setup.tones) if setup.method == "robust" else None,
+        intersample=setup.intersample(),
     )
     if not adaptive and freq_hz is None:
         ctrl.adapt = False

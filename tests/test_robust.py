@@ -52,18 +52,22 @@ def test_every_installed_tone_design_has_6_db_and_one_sample(ts_s: float, tone_h
     mm, dm_s = a.margins()
     assert 20 * math.log10(1 / mm) <= 6.0
     assert dm_s >= ts_s
-    # the tone is in S: |Syp| vanishes at it (or, for a partial notch where no full one
-    # keeps the margins, 0.3 Hz at Ts = 1 s, is cut by the notch's depth)
-    if a.status.installed_tones:
-        _, syp = a.syp(np.array([tone_w(tone_hz, ts_s)]))
-        depth = a.status.notch_depth
-        if depth == 1.0:
-            assert abs(syp[0]) < 1e-9
-        else:
-            assert a.guards.min_partial_depth <= depth < 1.0
-            central = make_rs(robust(ts_s), freq_hz=None, adaptive=True).ctrl
-            _, s0 = central.syp(np.array([tone_w(tone_hz, ts_s)]))
-            assert abs(syp[0]) == pytest.approx((1.0 - depth) * abs(s0[0]), rel=1e-9)
+    # the tone is in S: Syp at it is the design's target kappa, the sampled error that
+    # leaves the least error between samples (|kappa| < 0.03: 0 would leave twice the
+    # ripple); for a partial notch, (1 - depth) of the central loop's plus depth kappa
+    assert a.status.installed_tones
+    w = tone_w(tone_hz, ts_s)
+    _, syp = a.syp(np.array([w]))
+    kappa = a.kappa(w)
+    assert abs(kappa) < 0.03 and abs(kappa) == pytest.approx(a.status.tone_residual, abs=1e-12)
+    depth = a.status.notch_depth
+    if depth == 1.0:
+        assert abs(syp[0] - kappa) < 1e-9
+    else:
+        assert a.guards.min_partial_depth <= depth < 1.0
+        central = make_rs(robust(ts_s), freq_hz=None, adaptive=True).ctrl
+        _, s0 = central.syp(np.array([w]))
+        assert syp[0] == pytest.approx((1.0 - depth) * s0[0] + depth * kappa, abs=1e-9)
 
 
 def _stability_margins(control, pl, r, s):  # type: ignore[no-untyped-def]
@@ -607,22 +611,27 @@ def test_a_jump_in_closed_loop_is_followed_and_the_spectrum_forgets_the_old_tone
 
 
 def test_a_tone_no_full_notch_can_take_gets_the_deepest_partial_one() -> None:
-    """0.4 Hz at Ts = 1 s (0.1 Hz from Nyquist): no full internal model keeps 6 dB and one
-    sample, so the resonators are scaled by kappa, the deepest that does. At the tone
-    Syp is (1 - kappa) times the central loop's (an identity of the scaling), and the
-    installed loop's margins, from python-control on the expanded R and S, hold."""
+    """0.4 Hz at Ts = 1 s (0.1 Hz from Nyquist), the detuned notch off: no full internal
+    model on the tone keeps 6 dB and one sample, so the resonators are scaled by kappa,
+    the deepest that does. At the tone Syp is (1 - kappa) times the central loop's plus
+    kappa times the design's target (an identity of the scaling), and the installed
+    loop's margins, from python-control on the expanded R and S, hold."""
+    import dataclasses
+
     from controller.tones import Tone
 
     control = pytest.importorskip("control")
     a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    a.guards = dataclasses.replace(a.guards, detune_degree=0)
     w = tone_w(0.4, 1.0)
     _, central = a.syp([w])
     assert a.install_tones((Tone(w, math.radians(1.0), 100.0),))
     kappa = a.status.notch_depth
     assert a.guards.min_partial_depth <= kappa < 1.0
-    assert a.status.installed_tones == (w,)
+    assert a.status.installed_tones == (w,) and a.status.notch_detune_rad == 0.0
     _, now = a.syp([w])
-    assert abs(now[0]) == pytest.approx((1.0 - kappa) * abs(central[0]), rel=1e-9)
+    target = (1.0 - kappa) * central[0] + kappa * a.kappa(w)
+    assert now[0] == pytest.approx(target, abs=1e-9)
     r, s, _ = a.current_rs()
     sm = _stability_margins(control, a.plant, r, s)
     assert min(sm) >= 1.0 / a.guards.max_syp - 1e-6
@@ -638,8 +647,9 @@ def test_a_tone_no_full_notch_can_take_gets_the_deepest_partial_one() -> None:
 
 
 def test_the_partial_notch_beats_the_refusal_in_closed_loop(monkeypatch) -> None:
-    """The same tone in the sweep's closed loop: with the partial notch Es falls below 0.7
-    of PID's; refused (``min_partial_depth = 1``), the central loop's 0.9 of PID's."""
+    """The same tone in the sweep's closed loop, the detuned notch off: with the partial
+    notch Es falls below 0.7 of PID's; refused (``min_partial_depth = 1``), the central
+    loop's 0.9 of PID's."""
     import functools
 
     import hil.controllers as hc
@@ -649,11 +659,267 @@ def test_the_partial_notch_beats_the_refusal_in_closed_loop(monkeypatch) -> None
         {"scenario": [{"name": "x", "ts_s": 1.0, "tones": [{"hz": 0.4, "deg": 1.0}]}]}
     )[0]
     pid = sweep.run_one(spec, "pid")["es_deg"]
+    monkeypatch.setattr(hc, "AdaptiveGuards", functools.partial(AdaptiveGuards, detune_degree=0))
     got = sweep.run_one(spec, "adaptive")
     assert got["stable"] and got["es_deg"] < 0.7 * pid
     assert 0.25 <= got["notch_depth_min"] < 1.0
     assert got["modulus_margin_min"] >= 1 / 1.99 - 1e-6 and got["delay_margin_min_s"] >= 1.0
-    off = functools.partial(AdaptiveGuards, min_partial_depth=1.0)
+    off = functools.partial(AdaptiveGuards, min_partial_depth=1.0, detune_degree=0)
     monkeypatch.setattr(hc, "AdaptiveGuards", off)
     refused = sweep.run_one(spec, "adaptive")
     assert refused["es_deg"] > 0.85 * pid
+
+
+# --- a detuned notch, and the least error between samples -----------------------------------
+
+
+def _continuous(ts_s: float):  # type: ignore[no-untyped-def]
+    from plant_sim.linear import linearise
+
+    return linearise(GliderParams(), THETA0), robust(ts_s).plant()
+
+
+@pytest.mark.parametrize(("ts_s", "hz"), [(1.0, 0.3), (1.0, 0.05), (0.5, 0.2), (0.1, 0.3)])
+def test_the_intersample_model_holds_the_sampled_one(ts_s: float, hz: float) -> None:
+    """H(0) of the continuous model held by ZOH is the sampled model's own response
+    q^-d B / A at the tone; with the averaging sensor, e^{-jw} times H's mean over the
+    period is the averaging model's (plant_sim.linear.discretise_mean): two independent
+    derivations of the same sampled plant."""
+    from controller.intersample import Intersample
+    from controller.poly import evaluate
+    from plant_sim.linear import discretise_mean
+
+    m, pl = _continuous(ts_s)
+    w = tone_w(hz, ts_s)
+    it = Intersample(m.a, m.b, m.c, ts_s, points=512)
+    h = it.response(w)
+    zi = np.exp(-1j * w)
+    sampled = zi**pl.d * evaluate(pl.b, np.array([w]))[0] / evaluate(pl.a, np.array([w]))[0]
+    assert h[0] == pytest.approx(sampled, rel=1e-8)
+    dm = discretise_mean(m, ts_s)
+    mean_model = zi**dm.d * evaluate(dm.b, np.array([w]))[0] / evaluate(dm.a, np.array([w]))[0]
+    assert zi * np.mean(h[1:]) == pytest.approx(mean_model, rel=1e-5)
+
+
+def test_the_least_squares_command_halves_the_ripple_in_a_brute_force_simulation() -> None:
+    """0.3 Hz at Ts = 1 s on the linear model, simulated on a fine grid with a held
+    command (no formula shared with the module): the command that zeroes the samples
+    leaves 0.049 deg per deg between them, the least-squares one about half; the module's
+    ripple and kappa agree with what the simulation shows."""
+    import scipy.linalg
+
+    from controller.intersample import Intersample
+
+    m, _ = _continuous(1.0)
+    w = tone_w(0.3, 1.0)
+    it = Intersample(m.a, m.b, m.c, 1.0)
+    n, sub, k_end = m.a.shape[0], 100, 400
+    big = np.zeros((n + 1, n + 1))
+    big[:n, :n], big[:n, n:] = m.a / sub, m.b / sub
+    e = scipy.linalg.expm(big)
+    phi, gam = e[:n, :n], e[:n, n:]
+
+    def run(u_amp: complex) -> tuple[np.ndarray, np.ndarray]:
+        x = np.zeros((n, 1))
+        err, at_samples = [], []
+        for k in range(k_end):
+            u = (u_amp * np.exp(1j * w * k)).real
+            for j in range(sub):
+                t = k + j / sub
+                y = float((m.c @ x).item()) + math.cos(2 * math.pi * 0.3 * t)
+                if k > k_end // 2:
+                    err.append(y)
+                    if j == 0:
+                        at_samples.append(y)
+                x = phi @ x + gam * u
+        return np.abs(np.array(err)), np.array(at_samples)
+
+    h0 = it.response(w)[0]
+    zero, zero_s = run(-1.0 / h0)
+    h = it.response(w)
+    rot = np.exp(1j * (w / 1.0) * it._tau)
+    u_ls = -np.mean(np.conj(h[1:]) * rot[1:]) / np.mean(np.abs(h[1:]) ** 2)
+    ls, ls_s = run(u_ls)
+    assert np.max(np.abs(zero_s)) < 1e-6  # the samples zeroed
+    assert 0.04 < zero.max() <= it.ripple(w, -1.0 / h0) * 1.01
+    assert ls.max() < 0.55 * zero.max()
+    assert ls.max() <= it.ripple(w) * 1.01
+    # the samples' error is kappa: its amplitude over the run
+    assert np.max(np.abs(ls_s)) == pytest.approx(abs(it.kappa(w)), rel=0.05)
+
+
+def test_a_detuned_notch_takes_a_tone_no_notch_on_it_can() -> None:
+    """0.3 Hz at Ts = 1 s: every notch on the tone has 0.62-0.66 samples of delay margin;
+    the detuned one (its pole pair off the tone, a numerator factor beside it) is a full
+    internal model with 6 dB and one sample, checked by python-control on the expanded R
+    and S; Syp at the tone is the target kappa to 1e-9. A tone moved by 0.3 % re-uses the
+    solution (no new search)."""
+    from controller.tones import Tone
+
+    control = pytest.importorskip("control")
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    w = tone_w(0.3, 1.0)
+    assert a.install_tones((Tone(w, math.radians(1.0), 100.0),))
+    st = a.status
+    assert st.notch_depth == 1.0 and st.notch_detune_rad != 0.0 and st.detune_searches == 1
+    assert st.installed_tones == (w,)
+    _, now = a.syp([w])
+    assert now[0] == pytest.approx(a.kappa(w), abs=1e-9)
+    r, s, _ = a.current_rs()
+    sm = _stability_margins(control, a.plant, r, s)
+    assert min(sm) >= 1.0 / a.guards.max_syp - 1e-6
+    assert delay_margin_s(a.plant, r, s, n=65536) >= a.guards.min_delay_samples * 1.0 - 1e-6
+    # the same resonator put on the tone: the margins fail
+    ws, rho, _ = a.rst.resonators or ((), 0.0, ())
+    assert ws != (w,)
+    from controller.design import resonator_q
+
+    c = resonator_q(a._b, a.plant.d, [a.tone_target(w)], [w], hr=a.hr, rho=rho)
+    a.rst.set_resonators((w,), rho, c, a._qfixed)
+    _, dm_s = a.margins()
+    assert dm_s < a.guards.min_delay_samples * 1.0
+    # a tracked tone's small move: the last solution, re-interpolated, no new search
+    assert a.install_tones((Tone(w * 1.003, math.radians(1.0), 100.0),))
+    assert a.status.detune_searches == 1 and a.status.notch_depth == 1.0
+    _, moved = a.syp([w * 1.003])
+    assert moved[0] == pytest.approx(a.kappa(w * 1.003), abs=1e-9)
+
+
+def test_the_band_top_at_ts_1s_in_closed_loop() -> None:
+    """0.3 Hz at Ts = 1 s in the sweep's closed loop: the detuned notch and the
+    inter-sample target bring Es to the least error any held command can leave (the
+    module's ripple, 0.025 deg per deg) within 10 %; the target off (intersample None,
+    the samples zeroed) leaves twice that; PID 0.98."""
+    from controller.intersample import Intersample
+    from hil.study import sweep
+
+    spec = sweep.parse(
+        {"scenario": [{"name": "x", "ts_s": 1.0, "tones": [{"hz": 0.3, "deg": 1.0}]}]}
+    )[0]
+    got = sweep.run_one(spec, "adaptive")
+    m, _ = _continuous(1.0)
+    floor = Intersample(m.a, m.b, m.c, 1.0).ripple(tone_w(0.3, 1.0))
+    assert got["stable"] and got["notch_depth_min"] == 1.0
+    assert floor <= got["es_deg"] <= 1.1 * floor
+    assert got["transient_s"] is not None and got["transient_s"] <= 150.0
+    assert got["modulus_margin_min"] >= 1 / 1.99 - 1e-6 and got["delay_margin_min_s"] >= 1.0
+    import hil.controllers as hc
+
+    orig = hc.LoopSetup.intersample
+    try:
+        hc.LoopSetup.intersample = lambda self, theta_rad=None: None  # type: ignore[method-assign]
+        plain = sweep.run_one(spec, "adaptive")
+    finally:
+        hc.LoopSetup.intersample = orig  # type: ignore[method-assign]
+    assert plain["es_deg"] > 1.8 * floor
+
+
+def test_detune_guards_are_validated() -> None:
+    with pytest.raises(ValueError, match="detune_degree"):
+        AdaptiveGuards(detune_degree=5)
+    with pytest.raises(ValueError, match="detune_every_s"):
+        AdaptiveGuards(detune_every_s=math.nan)
+    from controller.intersample import Intersample
+
+    with pytest.raises(ValueError, match="sensor"):
+        Intersample(np.eye(2), np.ones(2), np.ones(2), 1.0, sensor="median")
+    with pytest.raises(ValueError, match="finite"):
+        Intersample(np.full((2, 2), math.inf), np.ones(2), np.ones(2), 1.0)
+
+
+def _all_found(tr: ToneTracker, w: np.ndarray, ts_s: float, freqs: tuple[float, ...]) -> float:
+    """Loop time (s) at which the tracker first reports every one of ``freqs`` within 2 %."""
+    for k, v in enumerate(w):
+        tr.update(float(v))
+        got = sorted(t.w_rad / (2 * math.pi * ts_s) for t in tr.tones())
+        if len(got) == len(freqs) and all(
+            abs(f - g) <= 0.02 * g for f, g in zip(got, sorted(freqs), strict=True)
+        ):
+            return k * ts_s
+    return math.inf
+
+
+def test_a_stage_on_a_tone_an_earlier_one_holds_is_released() -> None:
+    """1 deg at 0.03 Hz beside 0.7 deg at 0.1 Hz and 0.5 deg at 0.25 Hz, Ts = 1 s: the
+    last stage locks on 0.1 Hz before the middle one has; once both hold it, the last
+    one's input has none of it. Released at once, it finds 0.03 Hz in about half the
+    time it took to let the duplicate fade (1000 s)."""
+    freqs = (0.03, 0.1, 0.25)
+    a, w = _observer(1.0, list(zip(freqs, (1.0, 0.7, 0.5), strict=True)), 0.0, seed=1)
+    on = ToneTracker(a, 1.0, TrackerConfig(tones=3))
+    t_on = _all_found(on, w, 1.0, freqs)
+    off = ToneTracker(a, 1.0, TrackerConfig(tones=3))
+    off._release_duplicate = lambda i, st: None  # type: ignore[method-assign]
+    t_off = _all_found(off, w, 1.0, freqs)
+    assert on.released >= 1 and off.released == 0
+    assert t_on <= 600.0 and t_on * 1.5 <= t_off
+
+
+def test_the_error_power_is_unbiased_from_the_start() -> None:
+    """The do-no-harm baseline: an exponential average from zero read 74 % of the power
+    at 80 s; divided by the weight it has had, a constant error's power is exact at once."""
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    for _ in range(5):
+        a._harm(THETA0, THETA0 + 0.01)
+    assert a._perf == pytest.approx(1e-4, rel=1e-9)
+
+
+def test_a_tie_is_no_harm_and_a_new_set_lifts_the_bans() -> None:
+    """A tone set whose error power is within harm_tolerance (5 %) of the power before is
+    kept (notches on real tones beside a larger one not yet found); 20 % worse is taken
+    out and barred; a new tone in the set lifts the bar (the verdict held for the set it
+    judged)."""
+    from controller.tones import Tone
+
+    w = tone_w(0.1, 1.0)
+    for worse, tripped in ((1.02, 0), (1.2, 1)):
+        a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+        a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
+        assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
+        a._trial = (a._clock + 1, a._clock + 6, 1e-4, (w,))
+        for _ in range(10):
+            a._harm(THETA0, THETA0 + 0.01 * math.sqrt(worse))
+        assert a.status.harm_trips == tripped, worse
+    assert a._banned(w)
+    a.estimator.tones = lambda: (Tone(tone_w(0.03, 1.0), math.radians(1.0), 100.0),)  # type: ignore[method-assign]
+    a._robust_step()
+    assert a.status.installed_tones and not a._banned(w)
+
+
+def test_a_two_tone_set_near_the_band_top_gets_a_detuned_bank() -> None:
+    """0.05 and 0.3 Hz at Ts = 1 s: no bank on the tones keeps the margins; the detuned
+    one holds both (python-control's margins on the expanded R and S), with Syp at each
+    tone its target."""
+    from controller.tones import Tone
+
+    control = pytest.importorskip("control")
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    ws = (tone_w(0.05, 1.0), tone_w(0.3, 1.0))
+    tones = (Tone(ws[0], math.radians(1.0), 100.0), Tone(ws[1], math.radians(0.7), 100.0))
+    assert a.install_tones(tones)
+    st = a.status
+    assert st.installed_tones == ws and st.notch_depth == 1.0 and st.notch_detune_rad != 0.0
+    _, at = a.syp(list(ws))
+    for v, w in zip(at, ws, strict=True):
+        assert v == pytest.approx(a.kappa(w), abs=1e-9)
+    r, s, _ = a.current_rs()
+    assert min(_stability_margins(control, a.plant, r, s)) >= 1.0 / a.guards.max_syp - 1e-6
+    assert delay_margin_s(a.plant, r, s, n=65536) >= a.guards.min_delay_samples * 1.0 - 1e-6
+
+
+def test_the_real_time_loop_searches_in_the_background() -> None:
+    """With design_in_background (the onboard loop), a search is not run inside the
+    sample: the partial notch holds while the worker searches, and the step after it
+    ends installs the detuned notch."""
+    from controller.tones import Tone
+
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    a.design_in_background = True
+    tone = Tone(tone_w(0.3, 1.0), math.radians(1.0), 100.0)
+    assert a.install_tones((tone,))
+    assert a.status.notch_depth < 1.0 and a._dt_future is not None
+    a._dt_future.result(timeout=60)
+    a.estimator.tones = lambda: (tone,)  # type: ignore[method-assign]
+    a._robust_step()
+    assert a.status.notch_depth == 1.0 and a.status.notch_detune_rad != 0.0
+    assert a.status.detune_searches == 1

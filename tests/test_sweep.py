@@ -354,7 +354,7 @@ def test_the_verdict_marks_worse_but_not_rounding() -> None:
 def test_the_shipped_scenario_files_parse(name: str) -> None:
     """The files docs/robustness.md measures with: every scenario valid, names unique, and
     what the issue's targets name is in them (every rate with noise and CAN resolution, the
-    hull at every rate, 0.3 Hz at every rate)."""
+    hull at every rate, 0.3 Hz at every rate, two and three tones at every rate)."""
     from hil.study.sweep import load
 
     root = Path(__file__).resolve().parent.parent
@@ -367,5 +367,7 @@ def test_the_shipped_scenario_files_parse(name: str) -> None:
         assert {s.ts_s for s in specs if s.group == "hull"} == rates
         edge = {s.ts_s for s in specs if len(s.tones) == 1 and s.tones[0].freq_hz == 0.3}
         assert rates <= edge
+        for n in (2, 3):  # two and three tones at once, at every rate
+            assert {s.ts_s for s in specs if len({t.freq_hz for t in s.tones}) == n} >= rates
     else:
         assert len({s.seed for s in specs}) == 12

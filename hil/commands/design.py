@@ -81,6 +81,9 @@ def main(args: argparse.Namespace) -> int:
         extra.update(
             shaping=st.shaping,
             notch_rate_rad_s=st.notch_rate_rad_s,
+            notch_depth=st.notch_depth,
+            notch_detune_rad=st.notch_detune_rad,
+            tone_residual=st.tone_residual,
             tone_installed=bool(st.installed_tones),
             last_refusal=st.last_refusal,
         )
