@@ -314,7 +314,8 @@ class AdaptiveRS:
         self._rg2fix = self._rg2 * self._rfix
         self._rlocal = np.concatenate([-np.geomspace(8.0, 0.05, 12), np.geomspace(0.05, 8.0, 12)])
         self._local_cache: dict[tuple[int, float], tuple[np.ndarray, ...]] = {}
-        self._dense: tuple[np.ndarray, ...] | None = None  # the exact check's grid (lazy)
+        #: the exact check's grid (lazy), with the central design's generation it is for
+        self._dense: tuple[int, tuple[np.ndarray, ...]] | None = None
         self._epoch = getattr(self, "_epoch", 0) + 1
 
     def _p_level(self) -> float:
@@ -943,12 +944,17 @@ class AdaptiveRS:
         return bool(1.0 / mm <= g.max_syp and dm >= self.EXACT_DM_FACTOR * g.min_delay_samples)
 
     def _dense_grid(self) -> tuple[np.ndarray, ...]:
-        """(w, e^{-jw}, g1, g2 times the fixed factor) on the exact check's grid (lazy)."""
-        if self._dense is None:
+        """(w, e^{-jw}, g1, g2 times the fixed factor) on the exact check's grid (lazy).
+        Tagged with the central design's generation: the detuned search builds it in the
+        worker thread, and a re-linearisation meanwhile must not leave the old model's."""
+        epoch = self._epoch
+        got = self._dense
+        if got is None or got[0] != epoch:
             w = np.unique(np.concatenate([log_grid(4096), np.linspace(1e-4, math.pi, 4096)]))
             g1, g2f, _ = self._curves(w)
-            self._dense = (w, np.exp(-1j * w), g1, g2f)
-        return self._dense
+            got = (epoch, (w, np.exp(-1j * w), g1, g2f))
+            self._dense = got
+        return got[1]
 
     def _harm(self, r: float, y: float) -> None:
         """Robust scheme, do no harm: the tracking error's power (60 s) just before a new

@@ -923,3 +923,14 @@ def test_the_real_time_loop_searches_in_the_background() -> None:
     a._robust_step()
     assert a.status.notch_depth == 1.0 and a.status.notch_detune_rad != 0.0
     assert a.status.detune_searches == 1
+
+
+def test_the_exact_check_grid_is_for_the_central_design_in_force() -> None:
+    """The dense grid is tagged with the central design's generation: one the worker built
+    for the model before a re-linearisation is not used after it."""
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    w, _, g1, _ = a._dense_grid()
+    stale = (w, np.exp(-1j * w), np.zeros_like(g1), np.zeros_like(g1))
+    a._dense = (a._epoch - 1, stale)
+    _, _, now, _ = a._dense_grid()
+    assert np.allclose(now, g1) and a._dense[0] == a._epoch
