@@ -475,6 +475,20 @@ def _add_sweep(sub: Any) -> None:
         help="run every scenario's RS controllers with this adaptive scheme (default: each"
         " scenario's method, robust unless the file says otherwise)",
     )
+    w.add_argument(
+        "--group",
+        action="append",
+        metavar="NAME",
+        default=None,
+        help="run only the scenarios of this group (repeatable; the names the table shows)",
+    )
+    w.add_argument(
+        "--skip-group",
+        action="append",
+        metavar="NAME",
+        default=None,
+        help="leave this group's scenarios out (repeatable)",
+    )
     w.set_defaults(command_module="sweep")
 
 

@@ -371,3 +371,28 @@ def test_the_shipped_scenario_files_parse(name: str) -> None:
             assert {s.ts_s for s in specs if len({t.freq_hz for t in s.tones}) == n} >= rates
     else:
         assert len({s.seed for s in specs}) == 12
+
+
+def test_groups_can_be_run_or_left_out_and_a_wrong_name_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--group runs only a group's scenarios, --skip-group leaves one out (CI leaves the
+    hull and Monte Carlo groups out); a name that is no group of the file is refused in
+    one line that lists the groups there are, and nothing runs."""
+    f = tmp_path / "g.toml"
+    f.write_text(
+        "[defaults]\nduration_s = 60.0\n"
+        '[[grid]]\nname = "a"\nts_s = [1.0]\ntones = [[{ hz = 0.05, deg = 1.0 }]]\n'
+        '[[grid]]\nname = "b"\nts_s = [1.0]\nnoise_deg = [0.02, 0.05]\n'
+    )
+    out = tmp_path / "o.json"
+    assert main(["sweep", str(f), "--jobs", "1", "--skip-group", "b", "--json", str(out)]) == 0
+    assert {s["group"] for s in _results(out)} == {"a"}
+    assert main(["sweep", str(f), "--jobs", "1", "--group", "b", "--json", str(out)]) == 0
+    got = _results(out)
+    assert {s["group"] for s in got} == {"b"} and len(got) == 2
+    capsys.readouterr()
+    assert main(["sweep", str(f), "--group", "c", "--json", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--group 'c'" in err[0] and "'a', 'b'" in err[0]
+    assert main(["sweep", str(f), "--group", "a", "--skip-group", "a"]) == 2

@@ -93,10 +93,36 @@ def print_table(doc: dict[str, Any]) -> None:
     )
 
 
+def select_groups(
+    specs: list[sweep.ScenarioSpec], *, only: list[str] | None, skip: list[str] | None
+) -> list[sweep.ScenarioSpec]:
+    """The scenarios of the groups ``only`` (all if None) less those of ``skip``; a name
+    that is no group of the file is refused, naming the groups there are."""
+    from hil.config import ConfigError
+
+    names = list(dict.fromkeys(s.group for s in specs))
+    for flag, given in (("--group", only), ("--skip-group", skip)):
+        for name in given or ():
+            if name not in names:
+                raise ConfigError(
+                    f"{flag} {name!r}: no such group in the file (its groups: "
+                    + ", ".join(repr(n) for n in names)
+                    + ")"
+                )
+    keep = [s for s in specs if (not only or s.group in only) and s.group not in (skip or ())]
+    if not keep:
+        raise ConfigError("--group/--skip-group leave no scenario to run")
+    return keep
+
+
 def main(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     check_output_dir(args.report, "--report")
-    specs = sweep.load(args.scenarios)
+    specs = select_groups(
+        sweep.load(args.scenarios),
+        only=getattr(args, "group", None),
+        skip=getattr(args, "skip_group", None),
+    )
     if getattr(args, "method", None):
         import dataclasses
 
