@@ -530,7 +530,7 @@ class AdaptiveRS:
                 rates.remove(now)
                 rates.insert(0, now)
             for rate in rates:
-                rho = math.exp(-rate * ts)
+                rho = rho_of(rate, ts)
                 try:
                     c = resonator_q(self._b, self.plant.d, s0_at, ws, hr=self.hr, rho=rho)
                 except DesignError as exc:
@@ -568,7 +568,7 @@ class AdaptiveRS:
         ws = [tone.w_rad]
         best: tuple[float, float, float, tuple[float, ...]] | None = None
         for rate in g.notch_rates_rad_s:
-            rho = math.exp(-rate * ts)
+            rho = rho_of(rate, ts)
             try:
                 c = resonator_q(self._b, self.plant.d, s0_at, ws, hr=self.hr, rho=rho)
             except DesignError:
@@ -620,7 +620,7 @@ class AdaptiveRS:
         # the last solution moved with the tones: the cheap case, tracked tones
         if warm is not None:
             rate, offs, f = warm
-            rho = math.exp(-rate * ts)
+            rho = rho_of(rate, ts)
             phis = [w + o * (1.0 - rho) for w, o in zip(ws, offs, strict=True)]
             got = self._detuned_design(ws, s0_at, rho, phis, f)
             if got is not None and self._detuned_ok(ws, rho, *got):

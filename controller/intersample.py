@@ -94,6 +94,7 @@ class Intersample:
         big[:n, n:] = bm * ts_s
         e = scipy.linalg.expm(big)
         self._phi, self._gam = e[:n, :n], e[:n, n:].ravel()
+        self._kappas: dict[float, complex] = {}  # a redesign asks for a tone's several times
 
     def response(self, w_rad: float) -> np.ndarray:
         """``H(tau)`` at ``tau = 0`` and the quadrature's midpoints, for the tone ``w_rad``."""
@@ -104,6 +105,15 @@ class Intersample:
         """The sampled error per unit of tone that leaves the least error between samples."""
         if not 0.0 < w_rad < math.pi:
             raise ValueError("a tone must lie in (0, pi) rad/sample")
+        got = self._kappas.get(w_rad)
+        if got is None:
+            got = self._kappa(w_rad)
+            if len(self._kappas) >= 32:  # bounded: a tracked tone moves a little each time
+                self._kappas.clear()
+            self._kappas[w_rad] = got
+        return got
+
+    def _kappa(self, w_rad: float) -> complex:
         h = self.response(w_rad)
         omega = w_rad / self.ts_s
         rot = np.exp(1j * omega * self._tau)
