@@ -13,6 +13,7 @@ which a tone can be rejected at all.
 from __future__ import annotations
 
 import cmath
+import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from controller.design import (
     youla_q_tuples,
 )
 from controller.intersample import Intersample
+from controller.pid import pid_noise_gain
 from controller.poly import DesignError, FloatArray, delay, evaluate, mul
 from controller.rls import RLSConfig, ToneEstimator
 from controller.rst import YoulaRST
@@ -119,6 +121,10 @@ class AdaptiveGuards:
     #: after a re-linearisation (a reference step) the spectrum takes nothing in for this
     #: long: the new trim's transient in the observer is no sea
     broadband_hold_s: float = 300.0
+    #: and for this long no tone is added to those the loop holds (the ones it holds are
+    #: followed): under a wrong hull the step leaves the loop's own mode ringing, which
+    #: the tracker reports as a tone, and a notch on it moves the mode it chases
+    tone_hold_s: float = 300.0
     #: robust scheme: a single tone that no full notch can take within the margins gets
     #: the deepest partial notch that keeps them, if it takes out at least this fraction
     #: of the tone (1: never; the tone is refused and the central loop runs)
@@ -130,6 +136,10 @@ class AdaptiveGuards:
     #: a detuned notch's search (0.1-1.4 s of CPU) runs at most once per this much loop
     #: time; a tracked tone's small moves re-use the last solution and cost 10 ms
     detune_every_s: float = 30.0
+    #: a tone model is installed only if it takes out of the output at least this many
+    #: times the sensor noise's power it lets in (predicted, on the measured noise;
+    #: ``_noise_pays``); 0: no such bar
+    noise_pay_factor: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_modulus_margin < 1.0:
@@ -144,8 +154,14 @@ class AdaptiveGuards:
             raise ValueError("adaptive.min_partial_depth must lie in (0, 1]")
         if not 0 <= self.detune_degree <= 4:
             raise ValueError("adaptive.detune_degree must be an integer in 0-4")
+        if not (math.isfinite(self.noise_pay_factor) and self.noise_pay_factor >= 0):
+            raise ValueError("adaptive.noise_pay_factor must be a finite number >= 0")
         if not (math.isfinite(self.detune_every_s) and self.detune_every_s >= 0):
             raise ValueError("adaptive.detune_every_s must be a finite time >= 0")
+        for name in ("broadband_hold_s", "tone_hold_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"adaptive.{name} must be a finite time >= 0")
         if self.max_rate_per_s is not None and not self.max_rate_per_s > 0:
             raise ValueError("adaptive.max_rate_per_s must be > 0")
 
@@ -265,6 +281,11 @@ class AdaptiveRS:
         self._bb_sum, self._bb_n = 0.0, 0
         self._bb_ban_until = 0
         self._jumps = 0  # the tracker's count of tones replaced at once, last seen
+        self._noise_var = 0.0  # the sensor noise's variance the monitor measured (rad^2)
+        self._noise_at = -(10**9)  # the sample it was measured at
+        self._noise_barred = False
+        self._hold_until = 0  # no tone is added before this sample (a reference step's)
+        self._hold_tones: tuple[float, ...] = ()  # but those known at the step
         #: the last detuned notch found for each number of tones: (width rad/s, the poles'
         #: offsets in widths, F), the warm start of the next design (a set of two tones
         #: for a while, a spurious one after a reference step, kept the single tone's)
@@ -307,6 +328,7 @@ class AdaptiveRS:
         self._rw = w
         self._rg2 = av * evaluate(mul(delay(plant.d), plant.b), w) / pv
         self._rg1 = av * evaluate(self.s0, w) / pv - self._rg2 * sh.at(w)
+        self._rg1_abs = np.abs(self._rg1)
         self._rdelay = small_gain_delay(w, self.guards.min_delay_samples)
         self._last_ok = None  # a new central design: every notch is checked again
         self._rzi = np.exp(-1j * w)
@@ -405,6 +427,13 @@ class AdaptiveRS:
         self.plant, self.p0, self.s0, self.r0 = plant, p0a, s0, r0
         self.rst.set_model(plant, r0, s0, t)
         self._set_central(plant)
+        self._hold_until = self._clock + round(self.guards.tone_hold_s / plant.ts_s)
+        # the tones known at the step: installed, and (a sea's shaping in force, which
+        # set the notches aside) those the tracker reports
+        known = list(self._tones)
+        if isinstance(self.estimator, ToneTracker):
+            known += self.estimator.tones()
+        self._hold_tones = tuple(t.w_rad for t in known)
         if self.spectrum is not None:  # p is another signal on the new model
             self.spectrum.clear(hold_s=self.guards.broadband_hold_s)
             if self.status.broadband:  # designed for the old central loop: faded out
@@ -496,6 +525,7 @@ class AdaptiveRS:
         tone while none does. False (with a reason) if no tone could be installed."""
         g = self.guards
         ts = self.plant.ts_s
+        self._noise_barred = False  # a design barred for the noise it lets in (said then)
         cand = [t for t in tones if g.w_min_rad <= t.w_rad <= g.w_max_rad]
         why = "" if len(cand) == len(tones) else "a tone outside the rejectable band"
         cand.sort(key=lambda t: -t.amplitude)
@@ -512,6 +542,12 @@ class AdaptiveRS:
                         f" {g.max_rate_per_s:.3g}/s"
                     )
             cand = kept
+        # each tone must pay for the noise its own notch lets in (a small one would ride
+        # on a large one in the set's account)
+        paying = [t for t in cand if self._tone_pays(t)]
+        if len(paying) < len(cand):
+            why = ""  # said by the refusal
+        cand = paying
         # two tones closer than the notches' width are one tone to this design
         merged: list[Tone] = []
         for t in cand:
@@ -538,8 +574,12 @@ class AdaptiveRS:
                     break
                 if self._checked_recently(ws, rate) or self._robust_ok(ws, rho, c):
                     self._last_ok = (tuple(ws), rate)
-                    self._put_in(tuple(cand), tuple(ws), rate, rho, c, depth=1.0)
-                    return True
+                    if self._put_in(tuple(cand), tuple(ws), rate, rho, c, depth=1.0):
+                        return True
+                    # the noise it lets in outweighs the tones: fewer tones, not another
+                    # notch on the same (a detuned or partial one costs the same noise)
+                    why = ""  # said (and counted) by the refusal
+                    break
             else:
                 why = f"no notch keeps |Syp| <= {g.max_syp:g} and {g.min_delay_samples:g} sample"
                 if self._install_detuned(tuple(cand), s0_at) or (
@@ -547,7 +587,7 @@ class AdaptiveRS:
                 ):
                     return True
             cand = cand[:-1]
-        if why:
+        if why and not self._noise_barred:
             self._refuse(why)
         self.fall_back()
         return False
@@ -587,8 +627,7 @@ class AdaptiveRS:
         if best is None:
             return False
         kappa, rate, rho, ck = best
-        self._put_in((tone,), tuple(ws), rate, rho, ck, depth=kappa)
-        return True
+        return self._put_in((tone,), tuple(ws), rate, rho, ck, depth=kappa)
 
     def _install_detuned(self, tones: tuple[Tone, ...], s0_at: list[complex]) -> bool:
         """A tone set that no notch *on* its tones can take within the margins: a full
@@ -624,8 +663,7 @@ class AdaptiveRS:
             phis = [w + o * (1.0 - rho) for w, o in zip(ws, offs, strict=True)]
             got = self._detuned_design(ws, s0_at, rho, phis, f)
             if got is not None and self._detuned_ok(ws, rho, *got):
-                self._put_detuned(tones, ws, rate, rho, offs, f, got)
-                return True
+                return self._put_detuned(tones, ws, rate, rho, offs, f, got)
         if self._clock < self._detune_next or self._dt_future is not None:
             # searched lately, or a search under way: the partial notch meanwhile, and the
             # tones designed again once a search may run (they may not move till then)
@@ -642,8 +680,7 @@ class AdaptiveRS:
             self._warm.pop(len(ws), None)
             return False
         rate, offs, f, got = got_all
-        self._put_detuned(tones, ws, rate, rho_of(rate, ts), offs, f, got)
-        return True
+        return self._put_detuned(tones, ws, rate, rho_of(rate, ts), offs, f, got)
 
     def _detune_all(
         self,
@@ -705,7 +742,9 @@ class AdaptiveRS:
     ) -> np.ndarray:  # fmt: skip
         """Syp on ``w`` of the detuned notch (``g2f`` holds the plain fixed factor)."""
         zi = np.exp(-1j * w)
-        extra = evaluate(fixed, w) / evaluate(self._qfixed, w)
+        # the bank's factor beyond the plain one (F); the plain notch has none (and the
+        # ratio is 0/0 where (1 - q^-1) Hr vanishes)
+        extra = 1.0 if fixed == self._qfixed else evaluate(fixed, w) / evaluate(self._qfixed, w)
         q = resonator_basis(list(phis), rho, zi) @ np.asarray(c, dtype=float)
         return g1 - g2f * extra * q
 
@@ -806,10 +845,10 @@ class AdaptiveRS:
         offs: tuple[float, ...],
         f: tuple[float, ...],
         got: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]],
-    ) -> None:
+    ) -> bool:
         phis, c, fixed = got
         self._warm[len(ws)] = (rate, offs, f)
-        self._put_in(tones, tuple(ws), rate, rho, c, depth=1.0, poles=phis, fixed=fixed)
+        return self._put_in(tones, tuple(ws), rate, rho, c, depth=1.0, poles=phis, fixed=fixed)
 
     def _put_in(
         self,
@@ -822,10 +861,14 @@ class AdaptiveRS:
         depth: float,
         poles: tuple[float, ...] | None = None,
         fixed: tuple[float, ...] | None = None,
-    ) -> None:
+    ) -> bool:
         """Install the resonators for ``tones`` (the largest first; ``ws`` sorted) and
         say so in the status. ``poles``, ``fixed``: a detuned notch's resonator angles
-        and numerator factor (default: on the tones, the plain fixed factor)."""
+        and numerator factor (default: on the tones, the plain fixed factor). False (and
+        nothing installed) when the design would pass more sensor noise than it takes
+        out of the tones (:meth:`_noise_pays`)."""
+        if not self._noise_pays(tones, ws, rho, c, poles or ws, fixed or self._qfixed, depth=depth):
+            return False
         self._rst_do("set_resonators", poles or ws, rho, c, fixed or self._qfixed)
         st = self.status
         st.notch_detune_rad = (
@@ -839,6 +882,129 @@ class AdaptiveRS:
         st.redesigns += 1
         st.fallback = False
         self._tones = tones
+        return True
+
+    def _noise_pays(
+        self,
+        tones: tuple[Tone, ...],
+        ws: tuple[float, ...],
+        rho: float,
+        c: tuple[float, ...],
+        poles: tuple[float, ...],
+        fixed: tuple[float, ...],
+        *,
+        depth: float = 1.0,
+    ) -> bool:
+        """Do no harm, before the fact: the internal model of ``tones`` must take out of
+        the output more of the tones' power than it lets in of the white sensor noise.
+        Against the central loop (no tone model), with the noise's variance ``s2`` as the
+        spectrum monitor measures it, the predicted change of the output variance is
+
+            sum_i a_i^2 / 2 (|Syp(w_i)|^2 - |Syp_c(w_i)|^2) + s2 (N^2 - N_c^2),
+
+        ``N`` the noise gain ``sqrt(mean_w |1 - Syp|^2)``; the tones must win by
+        ``noise_pay_factor``. A notch near the top of the band raises N the most (at 0.42
+        Hz with Ts = 1 s, 2.7 times the central loop's): 0.05 deg of noise alone once
+        made a 0.02 deg "tone" there, whose notch doubled the noise's Es. No measured
+        noise yet (the monitor's first 256 s), or the controller told its tone: no bar."""
+        k = self.guards.noise_pay_factor
+        if k <= 0 or self.fixed_w_rad is not None:
+            return True
+        s2 = self._sensor_noise_var()
+        if s2 <= 0.0:
+            return True
+        # |Syp| <= 2 (6 dB) bounds |1 - Syp| by 3, so N^2 - N_c^2 < 9: a set far above the
+        # noise needs no integral. First on a cheap lower bound of what it takes out: the
+        # central |Syp| interpolated on the check grid (smooth: within 25 %), and at each
+        # tone what a notch of this depth leaves, ``(1 - depth) Syp_c + depth kappa``
+        lo = 0.0
+        for t in tones:
+            g = self._g1_abs(t.w_rad)
+            left = (1.0 - depth) * 1.25 * g + depth * abs(self.kappa(t.w_rad))
+            lo += 0.5 * t.amplitude**2 * ((0.8 * g) ** 2 - left**2)
+        if lo > 9.0 * k * s2:
+            return True
+        wt = np.asarray([t.w_rad for t in tones], dtype=float)
+        g1t, g2ft, _ = self._curves(wt)
+        syp_t = self._detuned_syp(wt, g1t, g2ft, rho, poles, c, fixed)
+        amp2 = np.asarray([t.amplitude for t in tones], dtype=float) ** 2
+        gain = float(np.sum(0.5 * amp2 * (np.abs(g1t) ** 2 - np.abs(syp_t) ** 2)))
+        if gain > 9.0 * k * s2:
+            return True
+        n2, n2_central = self._noise_gain_sq(ws, rho, c, poles, fixed)
+        if gain > k * s2 * (n2 - n2_central):
+            return True
+        ts = self.plant.ts_s
+        self._noise_barred = True
+        self._refuse(
+            f"the tone model at {tones[-1].w_rad / (2 * math.pi * ts):.3g} Hz"
+            f" ({math.degrees(tones[-1].amplitude):.2g} deg) would let in more sensor noise"
+            " than it takes out"
+        )
+        return False
+
+    def _tone_pays(self, tone: Tone) -> bool:
+        """:meth:`_noise_pays` for one tone with a notch of its own (on the tone, the
+        widest width): the bar each tone of a set must pass alone."""
+        g = self.guards
+        if g.noise_pay_factor <= 0 or self.fixed_w_rad is not None:
+            return True
+        s2 = self._sensor_noise_var()
+        if s2 <= 0.0:
+            return True
+        w = tone.w_rad
+        take = (0.8 * self._g1_abs(w)) ** 2 - abs(self.kappa(w)) ** 2
+        if 0.5 * tone.amplitude**2 * take > 9.0 * g.noise_pay_factor * s2:
+            return True  # far above the noise (see _noise_pays)
+        rho = rho_of(g.notch_rates_rad_s[0], self.plant.ts_s)
+        try:
+            c = resonator_q(self._b, self.plant.d, [self.tone_target(w)], [w], hr=self.hr, rho=rho)
+        except DesignError:
+            return True  # no notch to weigh: the design's own checks decide
+        return self._noise_pays((tone,), (w,), rho, c, (w,), self._qfixed)
+
+    def _g1_abs(self, w: float) -> float:
+        """|Syp| of the central loop at ``w``, interpolated on the check grid (cheap)."""
+        return float(np.interp(w, self._rw, self._rg1_abs))
+
+    def _noise_gain_sq(
+        self,
+        ws: tuple[float, ...],
+        rho: float,
+        c: tuple[float, ...],
+        poles: tuple[float, ...],
+        fixed: tuple[float, ...],
+    ) -> tuple[float, float]:
+        """``mean_w |1 - Syp|^2`` (the variance white sensor noise of unit variance leaves
+        in the pitch) of the loop with these resonators, and of the central loop: the
+        trapezoid rule on 1025 points uniform in (0, pi) and 24 within eight notch widths
+        of each tone and pole pair (a narrow notch's peak falls between the uniform ones)."""
+        width = max(1.0 - rho, 1e-6)
+        local = [x + width * self._rlocal for x in (*ws, *poles)]
+        w = np.concatenate([np.linspace(1e-6, math.pi - 1e-6, 1025), *local])
+        w = np.unique(np.clip(w, 1e-6, math.pi - 1e-6))
+        g1, g2f, _ = self._curves(w)
+        syp = self._detuned_syp(w, g1, g2f, rho, poles, c, fixed)
+        span = float(w[-1] - w[0])
+        return (
+            float(np.trapezoid(np.abs(1.0 - syp) ** 2, w)) / span,
+            float(np.trapezoid(np.abs(1.0 - g1) ** 2, w)) / span,
+        )
+
+    def _sensor_noise_var(self) -> float:
+        """The white sensor noise's variance (rad^2) as the spectrum monitor last measured
+        it (its floor: the broadband decision measures it every ``broadband_every_s``),
+        measured here only when that is over twice as old (a Welch spectrum, 1-2 ms: not
+        in every minute's learn); 0 while the monitor has too little."""
+        mon = self.spectrum
+        if mon is None:
+            return 0.0
+        if self._clock - self._noise_at > round(
+            2.0 * self.guards.broadband_every_s / self.plant.ts_s
+        ):
+            self._noise_at = self._clock
+            self._noise_var = mon.spectrum().noise_var if mon.ready else 0.0
+        return self._noise_var
 
     def _spacing(self, w: float) -> float:
         """The fixed check grid's spacing near ``w`` (rad/sample)."""
@@ -1019,6 +1185,9 @@ class AdaptiveRS:
             self._detune_retry = False
             self._tried = ()  # the put-off search may run now: the same tones again
         found = tuple(t for t in est.tones() if not self._banned(t.w_rad))
+        if self._clock < self._hold_until:  # after a reference step: no new tone yet
+            known = (*self._hold_tones, *(h.w_rad for h in self._tones))
+            found = tuple(t for t in found if any(abs(t.w_rad - h) <= 0.05 * h for h in known))
         g = self.guards
         rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
         width = rate * self.plant.ts_s
@@ -1100,6 +1269,12 @@ class AdaptiveRS:
 
         return g1, g2, h1, h2
 
+    def _sup0(self, w: np.ndarray) -> np.ndarray:
+        """The pole-placement design's Sup (no shaping): the reference both the central
+        shaping's and the sea's bounds on the controller's gain above 0.15 Hz are against."""
+        av = evaluate(self.plant.a, w)
+        return -av * evaluate(self.r0, w) / evaluate(self.p0, w)
+
     def _broadband_step(self, e: float) -> None:
         """Robust scheme, broadband: judge a shaping on trial; every ``broadband_every_s``
         measure the spectrum and decide between the notches (the tracker's tones hold the
@@ -1129,6 +1304,7 @@ class AdaptiveRS:
         if self._clock < self._bb_ban_until or self._bb_future is not None:
             return
         spec = mon.spectrum()
+        self._noise_var, self._noise_at = spec.noise_var, self._clock
         if spec.total <= 0.0:
             if self.status.broadband:
                 self._bb_remove()
@@ -1196,7 +1372,7 @@ class AdaptiveRS:
                 warnings.simplefilter("ignore")  # cvxpy's "may be inaccurate": checked below
                 d = shape_for_spectrum(
                     g1, g2, h1, h2, self.plant.ts_s, w, phi, nv,
-                    fixed=self._qfixed, spec=self.broadband_spec,
+                    fixed=self._qfixed, spec=self.broadband_spec, sup_ref=self._sup0,
                 )  # fmt: skip
         j_new = cost(d.at(w), d.at(uni)) if d.coef else None
         return {
@@ -1438,7 +1614,13 @@ def _shaped(
     )
     got = _SHAPED.get(key)
     if got is None:
-        got = shape(plant.a, plant.b, plant.d, plant.ts_s, r0, s0, p0, hr=hr, spec=spec)
+        sp = spec or ShapingSpec()
+        if sp.noise_max is None and sp.noise_vs_pid is not None:
+            # the noise bound relative to the baseline PID tuned on the same model
+            gain = pid_noise_gain(plant)
+            if math.isfinite(gain) and gain > 0:
+                sp = dataclasses.replace(sp, noise_max=sp.noise_vs_pid * gain)
+        got = shape(plant.a, plant.b, plant.d, plant.ts_s, r0, s0, p0, hr=hr, spec=sp)
         if len(_SHAPED) >= 64:
             _SHAPED.pop(next(iter(_SHAPED)))
         _SHAPED[key] = got

@@ -87,6 +87,11 @@ class SpectrumMonitor:
         return len(self._ring) * self.te_s
 
     @property
+    def ready(self) -> bool:
+        """Enough samples for one Welch segment: :meth:`spectrum` measures something."""
+        return len(self._ring) >= self.nperseg
+
+    @property
     def full(self) -> bool:
         return len(self._ring) == self._ring.maxlen
 

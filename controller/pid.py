@@ -116,6 +116,19 @@ def pid_as_rst(gains: PIDGains, ts_s: float) -> tuple[FloatArray, FloatArray, Fl
     return r / k, s / k, t / k
 
 
+def pid_noise_gain(plant: Plant, gains: PIDGains | None = None, *, n: int = 3200) -> float:
+    """``sqrt(mean_w |Typ|^2)`` of the loop of ``plant`` with the (unsaturated) PID of
+    ``gains`` (default: :func:`tune_pid`'s on the same model), over ``n`` frequencies
+    uniform in (0, pi]: the RMS pitch that unit white sensor noise leaves with the PID."""
+    from controller.shaping import noise_gain, uniform_grid  # shaping is the heavier module
+
+    g = gains or tune_pid(plant)
+    r, s, _ = pid_as_rst(g, plant.ts_s)
+    w = uniform_grid(n)
+    pcl = _closed_loop(plant, r, s)
+    return noise_gain(output_sensitivity(plant, r, s, pcl, w))
+
+
 def _closed_loop(plant: Plant, r: FloatArray, s: FloatArray) -> FloatArray:
     return padd(mul(plant.a, s), mul(delay(plant.d), plant.b, r))
 

@@ -25,6 +25,10 @@ in S and ``Hr`` in R. The constraints, on a frequency grid dense in log w:
   made worse), the tightest of a few bounds that the plant at this rate admits;
 * ``|Sup| <= sup_factor |Sup0|`` above ``sup_from_hz``: no large controller gain
   where the plant has none (it only drives the slider into its rate limit);
+* ``sqrt(mean_w |Typ|^2) <= noise_max`` (uniform in w: white sensor noise's variance
+  in the pitch), ``noise_vs_pid`` times the PID's tuned on the same model: with noise
+  alone the loop is quieter than the baseline (dropped, and said, if no band bound
+  admits it);
 
 and the objective is the mean ``|Syp|^2`` over the band (on the log grid: it
 weighs the low frequencies, where the loop can reject) plus ``mu`` times the
@@ -70,7 +74,7 @@ class ShapingSpec:
     ms: float = 1.8
     tau_samples: float = 1.2
     laguerre_rate_rad_s: float = 1.0
-    order: int = 6
+    order: int = 10
     band_hz: float = 0.2
     mu: float = 3.0
     grid: int = 400
@@ -81,8 +85,15 @@ class ShapingSpec:
     sup_factor: float = 10.0
     #: |Syp| may not exceed this anywhere in the disturbance band: the first of these
     #: that the plant at this rate admits (at Ts = 1 s, 1.1 is infeasible)
-    band_max: tuple[float, ...] = (1.1, 1.15, 1.2, 1.3, 1.5)
+    band_max: tuple[float, ...] = (1.1, 1.15, 1.2, 1.25, 1.3, 1.4, 1.5)
     sup_from_hz: float = 0.15
+    #: white sensor noise reaches the pitch through ``Typ``: its gain
+    #: ``sqrt(mean_w |Typ|^2)`` (uniform in w: the noise's variance ratio) may not exceed
+    #: this many times the PID's tuned on the same model (``controller.pid.tune_pid``), so
+    #: with noise alone the loop is no worse than the baseline. None: no bound
+    noise_vs_pid: float | None = 0.85
+    #: the bound itself, set from ``noise_vs_pid`` by the design (or given: it wins)
+    noise_max: float | None = None
 
     def __post_init__(self) -> None:
         if not 1.0 < self.ms < 10.0:
@@ -95,6 +106,10 @@ class ShapingSpec:
             raise ValueError("shaping needs band_hz > 0, mu >= 0 and grid >= 50")
         if not self.sup_factor > 0:
             raise ValueError("shaping.sup_factor must be > 0")
+        for name in ("noise_vs_pid", "noise_max"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"shaping.{name} must be a positive number or absent")
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,6 +164,18 @@ def laguerre(a: float, order: int) -> tuple[FloatArray, list[FloatArray]]:
     return den, nums
 
 
+def uniform_grid(n: int) -> FloatArray:
+    """``n`` frequencies uniform in (0, pi] rad/sample: a mean of ``|H|^2`` over them is
+    the variance gain of ``H`` for white noise."""
+    return np.linspace(math.pi / n, math.pi, n)
+
+
+def noise_gain(syp: np.ndarray) -> float:
+    """``sqrt(mean |1 - Syp|^2)`` of ``Syp`` on a :func:`uniform_grid`: the RMS of the
+    pitch that unit white sensor noise leaves (``Typ = 1 - Syp``)."""
+    return float(np.sqrt(np.mean(np.abs(1.0 - np.asarray(syp)) ** 2)))
+
+
 def small_gain_delay(w: FloatArray, tau_samples: float) -> FloatArray:
     """``|e^{-j w tau} - 1|``: the size of an extra delay of ``tau`` samples at ``w``."""
     return 2.0 * np.abs(np.sin(0.5 * w * tau_samples))
@@ -194,28 +221,44 @@ def shape(
     g1f, g2f, h1f, h2f = g1(fine), g2(fine), h1(fine), h2(fine)
     above_f = fine > 2.0 * math.pi * sp.sup_from_hz * ts_s
     band_f = fine <= 2.0 * math.pi * sp.band_hz * ts_s
+    # the noise bound: solved on a uniform grid, checked on one eight times finer
+    uni, uni_f = uniform_grid(sp.grid), uniform_grid(8 * sp.grid)
+    g1n, g2n = g1(uni_f), g2(uni_f)
     why = ""
-    # the tightest bound on the band that this plant and rate admit, loosest last
-    for band_max in sp.band_max:
-        grid = w
-        # a semi-infinite constraint: solve on a grid, check on a finer one, add what failed
-        for _ in range(4):
-            got = _solve(cp, g1(grid), g2(grid), h1(grid), h2(grid), grid, ts_s, pole, fixed, sp,
-                         band_max)  # fmt: skip
-            if isinstance(got, str):
-                why = got
-                break
-            cand = Shaped(pole, got, fixed, f"optimal (|Syp| <= {band_max:g} in the band)")
-            q = cand.at(fine)
-            syp = g1f - g2f * q
-            bad = violations(syp, fine, ms=sp.ms, tau_samples=sp.tau_samples)
-            sup = np.abs(h1f + h2f * q) > 1.01 * sp.sup_factor * np.abs(h1f)
-            extra = fine[(above_f & sup) | (band_f & (np.abs(syp) > 1.01 * band_max))]
-            bad = np.concatenate([bad, extra[:40]])
-            if bad.size == 0:
-                return cand
-            grid = np.unique(np.concatenate([grid, bad]))
-            why = "the shaped design fails its check on the fine grid"
+    # with the noise bound first; if no band bound admits it, without it (the margins and
+    # the band matter more than the last tenth of the noise), and the status says so
+    for noise_max in (sp.noise_max, None) if sp.noise_max is not None else (None,):
+        noise_at = (g1(uni), g2(uni), uni, noise_max) if noise_max is not None else None
+        tag = f", noise <= {noise_max:.4g}" if noise_max is not None else ""
+        if noise_max is None and sp.noise_max is not None:
+            tag = f", noise bound {sp.noise_max:.4g} infeasible: {why}"
+        # the tightest bound on the band that this plant and rate admit, loosest last
+        for band_max in sp.band_max:
+            grid = w
+            # a semi-infinite constraint: solve on a grid, check on a finer one, add what
+            # failed
+            for _ in range(4):
+                got = _solve(cp, g1(grid), g2(grid), h1(grid), h2(grid), grid, ts_s, pole, fixed,
+                             sp, band_max, noise_at)  # fmt: skip
+                if isinstance(got, str):
+                    why = got
+                    break
+                cand = Shaped(pole, got, fixed, f"optimal (|Syp| <= {band_max:g} in the band{tag})")
+                q = cand.at(fine)
+                syp = g1f - g2f * q
+                bad = violations(syp, fine, ms=sp.ms, tau_samples=sp.tau_samples)
+                sup = np.abs(h1f + h2f * q) > 1.01 * sp.sup_factor * np.abs(h1f)
+                extra = fine[(above_f & sup) | (band_f & (np.abs(syp) > 1.01 * band_max))]
+                bad = np.concatenate([bad, extra[:40]])
+                if bad.size == 0:
+                    if noise_max is None or noise_gain(g1n - g2n * cand.at(uni_f)) <= (
+                        1.01 * noise_max
+                    ):
+                        return cand
+                    why = "the shaped design fails its noise bound on the fine grid"
+                    break
+                grid = np.unique(np.concatenate([grid, bad]))
+                why = "the shaped design fails its check on the fine grid"
     return Shaped(pole, (), fixed, why)
 
 
@@ -231,6 +274,7 @@ def _solve(
     fixed: tuple[float, ...],
     sp: ShapingSpec,
     band_max: float,
+    noise_at: tuple[np.ndarray, np.ndarray, FloatArray, float] | None = None,
 ) -> tuple[float, ...] | str:
     """One convex solve on the grid ``w``: the Laguerre coefficients, or why it failed."""
     basis = evaluate(fixed, w)[:, None] * laguerre_at(pole, sp.order, w)
@@ -262,6 +306,13 @@ def _solve(
         mag_s[band] <= 0.995 * band_max,
         cp.multiply(small_gain_delay(w, sp.tau_samples), mag_t) <= 0.995,
     ]
+    if noise_at is not None:
+        # sqrt(mean |Typ|^2) <= noise_max on the uniform grid (a second-order cone)
+        n1, n2, nw, noise_max = noise_at
+        nm = -n2[:, None] * (evaluate(fixed, nw)[:, None] * laguerre_at(pole, sp.order, nw))
+        n_re = 1.0 - (np.real(n1) + (np.real(nm) / scale) @ x)
+        n_im = -(np.imag(n1) + (np.imag(nm) / scale) @ x)
+        cons.append(cp.norm(cp.hstack([n_re, n_im]), 2) <= 0.995 * noise_max * math.sqrt(nw.size))
     lim = w > 2.0 * math.pi * sp.sup_from_hz * ts_s
     if lim.any():
         u_re = np.real(h1[lim]) + np.real(mu_[lim]) @ x
@@ -298,7 +349,7 @@ class BroadbandSpec:
     tau_samples: float = 1.05
     laguerre_rate_rad_s: float = 1.0
     order: int = 10
-    sup_factor: float = 10.0
+    sup_factor: float = 100.0
     sup_from_hz: float = 0.15
     min_gain: float = 0.7
     grid: int = 500
@@ -346,13 +397,16 @@ def shape_for_spectrum(
     *,
     fixed: tuple[float, ...],
     spec: BroadbandSpec | None = None,
+    sup_ref: Any = None,
 ) -> BroadbandDesign:
     """The Qb that minimises the predicted output variance
     ``sum_k phi_k |Syp(w_k)|^2 + noise_var mean_w |Typ(w)|^2`` (the disturbance's
     power ``phi_k`` at ``w_k`` rad/sample, white sensor noise of variance ``noise_var``
     reaching the pitch through ``Typ = 1 - Syp``), subject to ``|Syp| <= ms``, the
-    small-gain delay bound and ``|Sup| <= sup_factor |Sup|`` of the present loop above
-    ``sup_from_hz``; checked on a grid eight times finer, as :func:`shape`.
+    small-gain delay bound and ``|Sup| <= sup_factor |sup_ref|`` above ``sup_from_hz``
+    (``sup_ref(w)``: the central shaping's reference, the pole-placement design's Sup, so
+    that a quieter central loop does not tighten the sea's room; default the present
+    loop's ``h1``); checked on a grid eight times finer, as :func:`shape`.
 
     ``g1(w)``, ``g2(w)``: the present loop's ``Syp = g1 - g2 Qb``; ``h1, h2``: its
     ``Sup = h1 + h2 Qb``. Never raises: a failure returns no design and says why.
@@ -385,6 +439,8 @@ def shape_for_spectrum(
     lim_from = 2.0 * math.pi * sp.sup_from_hz * ts_s
     bf = evaluate(fixed, fine)[:, None] * laguerre_at(pole, sp.order, fine)
     g1f, g2f, h1f, h2f = g1(fine), g2(fine), h1(fine), h2(fine)
+    ref = sup_ref if sup_ref is not None else h1
+    reff = np.abs(ref(fine))
     bd = evaluate(fixed, w_d)[:, None] * laguerre_at(pole, sp.order, w_d)
     bu = evaluate(fixed, uniform)[:, None] * laguerre_at(pole, sp.order, uniform)
     md, mu = -g2(w_d)[:, None] * bd, -g2(uniform)[:, None] * bu
@@ -423,7 +479,7 @@ def shape_for_spectrum(
                     2,
                     axis=0,
                 )
-                <= 0.995 * sp.sup_factor * np.abs(h1g)
+                <= 0.995 * sp.sup_factor * np.abs(ref(grid[lim]))
             )
         prob = cp.Problem(cp.Minimize(objective), cons)
         try:
@@ -436,7 +492,7 @@ def shape_for_spectrum(
         qf = bf @ coef
         syp = g1f - g2f * qf
         bad = violations(syp, fine, ms=sp.ms, tau_samples=sp.tau_samples)
-        sup = (fine > lim_from) & (np.abs(h1f + h2f * qf) > 1.01 * sp.sup_factor * np.abs(h1f))
+        sup = (fine > lim_from) & (np.abs(h1f + h2f * qf) > 1.01 * sp.sup_factor * reff)
         bad = np.concatenate([bad, fine[sup][:40]])
         if bad.size == 0:
             cand = BroadbandDesign(pole, tuple(float(v) for v in coef), fixed, j0, 0.0, "optimal")

@@ -263,3 +263,31 @@ def test_guards_switch_it_off() -> None:
     _, a = _run(spec, broadband=False)
     assert a.status.broadband_designs == 0
     assert AdaptiveGuards().broadband  # on by default
+
+
+@pytest.mark.parametrize("factor", [100.0, 3.0])
+def test_the_seas_room_for_controller_gain_is_against_the_pole_placement_design(
+    factor: float,
+) -> None:
+    """|Sup| <= sup_factor |Sup0| above 0.15 Hz on a grid eight times the design's, Sup0
+    the pole-placement design's (not the shaped central loop's, whose noise bound makes
+    it quieter: against it a 12 s sea at Ts = 0.1 s lost a fifth of its rejection)."""
+    a = _central(0.1)
+    sea = WaveSpectrum(peak_period_s=12.0, hs_deg=2.0)
+    w_d, phi = 2 * math.pi * sea._f * 0.1, sea._a**2 / 2
+    spec = BroadbandSpec(sup_factor=factor)
+    d = shape_for_spectrum(
+        *_curves(a), 0.1, w_d, phi, 0.0, fixed=a._qfixed, spec=spec, sup_ref=a._sup0
+    )
+    assert d.status == "optimal" and d.j_after < d.j_before
+    _, _, h1, h2 = _curves(a)
+    w = log_grid(8 * spec.grid)
+    w = w[w > 2 * math.pi * spec.sup_from_hz * 0.1]
+    sup = np.abs(h1(w) + h2(w) * d.at(w))
+    assert np.max(sup / np.abs(a._sup0(w))) <= factor * 1.011
+    if factor == 3.0:  # a tight room binds: the design uses it and rejects less
+        loose = shape_for_spectrum(
+            *_curves(a), 0.1, w_d, phi, 0.0, fixed=a._qfixed, sup_ref=a._sup0
+        )
+        assert np.max(sup / np.abs(a._sup0(w))) > 0.9 * factor
+        assert loose.j_after < d.j_after

@@ -334,6 +334,8 @@ def test_hil_design_reports_the_margins(tmp_path) -> None:
         assert d["method"] == method
         assert d["delay_margin_samples"] == pytest.approx(d["delay_margin_s"] / ts)
         assert d["max_syp_db"] == pytest.approx(20 * math.log10(1 / d["modulus_margin"]))
+        assert d["noise_vs_pid"] == pytest.approx(d["noise_gain"] / d["noise_gain_pid"])
+        assert 0 < d["noise_gain_pid"] < 1 and d["noise_gain"] > 0
         if method == "robust":  # the issue's bounds, for the design it installs
             assert d["max_syp_db"] <= 6.0 and d["delay_margin_s"] >= ts
             assert d["tone_installed"] and d["bezout_residual"] < 1e-8
@@ -934,3 +936,189 @@ def test_the_exact_check_grid_is_for_the_central_design_in_force() -> None:
     a._dense = (a._epoch - 1, stale)
     _, _, now, _ = a._dense_grid()
     assert np.allclose(now, g1) and a._dense[0] == a._epoch
+
+
+# --- sensor noise: the central loop against the PID's, and a tone model that must pay ----
+
+
+def _impulse_noise_gain(pl, r, s):  # type: ignore[no-untyped-def]
+    """sqrt(sum h_k^2) of Typ = q^-d B R / (A S + q^-d B R), from its impulse response
+    (time domain: independent of the frequency grids the designs use). For low-order
+    polynomials (the PID's); the RS's expanded ones are too ill-conditioned for a direct
+    form: :func:`_loop_noise_gain` runs its law instead."""
+    num = np.convolve(np.concatenate([np.zeros(pl.d), pl.b]), r)
+    den = np.convolve(pl.a, s)
+    n = max(num.size, den.size)
+    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
+    x = np.zeros(100000)
+    x[0] = 1.0
+    h = scipy.signal.lfilter(num, den + num, x)
+    assert abs(h[-1000:]).max() < 1e-9  # decayed: the sum is the whole of it
+    return math.sqrt(float(np.sum(h * h)))
+
+
+def _loop_noise_gain(a: AdaptiveRS, n: int = 30000) -> float:
+    """sqrt(sum y_k^2): the pitch's response to a unit impulse of sensor noise, the
+    controller's own RST law (factored, as it runs) in closed loop with the linear model
+    ``A y = q^-d B u`` in deviations, saturation off."""
+    rst = a.rst
+    rst.u_min, rst.u_max, rst.du_max = -math.inf, math.inf, math.inf
+    rst.reset(y0=0.0, u0=0.0)
+    pl = a.plant
+    av, bv = [float(v) for v in pl.a], [float(v) for v in pl.b]
+    k0 = 2 * rst.fade_samples + 10  # a bank just installed fades in: the impulse after
+    y, u = np.zeros(n + k0), np.zeros(n + k0)
+    for t in range(n + k0):
+        acc = -sum(av[i] * y[t - i] for i in range(1, len(av)) if t >= i)
+        acc += sum(bv[j] * u[t - pl.d - j] for j in range(len(bv)) if t - pl.d - j >= 0)
+        y[t] = acc
+        u[t] = rst.step(0.0, acc + (1.0 if t == k0 else 0.0))
+    assert not y[:k0].any()  # at rest until the impulse
+    assert abs(y[-1000:]).max() < 1e-9 * abs(y).max()
+    return math.sqrt(float(np.sum(y * y)))
+
+
+@pytest.mark.parametrize("ts_s", [0.1, 0.2, 0.5, 1.0])
+def test_the_central_loop_passes_less_sensor_noise_than_the_pid(ts_s: float) -> None:
+    """The shaping's noise bound (ShapingSpec.noise_vs_pid, 0.85): the white sensor
+    noise's variance in the pitch at most 0.85^2 of the PID's tuned on the same model,
+    while |Syp| <= 1.1 over the seas' band is kept (the bound did not loosen it)."""
+    from controller.pid import pid_as_rst, tune_pid
+    from controller.shaping import ShapingSpec
+
+    a = make_rs(robust(ts_s), freq_hz=None, adaptive=False).ctrl
+    assert "noise <=" in a.status.shaping and "infeasible" not in a.status.shaping
+    pl = a.plant
+    rp, sp, _ = pid_as_rst(tune_pid(pl), ts_s)
+    w = np.linspace(1e-4, 2 * math.pi * 0.2 * ts_s, 4000)
+    band = np.max(np.abs(a.syp(w)[1]))
+    mm, dm_s = a.margins()
+    ratio = _loop_noise_gain(a) / _impulse_noise_gain(pl, rp, sp)
+    assert ratio <= ShapingSpec().noise_vs_pid * 1.02
+    assert band <= 1.1 * 1.01
+    assert mm >= 0.55 and dm_s >= ts_s
+
+
+def test_a_noise_bound_no_band_admits_is_dropped_and_said() -> None:
+    from controller.shaping import ShapingSpec
+
+    a = make_rs(robust(0.5), freq_hz=None, adaptive=False).ctrl
+    from controller.adaptive import _shaped
+
+    sh = _shaped(a.plant, a.r0, a.s0, a.p0, a.hr, ShapingSpec(noise_vs_pid=0.2))
+    assert sh.coef and "noise bound" in sh.status and "infeasible" in sh.status
+    strict = _shaped(a.plant, a.r0, a.s0, a.p0, a.hr, ShapingSpec(noise_vs_pid=None))
+    assert strict.coef and "noise" not in strict.status
+    with pytest.raises(ValueError, match="noise_vs_pid"):
+        ShapingSpec(noise_vs_pid=math.nan)
+
+
+def _with_noise(ts_s: float, noise_deg: float) -> AdaptiveRS:
+    a = make_rs(robust(ts_s), freq_hz=None, adaptive=True).ctrl
+    a._noise_var, a._noise_at = math.radians(noise_deg) ** 2, a._clock  # as measured now
+    return a
+
+
+def test_a_tone_below_the_noise_gets_no_tone_model() -> None:
+    """At the top of the band at Ts = 1 s a notch lets in the most noise: a 0.02 deg
+    "tone" in 0.05 deg of noise (what noise alone once made the tracker report) is
+    refused, with the reason; the same tone without noise, and 1 deg with it, are not."""
+    from controller.tones import Tone
+
+    w = tone_w(0.42, 1.0)
+    small = (Tone(w, math.radians(0.02), 20.0),)
+    a = _with_noise(1.0, 0.05)
+    assert not a.install_tones(small)
+    assert "more sensor noise than it takes out" in a.status.last_refusal
+    assert not a.status.installed_tones and a.status.fallback
+    assert _with_noise(1.0, 0.0).install_tones(small)  # no noise measured: no bar
+    big = _with_noise(1.0, 0.05)
+    assert big.install_tones((Tone(w, math.radians(1.0), 20.0),))
+    # with two tones the small one is the one left out, and the large one kept
+    two = _with_noise(1.0, 0.05)
+    assert two.install_tones((Tone(tone_w(0.05, 1.0), math.radians(1.0), 20.0), small[0]))
+    assert len(two.status.installed_tones) == 1
+    assert two.status.installed_tones[0] == pytest.approx(tone_w(0.05, 1.0))
+
+
+def test_the_noise_the_bar_predicts_is_the_loops() -> None:
+    """The bar's noise gain (trapezoid on a uniform grid and points around the notch)
+    against the installed loop's expanded polynomials' impulse response."""
+    from controller.tones import Tone
+
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    assert a.install_tones((Tone(tone_w(0.3, 1.0), math.radians(1.0), 20.0),))
+    poles, rho, c = a.rst.resonators
+    fixed = a.rst.resonator_fixed or a._qfixed
+    n2, n2c = a._noise_gain_sq(a.status.installed_tones, rho, c, tuple(poles), fixed)
+    assert math.sqrt(n2) == pytest.approx(_loop_noise_gain(a), rel=0.01)
+    central = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    assert math.sqrt(n2c) == pytest.approx(_loop_noise_gain(central), rel=0.01)
+    assert n2 > 2 * n2c  # a notch there costs noise: what the bar weighs
+
+
+def test_noise_alone_that_fooled_the_tracker_leaves_the_loop_no_worse_than_pid() -> None:
+    """0.05 deg of noise and CAN quantisation at Ts = 1 s, the seed whose noise made the
+    tracker report 0.02 deg at 0.42-0.43 Hz: without the bar its notch doubled Es (2.0
+    x PID); with it the loop keeps its central design there."""
+    from hil.study import sweep
+
+    spec = sweep.parse(
+        {"scenario": [{"name": "x", "ts_s": 1.0, "noise_deg": 0.05, "quantise": True, "seed": 4}]}
+    )[0]
+    pid, ad = sweep.run_one(spec, "pid"), sweep.run_one(spec, "adaptive")
+    assert ad["es_deg"] <= 1.1 * pid["es_deg"]
+    assert "sensor noise" in ad["last_refusal"]  # the bar is what kept it
+
+
+def test_after_a_reference_step_no_tone_is_added_for_a_while() -> None:
+    """A re-linearisation (a reference step) holds new tones off for tone_hold_s: the
+    step leaves a wrong hull's own mode ringing, which the tracker reports as a tone. The
+    tones the loop holds are still followed."""
+    from controller.tones import Tone
+
+    setup = robust(1.0)
+    a = make_rs(setup, freq_hz=None, adaptive=True).ctrl
+    held = Tone(tone_w(0.05, 1.0), math.radians(1.0), 50.0)
+    assert a.install_tones((held,))
+    ringing = Tone(tone_w(0.27, 1.0), math.radians(0.2), 50.0)
+    moved = Tone(held.w_rad * 1.01, held.amplitude, 50.0)
+    # the tracker also reports 0.1 Hz at the step (not installed: as when a sea's shaping
+    # in force has set the notches aside): known at the step, so not held off
+    known = Tone(tone_w(0.1, 1.0), math.radians(0.5), 50.0)
+    a.estimator.tones = lambda: (held, known)  # type: ignore[method-assign]
+    plant = setup.plant(math.radians(17.0))
+    a.set_plant(plant, setup.p0(plant), setup.intersample(math.radians(17.0)))
+    a.estimator.tones = lambda: (moved, ringing)  # type: ignore[method-assign]
+    a._robust_step()
+    assert a.status.installed_tones == pytest.approx((moved.w_rad,))  # followed, not added
+    a.estimator.tones = lambda: (moved, known, ringing)  # type: ignore[method-assign]
+    a._robust_step()
+    assert a.status.installed_tones == pytest.approx(tuple(sorted((moved.w_rad, known.w_rad))))
+    a._clock = a._hold_until  # the hold is over
+    a._robust_step()
+    assert len(a.status.installed_tones) == 3
+    with pytest.raises(ValueError, match="tone_hold_s"):
+        AdaptiveGuards(tone_hold_s=-1.0)
+
+
+def test_a_wrong_hulls_ringing_after_the_step_is_not_chased() -> None:
+    """The sweep's Monte Carlo hull 007 at Ts = 1 s (every parameter off by up to 18 %):
+    its loop rings at 0.27 Hz after the reference step; the notches that chased it made
+    the loop oscillate at up to 5 deg, and the sea shaping that followed left Es 0.32 deg.
+    Held off, Es is the true-tone RS's."""
+    from hil.study import sweep
+
+    perturb = {
+        "alpha_rad": 1.14507276568754, "j2_kg_m2": 0.8858607230221328,
+        "k_m0_kg": 0.9734856819927258, "k_m_kg": 1.0882317700889856,
+        "k_q_kg_s": 0.8633430030288523, "m_f1_kg": 1.1118114298581778,
+        "m_f3_kg": 1.1565211937309925, "m_s_kg": 1.1815439850037786,
+        "r_m": 1.1466635447940412, "v1_m_s": 0.8542733949428126, "v3_m_s": 1.03255989757415,
+    }  # fmt: skip
+    raw = {"name": "x", "ts_s": 1.0, "seed": 1007, "noise_deg": 0.01, "perturb": perturb,
+           "tones": [{"hz": 0.05, "deg": 1.0}]}  # fmt: skip
+    spec = sweep.parse({"scenario": [raw]})[0]
+    ad = sweep.run_one(spec, "adaptive")
+    assert ad["stable"] and ad["es_deg"] < 0.03
+    assert "taken out" not in ad["last_refusal"]  # no notch went in that did harm

@@ -104,6 +104,15 @@ def main(args: argparse.Namespace) -> int:
         mm = modulus_margin(plant, d.r, d.s, d.p, n=4096)
         dm = delay_margin_s(plant, d.r, d.s)
         resid = d.bezout_residual()
+    # white sensor noise to the pitch: the design's gain sqrt(mean_w |Typ|^2) and the PID's
+    # tuned on the same model (the robust shaping bounds their ratio)
+    from controller.design import output_sensitivity
+    from controller.pid import pid_noise_gain
+    from controller.shaping import noise_gain, uniform_grid
+
+    wn = uniform_grid(8192)
+    syp_n = ctrl.syp(wn)[1] if method == "robust" else output_sensitivity(plant, d.r, d.s, d.p, wn)
+    ng, ng_pid = noise_gain(syp_n), pid_noise_gain(plant)
     out = {
         "ts_s": ts,
         "disturbance_hz": f,
@@ -128,6 +137,9 @@ def main(args: argparse.Namespace) -> int:
         "max_syp_db": 20.0 * math.log10(1.0 / mm) if mm > 0 else math.inf,
         "delay_margin_s": dm,
         "delay_margin_samples": dm / ts,
+        "noise_gain": ng,
+        "noise_gain_pid": ng_pid,
+        "noise_vs_pid": ng / ng_pid if ng_pid > 0 else math.inf,
         **extra,
     }
     np.set_printoptions(precision=6, suppress=False)
@@ -138,6 +150,10 @@ def main(args: argparse.Namespace) -> int:
     console.print(
         f"{'margins':>14} = modulus {mm:.3f} (max |Syp| {out['max_syp_db']:.1f} dB),"
         f" delay {dm:.3g} s = {dm / ts:.2f} samples  ({method})"
+    )
+    console.print(
+        f"{'sensor noise':>14} = x{ng:.3f} in the pitch (PID x{ng_pid:.3f}: ratio"
+        f" {out['noise_vs_pid']:.2f})"
     )
     if args.json:
         write_json(args.json, out)
