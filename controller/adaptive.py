@@ -125,6 +125,9 @@ class AdaptiveGuards:
     #: followed): under a wrong hull the step leaves the loop's own mode ringing, which
     #: the tracker reports as a tone, and a notch on it moves the mode it chases
     tone_hold_s: float = 300.0
+    #: unless it is steady: seen for this long, and its amplitude now at least 0.8 of what
+    #: it was when first seen (a ringing decays; a tone that was there before does not)
+    hold_steady_s: float = 20.0
     #: robust scheme: a single tone that no full notch can take within the margins gets
     #: the deepest partial notch that keeps them, if it takes out at least this fraction
     #: of the tone (1: never; the tone is refused and the central loop runs)
@@ -158,7 +161,7 @@ class AdaptiveGuards:
             raise ValueError("adaptive.noise_pay_factor must be a finite number >= 0")
         if not (math.isfinite(self.detune_every_s) and self.detune_every_s >= 0):
             raise ValueError("adaptive.detune_every_s must be a finite time >= 0")
-        for name in ("broadband_hold_s", "tone_hold_s"):
+        for name in ("broadband_hold_s", "tone_hold_s", "hold_steady_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"adaptive.{name} must be a finite time >= 0")
@@ -286,6 +289,8 @@ class AdaptiveRS:
         self._noise_barred = False
         self._hold_until = 0  # no tone is added before this sample (a reference step's)
         self._hold_tones: tuple[float, ...] = ()  # but those known at the step
+        #: during the hold, each new tone the tracker shows: (w, first seen, amplitude then)
+        self._hold_seen: list[tuple[float, int, float]] = []
         #: the last detuned notch found for each number of tones: (width rad/s, the poles'
         #: offsets in widths, F), the warm start of the next design (a set of two tones
         #: for a while, a spurious one after a reference step, kept the single tone's)
@@ -434,6 +439,7 @@ class AdaptiveRS:
         if isinstance(self.estimator, ToneTracker):
             known += self.estimator.tones()
         self._hold_tones = tuple(t.w_rad for t in known)
+        self._hold_seen = []
         if self.spectrum is not None:  # p is another signal on the new model
             self.spectrum.clear(hold_s=self.guards.broadband_hold_s)
             if self.status.broadband:  # designed for the old central loop: faded out
@@ -995,7 +1001,7 @@ class AdaptiveRS:
         """The white sensor noise's variance (rad^2) as the spectrum monitor last measured
         it (its floor: the broadband decision measures it every ``broadband_every_s``),
         measured here only when that is over twice as old (a Welch spectrum, 1-2 ms: not
-        in every minute's learn); 0 while the monitor has too little."""
+        in every minute's learn); 0 until the monitor has had one Welch segment (256 s)."""
         mon = self.spectrum
         if mon is None:
             return 0.0
@@ -1003,7 +1009,9 @@ class AdaptiveRS:
             2.0 * self.guards.broadband_every_s / self.plant.ts_s
         ):
             self._noise_at = self._clock
-            self._noise_var = mon.spectrum().noise_var if mon.ready else 0.0
+            if mon.ready:  # else the last measurement stands: a re-linearisation clears
+                # the monitor, but the sensor's noise is not the trim's
+                self._noise_var = mon.spectrum().noise_var
         return self._noise_var
 
     def _spacing(self, w: float) -> float:
@@ -1170,6 +1178,29 @@ class AdaptiveRS:
             else:
                 self.fall_back()
 
+    def _steady_after_step(self, found: tuple[Tone, ...]) -> tuple[Tone, ...]:
+        """The tones that may be designed for in the ``tone_hold_s`` after a reference
+        step: those known at the step, and a new one only once it is steady (shown for
+        ``hold_steady_s`` with its amplitude at least 0.8 of what it was when first shown).
+        The step leaves a wrong hull's own mode ringing, which decays (Monte Carlo 007 at
+        Ts = 1 s: 0.27 Hz, 31 s); a tone that is there (a controller started just before
+        the step has not reported it yet) does not."""
+        known = (*self._hold_tones, *(h.w_rad for h in self._tones))
+        need = round(self.guards.hold_steady_s / self.plant.ts_s)
+        seen: list[tuple[float, int, float]] = []
+        out = []
+        for t in found:
+            if any(abs(t.w_rad - h) <= 0.05 * h for h in known):
+                out.append(t)
+                continue
+            prev = next((x for x in self._hold_seen if abs(t.w_rad - x[0]) <= 0.05 * x[0]), None)
+            first, amp0 = (prev[1], prev[2]) if prev is not None else (self._clock, t.amplitude)
+            seen.append((t.w_rad, first, amp0))
+            if self._clock - first >= need and t.amplitude >= 0.8 * amp0:
+                out.append(t)
+        self._hold_seen = seen  # at most the tracker's tones: bounded
+        return tuple(out)
+
     def _banned(self, w: float) -> bool:
         return any(abs(w - b) <= 0.05 * b for b, _ in self._bans)
 
@@ -1185,9 +1216,8 @@ class AdaptiveRS:
             self._detune_retry = False
             self._tried = ()  # the put-off search may run now: the same tones again
         found = tuple(t for t in est.tones() if not self._banned(t.w_rad))
-        if self._clock < self._hold_until:  # after a reference step: no new tone yet
-            known = (*self._hold_tones, *(h.w_rad for h in self._tones))
-            found = tuple(t for t in found if any(abs(t.w_rad - h) <= 0.05 * h for h in known))
+        if self._clock < self._hold_until:  # after a reference step: no ringing
+            found = self._steady_after_step(found)
         g = self.guards
         rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
         width = rate * self.plant.ts_s

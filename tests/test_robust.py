@@ -1092,12 +1092,26 @@ def test_after_a_reference_step_no_tone_is_added_for_a_while() -> None:
     a.estimator.tones = lambda: (moved, ringing)  # type: ignore[method-assign]
     a._robust_step()
     assert a.status.installed_tones == pytest.approx((moved.w_rad,))  # followed, not added
-    a.estimator.tones = lambda: (moved, known, ringing)  # type: ignore[method-assign]
+    # the ringing decays (31 s): never steady while the hold lasts; a steady new tone is
+    # taken once it has been shown for hold_steady_s
+    start = a._clock
+    steady = Tone(tone_w(0.2, 1.0), math.radians(0.3), 50.0)
+
+    def shown():  # type: ignore[no-untyped-def]
+        decay = math.exp(-(a._clock - start) / 31.0)
+        return (moved, known, Tone(ringing.w_rad, ringing.amplitude * decay, 50.0), steady)
+
+    a.estimator.tones = shown  # type: ignore[method-assign]
     a._robust_step()
     assert a.status.installed_tones == pytest.approx(tuple(sorted((moved.w_rad, known.w_rad))))
-    a._clock = a._hold_until  # the hold is over
+    for _ in range(round(a.guards.hold_steady_s / 1.0) + 5):
+        a._clock += 1
+        a._robust_step()
+    want = tuple(sorted((moved.w_rad, known.w_rad, steady.w_rad)))
+    assert a.status.installed_tones == pytest.approx(want)  # the ringing is not in
+    a._clock = a._hold_until  # the hold is over: what the tracker shows is designed for
     a._robust_step()
-    assert len(a.status.installed_tones) == 3
+    assert any(abs(w - ringing.w_rad) < 1e-9 for w in a.status.installed_tones)
     with pytest.raises(ValueError, match="tone_hold_s"):
         AdaptiveGuards(tone_hold_s=-1.0)
 
@@ -1122,3 +1136,15 @@ def test_a_wrong_hulls_ringing_after_the_step_is_not_chased() -> None:
     ad = sweep.run_one(spec, "adaptive")
     assert ad["stable"] and ad["es_deg"] < 0.03
     assert "taken out" not in ad["last_refusal"]  # no notch went in that did harm
+
+
+def test_a_reference_step_keeps_the_measured_sensor_noise() -> None:
+    """The monitor is cleared at a re-linearisation; the noise the bar weighs is the
+    sensor's, not the trim's: the last measurement stands until the monitor has a new one."""
+    setup = robust(1.0)
+    a = _with_noise(1.0, 0.05)
+    a._noise_at = a._clock - 10**6  # old: measured again if the monitor can
+    plant = setup.plant(math.radians(17.0))
+    a.set_plant(plant, setup.p0(plant), setup.intersample(math.radians(17.0)))
+    assert not a.spectrum.ready
+    assert a._sensor_noise_var() == pytest.approx(math.radians(0.05) ** 2)
