@@ -914,9 +914,7 @@ class AdaptiveRS:
         made a 0.02 deg "tone" there, whose notch doubled the noise's Es. No measured
         noise yet (the monitor's first 256 s), or the controller told its tone: no bar."""
         k = self.guards.noise_pay_factor
-        if k <= 0 or self.fixed_w_rad is not None:
-            return True
-        s2 = self._sensor_noise_var()
+        s2 = self._bar_noise()
         if s2 <= 0.0:
             return True
         # |Syp| <= 2 (6 dB) bounds |1 - Syp| by 3, so N^2 - N_c^2 < 9: a set far above the
@@ -953,9 +951,7 @@ class AdaptiveRS:
         """:meth:`_noise_pays` for one tone with a notch of its own (on the tone, the
         widest width): the bar each tone of a set must pass alone."""
         g = self.guards
-        if g.noise_pay_factor <= 0 or self.fixed_w_rad is not None:
-            return True
-        s2 = self._sensor_noise_var()
+        s2 = self._bar_noise()
         if s2 <= 0.0:
             return True
         w = tone.w_rad
@@ -968,6 +964,13 @@ class AdaptiveRS:
         except DesignError:
             return True  # no notch to weigh: the design's own checks decide
         return self._noise_pays((tone,), (w,), rho, c, (w,), self._qfixed)
+
+    def _bar_noise(self) -> float:
+        """The sensor noise's variance the bar weighs; 0 when there is no bar (turned
+        off, or the controller told its tone)."""
+        if self.guards.noise_pay_factor <= 0 or self.fixed_w_rad is not None:
+            return 0.0
+        return self._sensor_noise_var()
 
     def _g1_abs(self, w: float) -> float:
         """|Syp| of the central loop at ``w``, interpolated on the check grid (cheap)."""
