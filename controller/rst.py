@@ -229,6 +229,12 @@ class YoulaRST:
             return None
         return b._a, b.coef, b._fixed
 
+    def output_level(self, g1: float) -> float:
+        """``mean(y) - g1 mean(u)`` over the kept histories: the output disturbance's
+        level for a model of DC gain ``g1`` (the sensor noise averaged, not amplified)."""
+        ys, us = self._y._buf, self._u._buf
+        return sum(ys) / len(ys) - g1 * sum(us) / len(us)
+
     def _w_level(self) -> float:
         """The observer's present level (the mean of its history: noise averages out)."""
         buf = self._w._buf

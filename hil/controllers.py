@@ -17,7 +17,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.adaptive import METHODS, AdaptiveGuards, AdaptiveRS
+from controller.adaptive import METHODS, AdaptiveGuards, AdaptiveRS, Background, make_adaptive
 from controller.design import Plant, PoleSpec, central_poles, tone_w
 from controller.impid import IMPID, IMPIDTuning, design_impid
 from controller.intersample import Intersample
@@ -33,6 +33,74 @@ class Controller(Protocol):
     """One sample: reference and measurement in, command out."""
 
     def step(self, r: float, y: float) -> float: ...
+
+
+class ModeController(Protocol):
+    """A mode's controller as the onboard supervisor drives it: the one protocol it
+    talks to every controller through."""
+
+    def act(self, r: float, y: float) -> float:
+        """The sample's command (the real-time path)."""
+        ...
+
+    def learn(self) -> None:
+        """Learning for the sample just commanded (after the setpoint is out)."""
+        ...
+
+    def reset(self, *, y0: float, u0: float) -> None:
+        """A bumpless restart from the steady state (y0, u0)."""
+        ...
+
+    @property
+    def fault(self) -> str:
+        """Why its design failed ("" if it has not)."""
+        ...
+
+    def estimate(self) -> tuple[float, float] | None:
+        """(frequency Hz, amplitude rad) of its disturbance estimate, if it has one."""
+        ...
+
+    def poles_z(self) -> list[complex]:
+        """The closed-loop poles of its design now (z-plane); [] if it has none."""
+        ...
+
+    def use_background(self, background: Background) -> None:
+        """Where its slow designs run from now on."""
+        ...
+
+
+class PIDMode:
+    """The PID baseline as a :class:`ModeController` (it learns nothing)."""
+
+    __slots__ = ("pid",)
+
+    def __init__(self, pid: PID) -> None:
+        self.pid = pid  #: the controller
+
+    def act(self, r: float, y: float) -> float:
+        return self.pid.step(r, y)
+
+    def step(self, r: float, y: float) -> float:
+        return self.pid.step(r, y)
+
+    def learn(self) -> None:
+        """Nothing to learn."""
+
+    def reset(self, *, y0: float, u0: float) -> None:
+        self.pid.reset(u0=u0, y0=y0)
+
+    @property
+    def fault(self) -> str:
+        return ""
+
+    def estimate(self) -> tuple[float, float] | None:
+        return None
+
+    def poles_z(self) -> list[complex]:
+        return []
+
+    def use_background(self, background: Background) -> None:
+        """Nothing runs in the background."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,7 +205,33 @@ class ScheduledRS:
         return self.ctrl.act(r, y)
 
     def learn(self) -> None:
+        """The adaptive scheme's learning for the sample just commanded."""
         self.ctrl.learn()
+
+    def reset(self, *, y0: float, u0: float) -> None:
+        """A bumpless restart from the steady state (y0, u0)."""
+        self.ctrl.reset(y0=y0, u0=u0)
+
+    @property
+    def fault(self) -> str:
+        return self.ctrl.status.fault
+
+    def estimate(self) -> tuple[float, float] | None:
+        est = self.ctrl.estimator
+        if not est.valid:
+            return None
+        e = est.estimate()
+        return e.freq_hz, e.amplitude
+
+    def poles_z(self) -> list[complex]:
+        """The central poles and those of the tone and broadband models it has in."""
+        from controller.poly import roots
+
+        _, _, p = self.ctrl.current_rs()
+        return [complex(z) for z in roots(p)]
+
+    def use_background(self, background: Background) -> None:
+        self.ctrl.background = background
 
 
 def make_rs(
@@ -147,15 +241,17 @@ def make_rs(
     adaptive: bool,
     schedule_tol_rad: float = math.radians(2.0),
     amplitude_rad: float | None = None,
+    background: Background | None = None,
 ) -> ScheduledRS:
     """The RS controller: fixed tone (``freq_hz``, known ``amplitude_rad``), adaptive,
-    or central only. The slider's speed limit is the actuator-authority guard."""
+    or central only. The slider's speed limit is the actuator-authority guard.
+    ``background``: where its slow designs run (default: inline, the offline setting)."""
     plant = setup.plant()
     x0 = setup.x0()
     lim = setup.params.slider
     fixed = None if adaptive or freq_hz is None else tone_w(freq_hz, setup.ts_s)
     guards = AdaptiveGuards(max_rate_per_s=lim.speed_max_m_s)
-    ctrl = AdaptiveRS(
+    ctrl = make_adaptive(
         plant,
         setup.p0(plant),
         u_min=lim.travel_min_m,
@@ -171,6 +267,7 @@ def make_rs(
         method=setup.method,
         tracker=TrackerConfig(tones=setup.tones) if setup.method == "robust" else None,
         intersample=setup.intersample(),
+        background=background,
     )
     if not adaptive and freq_hz is None:
         ctrl.adapt = False

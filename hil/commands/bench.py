@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import scipy.signal
 
-from controller.adaptive import AdaptiveGuards
+from controller.adaptive import AdaptiveGuards, RobustAdaptive
 from hil import netns
 from hil.commands.common import check_output_file, console, write_json
 from hil.commands.lockstep import lockstep_virtual
@@ -84,8 +84,8 @@ def bench_controller(
         ctrl = sched.ctrl
         ctrl.adapt = adapt
         if worst or method == "paper":
-            ctrl.guards = AdaptiveGuards(
-                redesign_tol_rad=0.0, redesign_tol_frac=0.0, refine_tol_frac=0.0
+            ctrl.set_guards(
+                AdaptiveGuards(redesign_tol_rad=0.0, redesign_tol_frac=0.0, refine_tol_frac=0.0)
             )
         nb = np.concatenate([np.zeros(plant.d), plant.b])[1:]  # fed u(t-1): gives y(t)
         zi = np.zeros(max(plant.a.size, nb.size) - 1)
@@ -306,10 +306,13 @@ def _loop_run(
     if sea_solve_every_s is not None:
         from controller.broadband import SpectrumMonitor
 
-        ctrl = loop.sup._controllers[Mode.ADAPTIVE_RS].ctrl  # type: ignore[union-attr]
-        ctrl.spectrum = SpectrumMonitor(period, window_s=64.0, segment_s=32.0)
-        ctrl.guards = dataclasses.replace(
-            ctrl.guards, broadband_min_s=40.0, broadband_every_s=sea_solve_every_s
+        ctrl = loop.sup.adaptive()
+        assert isinstance(ctrl, RobustAdaptive), "the sea row needs the robust scheme"
+        ctrl.sea.monitor = SpectrumMonitor(period, window_s=64.0, segment_s=32.0)
+        ctrl.set_guards(
+            dataclasses.replace(
+                ctrl.guards, broadband_min_s=40.0, broadband_every_s=sea_solve_every_s
+            )
         )
     rt = try_realtime(10)
     board.start()
@@ -341,7 +344,7 @@ def _loop_run(
         "realtime": rt,
         "sea": sea_solve_every_s is not None,
         "broadband_solves": ctrl.status.broadband_solves if ctrl is not None else 0,
-        "background_design": bool(ctrl.design_in_background) if ctrl is not None else None,
+        "background_design": (not ctrl.background.inline) if ctrl is not None else None,
     }
 
 

@@ -92,7 +92,7 @@ def main(args: argparse.Namespace) -> int:
             q_den=np.asarray(ctrl.rst.q[1]),
         )  # fmt: skip
         # the roots of a high-degree product lose digits: P's roots are its factors'
-        sh = ctrl.shaped
+        sh = ctrl.central.shaped
         factors = [ctrl.p0] + ([_laguerre_den(sh.pole, len(sh.coef))] if sh and sh.coef else [])
         bank = ctrl.rst.resonators
         if bank is not None:

@@ -22,10 +22,12 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import can
 
+from controller.adaptive import Background
 from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
 from hil.onboard.canlink import STATS_RING, ControllerLink
 from hil.onboard.persist import Persister, Saved
@@ -79,7 +81,17 @@ def try_realtime(priority: int) -> str:
 
 
 class ControlLoop:
-    """Composes the CAN link, the supervisor, and (optionally) the ground link."""
+    """Composes the CAN link, the supervisor, and (optionally) the ground link.
+
+    It owns the one worker thread the controllers' slow designs run on (a sea's convex
+    shaping, a detuned notch's search) and shuts it down in :meth:`shutdown`. A design
+    started at a tick is installed :attr:`BACKGROUND_S` of loop time later: in lockstep
+    the loop waits for it there if it must (two runs decide the same commands), in real
+    time it lands at that tick or, if the solve is late, at the first tick after it."""
+
+    #: a background design's result is due this long (loop time) after it started:
+    #: measured solves take 0.3-0.4 s (a sea's shaping) and up to 1.4 s (a detuned search)
+    BACKGROUND_S = 2.0
 
     def __init__(
         self,
@@ -97,6 +109,16 @@ class ControlLoop:
             raise ValueError("loop.clock must be 'realtime' or 'lockstep'")
         self.sup = supervisor
         self.clock = clock
+        #: the worker thread of the controllers' background designs (started on first use)
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
+        ts = supervisor.setup.ts_s
+        supervisor.use_background(
+            Background(
+                self.executor,
+                wait=clock == "lockstep",
+                delay_ticks=max(1, round(self.BACKGROUND_S / ts)),
+            )
+        )
         lim = supervisor.setup.params.slider  # setpoints clipped to the configured travel
         self.link = ControllerLink(
             bus,
@@ -437,8 +459,9 @@ class ControlLoop:
         return self.stats
 
     def shutdown(self) -> None:
-        """Stop the loop and the ground link's thread."""
+        """Stop the loop, the ground link's thread and the design worker."""
         self.stop_requested = True
+        self.executor.shutdown(wait=False, cancel_futures=True)
         if self._ground_thread is not None:
             self._ground_thread.join(timeout=2.0)
             self._ground_thread = None

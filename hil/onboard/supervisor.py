@@ -18,12 +18,12 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from controller.adaptive import AdaptiveRS
+from controller.adaptive import AdaptiveRS, Background
 from controller.design import tone_w
 from controller.pid import PID
 from controller.poly import DesignError
 from hil.config import SupervisorConfig
-from hil.controllers import LoopSetup, ScheduledRS, make_pid, make_rs
+from hil.controllers import LoopSetup, ModeController, PIDMode, ScheduledRS, make_pid, make_rs
 from protocols.codec import PitchState, SliderStatus
 from protocols.modes import MODE_BY_NAME, Mode
 
@@ -75,12 +75,15 @@ class Supervisor:
     health_trips: int = 0
     _last_bus_notice_t: float = -math.inf
     on_event: Callable[[Event], None] | None = None
-    _controllers: dict[Mode, ScheduledRS | PID] = field(default_factory=dict)
+    _controllers: dict[Mode, ModeController] = field(default_factory=dict)
+    _pid_mode: PIDMode | None = None
+    _adaptive_mode: ScheduledRS | None = None
     design_errors: dict[Mode, str] = field(default_factory=dict)
-    _learner: ScheduledRS | None = None  # a controller whose learning waits for after_command
-    #: the adaptive RS solves its broadband (sea) shaping in a worker thread, applied when
-    #: done (0.1-0.3 s of convex solve must not hold a sample)
-    background_design: bool = True
+    _learner: ModeController | None = None  # a controller whose learning waits for after_command
+    #: where the RS controllers' slow designs run (a sea's convex shaping, a detuned
+    #: notch's search): inline by default; the onboard loop gives its own executor
+    #: (:meth:`use_background`)
+    background: Background = field(default_factory=Background)
 
     def __post_init__(self) -> None:
         x0 = self.setup.x0()
@@ -90,25 +93,46 @@ class Supervisor:
     def _build(self) -> None:
         """Every controller that can be designed at this period; a mode whose design
         fails is left out, and a request for it is refused with the reason."""
-        makers: dict[Mode, Callable[[], ScheduledRS | PID]] = {
-            Mode.PID: lambda: make_pid(self.setup),
-            Mode.RS: lambda: make_rs(
-                self.setup, freq_hz=self.cfg.rs_disturbance_hz, adaptive=False
-            ),
-            Mode.ADAPTIVE_RS: lambda: make_rs(self.setup, freq_hz=None, adaptive=True),
-        }
         self._controllers = {}
         self.design_errors: dict[Mode, str] = {}
-        for mode, make in makers.items():
-            try:
-                self._controllers[mode] = self._prepared(make())
-            except DesignError as exc:
-                self.design_errors[mode] = str(exc)
+        try:
+            self._pid_mode = PIDMode(make_pid(self.setup))
+            self._put(Mode.PID, self._pid_mode)
+        except DesignError as exc:
+            self.design_errors[Mode.PID] = str(exc)
+        try:
+            self._put(Mode.RS, self._make_rs(self.cfg.rs_disturbance_hz))
+        except DesignError as exc:
+            self.design_errors[Mode.RS] = str(exc)
+        try:
+            self._adaptive_mode = self._make_adaptive()
+            self._put(Mode.ADAPTIVE_RS, self._adaptive_mode)
+        except DesignError as exc:
+            self.design_errors[Mode.ADAPTIVE_RS] = str(exc)
 
-    def _prepared(self, ctrl: ScheduledRS | PID) -> ScheduledRS | PID:
-        if isinstance(ctrl, ScheduledRS):
-            ctrl.ctrl.design_in_background = self.background_design
-        return ctrl
+    def _make_rs(self, freq_hz: float) -> ScheduledRS:
+        return make_rs(self.setup, freq_hz=freq_hz, adaptive=False, background=self.background)
+
+    def _make_adaptive(self) -> ScheduledRS:
+        return make_rs(self.setup, freq_hz=None, adaptive=True, background=self.background)
+
+    def _put(self, mode: Mode, ctrl: ModeController) -> None:
+        self._controllers[mode] = ctrl
+        self.design_errors.pop(mode, None)
+
+    def use_background(self, background: Background) -> None:
+        """Where the controllers' slow designs run from now on (the loop's executor)."""
+        self.background = background
+        for ctrl in self._controllers.values():
+            ctrl.use_background(background)
+
+    def adaptive(self) -> AdaptiveRS | None:
+        """The adaptive scheme of mode ADAPTIVE_RS (None: no valid design)."""
+        return None if self._adaptive_mode is None else self._adaptive_mode.ctrl
+
+    def controller(self, mode: Mode) -> ModeController | None:
+        """The controller of ``mode`` (None: no valid design at this period)."""
+        return self._controllers.get(mode)
 
     # --- the operator's side
     def report(self, t_s: float, severity: str, text: str) -> None:
@@ -155,7 +179,7 @@ class Supervisor:
         ctrl = self._controllers.get(m)
         if ctrl is None:
             return f"refused: no valid design ({self.design_errors.get(m, 'unavailable')})"
-        if isinstance(ctrl, ScheduledRS) and not self._design_valid(ctrl.ctrl):
+        if ctrl.fault:
             return "refused: no valid RS design"
         return ""
 
@@ -205,10 +229,6 @@ class Supervisor:
                 self.pending = target
                 self._health_restart()
                 return
-
-    @staticmethod
-    def _design_valid(ctrl: AdaptiveRS) -> bool:
-        return not ctrl.status.fault
 
     def _board_fault(self) -> str:
         st = self.last_status
@@ -282,31 +302,23 @@ class Supervisor:
         try:
             poles = dataclasses.replace(self.setup.poles, **changes)  # type: ignore[arg-type]
             self.setup = dataclasses.replace(self.setup, poles=poles)
-            fresh = {
-                Mode.RS: make_rs(self.setup, freq_hz=self.cfg.rs_disturbance_hz, adaptive=False),
-                Mode.ADAPTIVE_RS: make_rs(self.setup, freq_hz=None, adaptive=True),
-            }
+            rs, adaptive = self._make_rs(self.cfg.rs_disturbance_hz), self._make_adaptive()
         except (DesignError, ValueError) as exc:
             self.setup = old_setup
             raise ValueError(f"no valid design with those poles: {exc}") from exc
-        for mode, ctrl in fresh.items():
-            ctrl.ctrl.reset(
+        for mode, ctrl in ((Mode.RS, rs), (Mode.ADAPTIVE_RS, adaptive)):
+            ctrl.reset(
                 y0=self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0,
                 u0=self.last_command_m,
             )
-            self._controllers[mode] = self._prepared(ctrl)
-            self.design_errors.pop(mode, None)
+            self._put(mode, ctrl)
+        self._adaptive_mode = adaptive
 
     def poles_z(self) -> list[complex]:
         """The closed-loop poles of the adaptive design now (z-plane): the central ones and
         those of the tone and broadband models it has in."""
-        from controller.poly import roots
-
         ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
-        if not isinstance(ctrl, ScheduledRS):
-            return []
-        _, _, p = ctrl.ctrl.current_rs()
-        return [complex(z) for z in roots(p)]
+        return [] if ctrl is None else ctrl.poles_z()
 
     def _enter_failsafe(self, t_s: float, reason: str) -> None:
         if self.mode != Mode.FAILSAFE:
@@ -318,10 +330,8 @@ class Supervisor:
     def _perform_switch(self, t_s: float, target: Mode, y: float) -> None:
         ctrl = self._controllers.get(target)
         u = self.last_command_m
-        if isinstance(ctrl, PID):
-            ctrl.reset(u0=u, y0=y)
-        elif isinstance(ctrl, ScheduledRS):
-            ctrl.ctrl.reset(y0=y, u0=u)
+        if ctrl is not None:
+            ctrl.reset(y0=y, u0=u)
         self._emit(t_s, "info", f"mode {self.mode.name} -> {target.name}")
         self._health_restart()
         self._health_last_u = u
@@ -361,18 +371,15 @@ class Supervisor:
         else:
             ctrl = self._controllers[self.mode]
             try:
-                if isinstance(ctrl, ScheduledRS):
-                    u = ctrl.act(self.reference_rad, self.last_pitch_rad)
-                    self._learner = ctrl
-                else:
-                    u = ctrl.step(self.reference_rad, self.last_pitch_rad)
+                u = ctrl.act(self.reference_rad, self.last_pitch_rad)
+                self._learner = ctrl
             except (ValueError, DesignError) as exc:
                 self._enter_failsafe(t_s, f"controller: {exc}")
                 u = safe
             if not learn_later:
                 self.after_command(t_s)
-            if isinstance(ctrl, ScheduledRS) and ctrl.status.fault:
-                self._enter_failsafe(t_s, f"redesign failed: {ctrl.status.fault}")
+            if ctrl.fault:
+                self._enter_failsafe(t_s, f"redesign failed: {ctrl.fault}")
                 u = safe
             elif not math.isfinite(u):
                 self._enter_failsafe(t_s, "controller: command not finite")
@@ -396,19 +403,13 @@ class Supervisor:
             if self.mode != Mode.FAILSAFE:
                 self._enter_failsafe(t_s, f"controller: {exc}")
             return
-        if ctrl.status.fault and self.mode != Mode.FAILSAFE:
-            self._enter_failsafe(t_s, f"redesign failed: {ctrl.status.fault}")
+        if ctrl.fault and self.mode != Mode.FAILSAFE:
+            self._enter_failsafe(t_s, f"redesign failed: {ctrl.fault}")
 
     def estimate(self) -> tuple[float, float] | None:
         """(frequency Hz, amplitude rad) of the adaptive estimator, if it has one."""
         ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
-        if not isinstance(ctrl, ScheduledRS):
-            return None
-        est = ctrl.ctrl.estimator
-        if not est.valid:
-            return None
-        e = est.estimate()
-        return e.freq_hz, e.amplitude
+        return None if ctrl is None else ctrl.estimate()
 
     def designed_tone_w(self) -> float:
         return tone_w(self.cfg.rs_disturbance_hz, self.setup.ts_s)
@@ -421,24 +422,23 @@ class Supervisor:
         if not (math.isfinite(freq_hz) and 0 < freq_hz < ny):
             raise ValueError(f"{freq_hz:g} Hz >= Nyquist {ny:g} Hz")
         try:
-            ctrl = make_rs(self.setup, freq_hz=freq_hz, adaptive=False)
+            ctrl = self._make_rs(freq_hz)
         except (DesignError, ValueError) as exc:
             raise ValueError(f"no RS design at {freq_hz:g} Hz: {exc}") from exc
-        ctrl.ctrl.reset(
+        ctrl.reset(
             y0=self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0,
             u0=self.last_command_m,
         )
         self.cfg = dataclasses.replace(self.cfg, rs_disturbance_hz=freq_hz)
-        self._controllers[Mode.RS] = ctrl
-        self.design_errors.pop(Mode.RS, None)
+        self._put(Mode.RS, ctrl)
 
     def set_stale_periods(self, n: float) -> None:
         self.cfg = dataclasses.replace(self.cfg, stale_periods=n)
 
     def _pid(self) -> PID:
-        pid = self._controllers[Mode.PID]
-        assert isinstance(pid, PID)
-        return pid
+        if self._pid_mode is None:
+            raise ValueError("no PID design at this period")
+        return self._pid_mode.pid
 
     def pid_gain(self, name: str) -> float:
         return float(getattr(self._pid().gains, _PID_FIELDS[name]))
@@ -448,13 +448,13 @@ class Supervisor:
         pid.gains = dataclasses.replace(pid.gains, **{_PID_FIELDS[name]: value})
 
     def _adaptive(self) -> AdaptiveRS:
-        ctrl = self._controllers[Mode.ADAPTIVE_RS]
-        assert isinstance(ctrl, ScheduledRS)
-        return ctrl.ctrl
+        if self._adaptive_mode is None:
+            raise ValueError("no adaptive design at this period")
+        return self._adaptive_mode.ctrl
 
     def rls_lambda(self) -> float:
-        ctrl = self._controllers.get(Mode.ADAPTIVE_RS)
-        return ctrl.ctrl.estimator.forgetting if isinstance(ctrl, ScheduledRS) else 0.98
+        a = self._adaptive_mode
+        return a.ctrl.estimator.forgetting if a is not None else 0.98
 
     def set_rls_lambda(self, lam: float) -> None:
         if Mode.ADAPTIVE_RS not in self._controllers:

@@ -460,14 +460,16 @@ class _Margins:
 
     def check(self) -> None:
         a = self.ctrl.ctrl
-        if a.robust:  # the factored form: the expanded polynomials lose digits at Ts 0.1
+        if (
+            a.method == "robust"
+        ):  # the factored form: the expanded polynomials lose digits at Ts 0.1
             mm, dm_s = a.margins()
         else:
             r, s, p = a.current_rs()
             mm, dm_s = modulus_margin(a.plant, r, s, p), delay_margin_s(a.plant, r, s, n=1024)
         self.mm = min(self.mm, mm)
         self.dm_s = min(self.dm_s, dm_s)
-        if a.robust and a.status.installed_tones:
+        if a.method == "robust" and a.status.installed_tones:
             self.depth = min(self.depth, a.status.notch_depth)
         self.checked += 1
 

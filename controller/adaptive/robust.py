@@ -1,0 +1,375 @@
+"""The robust adaptive scheme: a shaped central loop, a three-tone tracker, guarded notches
+that must keep 6 dB and one sample of delay margin, do-no-harm trials, and for a sea a
+loop shaped for the spectrum it measures.
+
+The real-time path is :meth:`RobustAdaptive.act` (observe, apply what was staged,
+command); everything else runs in :meth:`~RobustAdaptive.learn`, after the setpoint has
+gone out, and stages its changes (:mod:`controller.adaptive.changes`) for the next
+sample. The parts: :mod:`.notch` designs a tone set's model, :mod:`.checks` and
+:mod:`.noise` judge it, :mod:`.trial` watches it once in, :mod:`.hold` and :mod:`.sea`
+decide when tones or a shaping are wanted, :mod:`.jobs` runs the slow designs.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from numpy.typing import ArrayLike
+
+from controller.adaptive.base import AdaptiveBase
+from controller.adaptive.changes import SetBroadband
+from controller.adaptive.detune import DetuneMemory, detune_all
+from controller.adaptive.guards import AdaptiveGuards, same_tone
+from controller.adaptive.hold import StepHold
+from controller.adaptive.jobs import Job
+from controller.adaptive.noise import NoiseMeter
+from controller.adaptive.notch import NotchDesigner
+from controller.adaptive.sea import SeaAction, SeaShaping
+from controller.adaptive.trial import Bans, ErrorPower, Trial
+from controller.design import Plant
+from controller.intersample import Intersample
+from controller.shaping import BroadbandSpec
+from controller.tones import Tone, ToneTracker, TrackerConfig
+
+
+class RobustAdaptive(AdaptiveBase):
+    """The robust scheme (see the module's docstring). ``fixed_w_rad`` (and its
+    ``fixed_amplitude``) installs that tone's model and adapts nothing (mode RS)."""
+
+    method = "robust"
+    shaped_central = True
+
+    def __init__(
+        self,
+        plant: Plant,
+        p0: ArrayLike,
+        *,
+        tracker: TrackerConfig | None = None,
+        fixed_w_rad: float | None = None,
+        fixed_amplitude: float | None = None,
+        **kw: Any,
+    ) -> None:
+        super().__init__(plant, p0, **kw)
+        self.estimator = ToneTracker(plant.a, plant.ts_s, tracker)  #: the tones it follows
+        self.estimator.set_model(plant.a, level=self._p_level())
+        g = self.guards
+        self._clock = 0  # samples learned from
+        self._power = ErrorPower(plant.ts_s, g.harm_window_s)
+        self._trial: Trial | None = None  # a tone set on trial
+        self._trial_grown = 0  # tones added to the set on trial
+        self._bans = Bans()
+        self._tried: tuple[float, ...] = ()  # the tone set last designed for
+        self._refined = -(10**9)
+        self._to_learn: tuple[float, float, float] | None = None  # (r, y, w) of act
+        self.sea = SeaShaping(plant.ts_s, g, self.estimator.cfg.min_amplitude)  #: a sea
+        self._jumps = 0  # the tracker's count of tones replaced at once, last seen
+        self._noise = NoiseMeter()
+        self._hold = StepHold()
+        self.detune = DetuneMemory()  #: the detuned notch's warm starts
+        self._detune_job: Job | None = None
+        self.notch = NotchDesigner(self)  #: designs a tone set's model
+        self._shape_central()
+        self.fixed_w_rad = fixed_w_rad
+        self.adapt = fixed_w_rad is None
+        if fixed_w_rad is not None:
+            amp = fixed_amplitude if fixed_amplitude is not None else 0.0
+            self.install_tones((Tone(fixed_w_rad, amp, math.inf),))
+
+    @property
+    def broadband_spec(self) -> BroadbandSpec:
+        return self.sea.spec
+
+    @property
+    def spectrum(self) -> Any:
+        """The observer's spectrum monitor."""
+        return self.sea.monitor
+
+    def set_guards(self, guards: AdaptiveGuards) -> None:
+        """New rules, for every part (the sea's included); not on the real-time path."""
+        super().set_guards(guards)
+        self.sea.guards = guards
+
+    def put_tones(self, tones: tuple[Tone, ...]) -> None:
+        """The tones whose model is now in (the designer's, having installed it)."""
+        self._tones = tones
+
+    @property
+    def clock(self) -> int:
+        """Samples learned from."""
+        return self._clock
+
+    def _shape_central(self) -> None:
+        sh = self.central.shaped
+        assert sh is not None
+        self.status.shaping = sh.status
+        self.rst.set_shaping(sh.pole, sh.coef, sh.fixed)
+        self.notch.recent.forget()  # a new central design: every notch is checked again
+
+    # --- changes -------------------------------------------------------------------
+
+    def install_tones(self, tones: tuple[Tone, ...]) -> bool:
+        """Install the internal model of ``tones`` with the widest notch that keeps the
+        margins (:meth:`NotchDesigner.install`); False (with a reason) if no tone could
+        be. Staged while learning."""
+        return self.notch.install(tones)
+
+    def set_plant(
+        self, plant: Plant, p0: ArrayLike, intersample: Intersample | None = None
+    ) -> None:
+        """Re-linearised model (gain scheduling): a new central loop, same signals; the
+        installed tones are designed again on it (their resonators' state carries on).
+        ``intersample``: the new model's continuous form (None: a plain internal model).
+        Not on the real-time path."""
+        staged = self.changes.discard()  # a decision staged on the old model is made anew
+        self._new_central(plant, p0, intersample)
+        self._shape_central()
+        # no tone is added for tone_hold_s but those known at the step: installed, and
+        # (a sea's shaping in force, which set the notches aside) those the tracker shows
+        known = [*self._tones, *self.estimator.tones()]
+        until = self._clock + round(self.guards.tone_hold_s / plant.ts_s)
+        self._hold.start(until, tuple(t.w_rad for t in known))
+        self._sea_do(self.sea.clear())  # the observer is another signal on the new model
+        self.estimator.set_model(plant.a, level=self._p_level())
+        if self._tones:
+            self.install_tones(self._tones)
+        elif staged:  # the staged decision was a fall-back
+            self.fall_back()
+
+    def _sea_do(self, actions: list[SeaAction]) -> None:
+        """Carry out what the sea's logic decided, in order."""
+        st = self.status
+        for a in actions:
+            if a.kind == "refuse":
+                st.harm_trips += a.harm
+                self.refuse(a.why)
+            elif a.kind == "remove":
+                self.changes.do(SetBroadband(0.0, (), ()))
+                st.broadband = False
+                st.broadband_rms_ratio = None
+                st.fallback = not self._tones
+            else:
+                assert a.design is not None
+                if self._tones:  # the sea's peaks were notched: the shaping replaces them
+                    self.fall_back()
+                    self._tried = ()
+                    self._trial = None
+                d = a.design
+                self.changes.do(SetBroadband(d.pole, d.coef, d.fixed))
+                st.broadband = True
+                st.broadband_designs += 1
+                st.redesigns += 1
+                st.broadband_rms_ratio = a.ratio
+                st.fallback = False
+        st.broadband_solves = self.sea.solves
+
+    # --- the real-time path ------------------------------------------------------------
+
+    def act(self, r: float, y: float) -> float:
+        """The sample's command: observe ``y``, apply what the last :meth:`learn` staged,
+        compute, saturate, commit. The real-time path: the command waits only for the
+        RST law; a redesign decided from w(t) acts from t + 1."""
+        self._check_input(r, y)
+        if self._to_learn is not None:  # the last sample's learning never ran: run it
+            self.learn()
+        w = self.rst.observe(y)
+        self.changes.apply_all()
+        self._to_learn = (r, y, w)
+        return self._command(r)
+
+    # --- learning, after the command ------------------------------------------------
+
+    def learn(self) -> None:
+        """The estimation and redesign for the sample :meth:`act` just commanded
+        (nothing if it ran already): the tracker takes w(t), the trials the tracking
+        error, and what is decided is staged for the next sample."""
+        todo, self._to_learn = self._to_learn, None
+        if todo is None:
+            return
+        r, y, w = todo
+        self.changes.staging = True
+        try:
+            est = self.estimator
+            est.update(w)
+            if est.jumps != self._jumps:  # the disturbance changed at once: the
+                self._jumps = est.jumps  # spectrum of its past describes another one
+                self.sea.monitor.clear()
+            self.sea.monitor.push(est.last_p)
+            if self.adapt:
+                self._judge(r - y)
+                self._follow()
+                if self.guards.broadband and self.fixed_w_rad is None:
+                    self._sea_do(
+                        self.sea.step(
+                            self._clock, r - y, central=self.central, tones=self._sea_tones,
+                            power=self._power.value, noise=self._noise,
+                            background=self.background,
+                        )
+                    )  # fmt: skip
+        finally:
+            self.changes.staging = False
+
+    def _sea_tones(self) -> list[float]:
+        return [t.w_rad for t in self.estimator.tones() if not self._bans.banned(t.w_rad)]
+
+    def _judge(self, e: float) -> None:
+        """Do no harm: the tracking error's power before a new tone set went in against
+        its mean power over ``harm_window_s`` once the set has had its fade and three
+        time constants of its notch; no better by ``harm_ratio`` and the new tones are
+        taken out and barred for ``harm_ban_s`` (a sea's wandering peak, or the loop's
+        own resonance under a wrong hull, is not a tone a notch can help with). The
+        window starts after the settling: an average that still remembered the install's
+        transient took out notches that were working (0.2 deg of noise at Ts = 0.1 s)."""
+        g = self.guards
+        self._power.push(e)
+        self._clock += 1
+        self._bans.expire(self._clock)
+        trial = self._trial
+        if trial is None:
+            return
+        after = trial.observe(self._clock, e, empty=self._power.value)
+        if after is None:
+            return
+        self._trial = None
+        added = trial.subject
+        if trial.harmed(after) and added:
+            self._bans.add(added, self._clock + round(g.harm_ban_s / self.plant.ts_s))
+            self.status.harm_trips += 1
+            ts = self.plant.ts_s
+            self.refuse(
+                "no better with the tone model at "
+                + ", ".join(f"{w / (2 * math.pi * ts):.3g} Hz" for w in added)
+                + ": taken out"
+            )
+            keep = tuple(t for t in self._tones if not any(same_tone(t.w_rad, w) for w in added))
+            self._tried = ()
+            if keep:
+                self.install_tones(keep)
+            else:
+                self.fall_back()
+
+    def _follow(self) -> None:
+        """Follow the tracker's significant tones: design a new or moved tone set once,
+        and put a set with a new tone on trial."""
+        if self.status.broadband:
+            return  # the loop is shaped for the measured spectrum: the sea decides
+        self._detune_step()
+        found = tuple(t for t in self.estimator.tones() if not self._bans.banned(t.w_rad))
+        if self._hold.active(self._clock):  # after a reference step: no ringing
+            need = round(self.guards.hold_steady_s / self.plant.ts_s)
+            found = self._hold.admit(found, self._tones, self._clock, need)
+        g = self.guards
+        rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
+        width = rate * self.plant.ts_s
+        # a refinement (a settled tone that moved a little) at most once a minute: a
+        # slowly drifting tone would otherwise be redesigned every estimation step
+        settled = all(t.wander < 1e-3 for t in found)
+        refine = settled and self._clock - self._refined >= round(60.0 / self.plant.ts_s)
+        tol = (g.refine_tol_frac if refine else g.redesign_tol_frac) * width
+        if not found:
+            self._tried = ()
+            if self._tones or not self.status.fallback:
+                self.fall_back()
+            return
+        seen = tuple(sorted(t.w_rad for t in found))  # by frequency: the order is no news
+        tried = self._tried
+        same = len(seen) == len(tried) and all(
+            abs(a - b) <= tol for a, b in zip(seen, tried, strict=True)
+        )
+        if same:
+            return
+        self._tried = seen  # a new tone set (or one that moved): design it once
+        if refine:
+            self._refined = self._clock
+        before = self._tones
+        trial = self._trial
+        if self.install_tones(found) and (trial is None or self._trial_grown < 2):
+            added = tuple(
+                t.w_rad for t in self._tones if not any(same_tone(t.w_rad, b.w_rad) for b in before)
+            )
+            if added:
+                self._start_trial(trial, added)
+
+    def _start_trial(self, trial: Trial | None, added: tuple[float, ...]) -> None:
+        """Put a set with new tones on trial, judged once it has had its chance (its
+        notch converges with time constant 1 / rate). A tone added while another is on
+        trial: the whole set is judged, from now, against the loop before the first
+        (judged alone, the first's window held the second tone coming in and its notch's
+        transient: 0.2 Hz beside 0.05 Hz was taken out at every rate); at most twice, or
+        a flickering tone would put the verdict off. A verdict held for the set it
+        judged: a tone barred beside an unmodelled larger one is tried again."""
+        g = self.guards
+        ts = self.plant.ts_s
+        rate_now = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
+        settle = round((g.fade_s + 3.0 / rate_now) / ts)
+        end = settle + round(g.harm_window_s / ts)
+        self._bans.clear()
+        prev: tuple[float, ...] = ()
+        if trial is None:
+            self._trial_grown = 0
+            base = self._power.value
+        else:
+            self._trial_grown += 1
+            base, prev = trial.before, trial.subject
+        threshold = g.harm_ratio * (1.0 + g.harm_tolerance)
+        self._trial = Trial(self._clock + settle, self._clock + end, base, threshold, prev + added)
+
+    # --- the detuned notch's background search --------------------------------------
+
+    def _detune_step(self) -> None:
+        """Take a finished search (its solution becomes the warm start and the same
+        tones are designed again now), or let a put-off search run."""
+        mem = self.detune
+        job = self._detune_job
+        if job is not None:
+            done = self.background.take(job, self._clock)
+            if done is None:
+                return
+            self._detune_job = None
+            if done.error is not None:
+                self.refuse(f"detuned notch search failed: {type(done.error).__name__}")
+                return
+            central, found = done.result
+            if found is None or central is not self.central:
+                return
+            mem.warm[len(found.offsets)] = (found.rate, found.offsets, found.f)
+            self._tried = ()  # the same tones, designed again now
+        elif mem.retry and self._clock >= mem.next_at:
+            mem.retry = False
+            self._tried = ()  # the put-off search may run now: the same tones again
+
+    def search_detuned(self, ws: list[float], s0_at: list[complex]) -> Any:
+        """A detuned notch's search for ``ws`` (:func:`detune_all`): its result now
+        (inline), or None with the search started in the background."""
+        mem = self.detune
+        warm = mem.warm.get(len(ws))
+        if self.background.inline:
+            return detune_all(self.central, self.guards, ws, s0_at, warm)
+        self._detune_job = self.background.start(
+            "detune", self._clock, _detune_job, self.central, self.guards, ws, s0_at, warm
+        )
+        return None
+
+    @property
+    def detune_busy(self) -> bool:
+        """A search is under way."""
+        return self._detune_job is not None
+
+    def bar_noise(self) -> float:
+        """The sensor noise's variance the noise bar weighs; 0 when there is no bar
+        (turned off, or the controller told its tone)."""
+        if self.guards.noise_pay_factor <= 0 or self.fixed_w_rad is not None:
+            return 0.0
+        stale = round(2.0 * self.guards.broadband_every_s / self.plant.ts_s)
+        return self._noise.variance(self.sea.monitor, self._clock, stale)
+
+    def reset(self, *, y0: float, u0: float) -> None:
+        """Bumpless restart from a steady state."""
+        self._to_learn = None  # a sample from before the restart teaches nothing now
+        self.rst.reset(y0=y0, u0=u0)
+        self.estimator.set_model(self.plant.a, level=self._p_level())
+
+
+def _detune_job(central: Any, g: Any, ws: list[float], s0_at: list[complex], warm: Any) -> Any:
+    """A background search: (the snapshot it was for, its result)."""
+    return central, detune_all(central, g, ws, s0_at, warm)

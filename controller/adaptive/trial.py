@@ -1,0 +1,87 @@
+"""Do no harm after the fact: a change on trial, judged by the tracking error it leaves,
+and the frequencies barred after a change did harm.
+
+One mechanism for every kind of change (a tone set's notches, a sea's shaping): the
+tracking error's power before the change is the baseline; once the change has settled,
+its mean power over a window is the verdict's evidence; more than ``threshold`` times
+the baseline and the change did harm.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from controller.adaptive.guards import same_tone
+
+
+class ErrorPower:
+    """The tracking error's power, an exponential average over ``window_s`` divided by
+    the weight it has had (unbiased from the start: an average from zero read 74 % of
+    the power at 80 s, and a baseline taken then made working notches look no better)."""
+
+    __slots__ = ("_k", "_raw", "_seen", "value")
+
+    def __init__(self, ts_s: float, window_s: float) -> None:
+        self._k = math.exp(-ts_s / window_s)
+        self._raw = 0.0
+        self._seen = 0.0
+        self.value = 0.0  #: the power now (rad^2)
+
+    def push(self, e: float) -> None:
+        k = self._k
+        self._raw = k * self._raw + (1.0 - k) * e * e
+        self._seen = k * self._seen + (1.0 - k)
+        self.value = self._raw / self._seen
+
+
+@dataclass(slots=True)
+class Trial:
+    """A change on trial: the error is measured from sample ``start`` to ``end`` and
+    compared with ``before`` (the power before the change) at ``end``."""
+
+    start: int
+    end: int
+    before: float
+    #: the verdict's bound: harm when the mean power is above ``threshold * before``
+    threshold: float
+    #: what is on trial (a tone set's added frequencies; empty for a shaping)
+    subject: tuple[float, ...] = ()
+    _sum: float = 0.0
+    _n: int = 0
+
+    def observe(self, clock: int, e: float, *, empty: float) -> float | None:
+        """One sample's error: None while the trial runs, else (at ``end``) the mean
+        power measured, ``empty`` if no sample was (the trial is over)."""
+        if clock < self.start:
+            return None
+        if clock < self.end:
+            self._sum += e * e
+            self._n += 1
+            return None
+        return self._sum / self._n if self._n else empty
+
+    def harmed(self, after: float) -> bool:
+        """The verdict on the mean power ``after``."""
+        return after > self.threshold * self.before
+
+
+class Bans:
+    """Frequencies barred until a sample: (w rad/sample, the sample the ban ends)."""
+
+    __slots__ = ("_bans",)
+
+    def __init__(self) -> None:
+        self._bans: list[tuple[float, int]] = []
+
+    def add(self, ws: tuple[float, ...], until: int) -> None:
+        self._bans.extend((w, until) for w in ws)
+
+    def expire(self, clock: int) -> None:
+        self._bans = [(w, until) for w, until in self._bans if until > clock]
+
+    def clear(self) -> None:
+        self._bans = []
+
+    def banned(self, w: float) -> bool:
+        return any(same_tone(w, b) for b, _ in self._bans)

@@ -1,0 +1,83 @@
+"""The code's shape, checked: sizes a reader can hold, no private reach-ins across
+modules, no scheme flags, no threads in the pure packages (CONVENTIONS.md)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("controller", "plant_sim", "protocols", "hil")
+MAX_MODULE_LINES = 900
+MAX_CLASS_LINES = 500
+
+
+def _modules() -> list[Path]:
+    return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+
+
+def _tree(path: Path) -> ast.Module:
+    return ast.parse(path.read_text(), filename=str(path))
+
+
+@pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_module_and_class_is_small_enough_to_read(path: Path) -> None:
+    lines = len(path.read_text().splitlines())
+    assert lines <= MAX_MODULE_LINES, f"{lines} lines"
+    for node in ast.walk(_tree(path)):
+        if isinstance(node, ast.ClassDef):
+            n = (node.end_lineno or node.lineno) - node.lineno + 1
+            assert n <= MAX_CLASS_LINES, f"class {node.name}: {n} lines"
+
+
+def _own_names(tree: ast.Module) -> set[str]:
+    """Every private name a module defines: its functions, classes, methods, and the
+    attributes it assigns (on self or elsewhere)."""
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            names.add(node.name)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            names.add(node.attr)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            names.add(node.id)
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            names.add(node.target.id)
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            names.add(node.value)  # __slots__ entries
+    return names
+
+
+@pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_module_reaches_into_another_modules_private_names(path: Path) -> None:
+    """``x._name`` is allowed only where ``_name`` is this module's own (a class of the
+    module touching its own kind's state), never a name another module defines."""
+    tree = _tree(path)
+    own = _own_names(tree)
+    bad = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Attribute):
+            continue
+        name = node.attr
+        if not name.startswith("_") or name.startswith("__"):
+            continue
+        base = node.value
+        if isinstance(base, ast.Name) and base.id in ("self", "cls"):
+            continue
+        if isinstance(base, ast.Call) and getattr(base.func, "id", "") == "super":
+            continue
+        if name in own:
+            continue
+        bad.append(f"line {node.lineno}: {ast.unparse(node)}")
+    assert not bad, "private names of other modules: " + "; ".join(bad)
+
+
+def test_no_scheme_flag_and_no_threads_in_the_controller() -> None:
+    """One class per scheme (no ``if self.robust``), and the pure maths starts no
+    thread: background jobs run on an executor its owner injects."""
+    for path in sorted((ROOT / "controller").rglob("*.py")):
+        text = path.read_text()
+        assert "self.robust" not in text, path
+        assert "ThreadPoolExecutor" not in text and "import threading" not in text, path
