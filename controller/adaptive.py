@@ -463,6 +463,21 @@ class AdaptiveRS:
     def current_rs(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(R, S, P) of the controller now running (P = A_Q P0; with the robust scheme's
         shaping, P = A_Q A_Q0 P0). Expanded polynomials: for margins use :meth:`syp`."""
+        r, s, _, p = self.current_rst()
+        return r, s, p
+
+    def current_rst(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(R, S, T, P) of the controller now running, all four over the same total Youla
+        denominator ``A_Q`` (the tone's resonators, the shaping Q0, the broadband Qb).
+
+        The law runs as ``S0 u = T0 r - R0 y - (B_Q / A_Q) w``, ``w = A y - q^-d B u``,
+        with the central design's scalar ``T0 = P0(1) / B(1)``; times ``A_Q`` it is
+        ``S u = T r - R y`` with ``S = A_Q S0 - q^-d B B_Q``, ``R = A_Q R0 + A B_Q``,
+        ``T = T0 A_Q`` and ``A S + q^-d B R = A_Q P0 = P``. The reference path
+        ``q^-d B T / P = q^-d B T0 / P0`` is the central one, and ``B(1) T(1) / P(1) = 1``.
+        Not on the real-time path (reporting: ``hil design``). The expanded polynomials
+        are ill-conditioned at fast rates (a repeated Laguerre pole): the law runs factored.
+        """
         bq_t, aq_t = self.rst.q
         bq, aq = np.asarray(bq_t, dtype=float), np.asarray(aq_t, dtype=float)
         res = self.rst.resonators
@@ -484,7 +499,7 @@ class AdaptiveRS:
             # Q0 (and Qb) = fixed num / den beside Q = bq / aq: over the common denominator
             bq, aq = _padd(mul(mul(fixed, num), aq), mul(bq, den)), mul(aq, den)
         r, s = apply_q(self.plant, self.r0, self.s0, bq, aq)
-        return r, s, mul(aq, self.p0)
+        return r, s, self.rst.t * aq, mul(aq, self.p0)
 
     def required_rate(self, w_rad: float, amplitude: float) -> float:
         """Command rate (units/s) that cancelling ``amplitude`` at ``w_rad`` needs."""

@@ -13,6 +13,10 @@ from hil.commands.common import (
 )
 from hil.config import MAX_DELAY_SAMPLES, ConfigError, check_tone, load
 
+#: what the exported ``t`` is: the polynomial of the running law, over the same Youla
+#: denominator as ``r``, ``s`` and ``p`` (so the reference gain is one); ``t0`` the scalar
+T_CONVENTION = "B(1) T(1) / P(1) = 1"
+
 
 def main(args: argparse.Namespace) -> int:
     import numpy as np
@@ -27,7 +31,7 @@ def main(args: argparse.Namespace) -> int:
         tone_w,
     )
     from controller.hinf import closed_loop_roots, hinf_state_feedback
-    from controller.poly import residual, roots
+    from controller.poly import add, delay, is_schur_stable, mul, residual, roots
     from hil.controllers import LoopSetup, make_rs
 
     check_output_file(args.json, "--json")
@@ -75,7 +79,8 @@ def main(args: argparse.Namespace) -> int:
         import dataclasses
 
         ctrl = make_rs(dataclasses.replace(setup, poles=spec), freq_hz=f, adaptive=False).ctrl
-        r, s, p = ctrl.current_rs()
+        # T over the same denominator as R, S, P: the law that runs (AdaptiveRS.current_rst)
+        r, s, t, p = ctrl.current_rst()
         mm, dm = ctrl.margins()
         st = ctrl.status
         extra.update(
@@ -101,6 +106,9 @@ def main(args: argparse.Namespace) -> int:
         poles = np.concatenate([roots(fct) for fct in factors])
         resid = residual(plant.a, plant.b, s, r, p, plant.d)
     else:
+        # the paper's law runs as S0 u = T0 r - R0 y - Q w too: with an IIR Q
+        # (design.notch_rate_rad_s) A_Q != 1 and T = T0 A_Q, as R, S and P = A_Q P0
+        t = mul(d.q_den, [d.t])
         mm = modulus_margin(plant, d.r, d.s, d.p, n=4096)
         dm = delay_margin_s(plant, d.r, d.s)
         resid = d.bezout_residual()
@@ -113,6 +121,13 @@ def main(args: argparse.Namespace) -> int:
     wn = uniform_grid(8192)
     syp_n = ctrl.syp(wn)[1] if method == "robust" else output_sensitivity(plant, d.r, d.s, d.p, wn)
     ng, ng_pid = noise_gain(syp_n), pid_noise_gain(plant)
+    # DC gain r -> y of the exported polynomials; fsum: P(1) and T(1) are sums of large
+    # coefficients that nearly cancel (A_Q(1) is small), and np.sum loses the digits
+    ref_gain = math.fsum(plant.b) * math.fsum(t) / math.fsum(d.p)
+    # do the exported float64 coefficients themselves make a stable loop? With a
+    # repeated pole of high multiplicity (the Laguerre shaping) their rounding alone can
+    # move a root out of the unit circle: then only the factored form is implementable
+    expanded_stable = is_schur_stable(add(mul(plant.a, d.s), mul(delay(plant.d), plant.b, d.r)))
     out = {
         "ts_s": ts,
         "disturbance_hz": f,
@@ -123,7 +138,11 @@ def main(args: argparse.Namespace) -> int:
         "p": d.p.tolist(),
         "r": d.r.tolist(),
         "s": d.s.tolist(),
-        "t": [d.t],
+        "t": t.tolist(),
+        "t0": d.t,
+        "t_convention": T_CONVENTION,
+        "reference_gain": ref_gain,
+        "expanded_stable": expanded_stable,
         "disturbance_d": d.disturbance_d.tolist(),
         "closed_loop_poles": [[float(z.real), float(z.imag)] for z in poles],
         "r0": d.r0.tolist(),
@@ -147,6 +166,13 @@ def main(args: argparse.Namespace) -> int:
         console.print(f"{key:>14} = {out[key]}")
     console.print(f"{'|z| poles':>14} = {np.round(np.abs(poles), 4).tolist()}")
     console.print(f"{'residual':>14} = {out['bezout_residual']:.2e}  (max |A S + q^-d B R - P|)")
+    console.print(
+        f"{'reference':>14} = B(1) T(1) / P(1) = {ref_gain:.6g}  (T = T0 A_Q, T0 = {d.t:.6g})"
+    )
+    if not expanded_stable:
+        console.print(
+            f"{'expanded':>14} = UNSTABLE as float64: run the factored form (docs/design.md)"
+        )
     console.print(
         f"{'margins':>14} = modulus {mm:.3f} (max |Syp| {out['max_syp_db']:.1f} dB),"
         f" delay {dm:.3g} s = {dm / ts:.2f} samples  ({method})"
