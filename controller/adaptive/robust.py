@@ -54,18 +54,18 @@ class RobustAdaptive(AdaptiveBase):
         self.estimator = ToneTracker(plant.a, plant.ts_s, tracker)  #: the tones it follows
         self.estimator.set_model(plant.a, level=self._p_level())
         g = self.guards
-        self._clock = 0  # samples learned from
-        self._power = ErrorPower(plant.ts_s, g.harm_window_s)
-        self._trial: Trial | None = None  # a tone set on trial
+        self.clock = 0  #: samples learned from (the trials' and bans' time)
+        self.power = ErrorPower()  #: the tracking error's power (60 s)
+        self.trial: Trial | None = None  #: a tone set on trial
         self._trial_grown = 0  # tones added to the set on trial
-        self._bans = Bans()
+        self.bans = Bans()  #: frequencies barred after harm
         self._tried: tuple[float, ...] = ()  # the tone set last designed for
         self._refined = -(10**9)
         self._to_learn: tuple[float, float, float] | None = None  # (r, y, w) of act
         self.sea = SeaShaping(plant.ts_s, g, self.estimator.cfg.min_amplitude)  #: a sea
         self._jumps = 0  # the tracker's count of tones replaced at once, last seen
-        self._noise = NoiseMeter()
-        self._hold = StepHold()
+        self.noise = NoiseMeter()  #: the sensor noise's variance, as last measured
+        self.hold = StepHold()  #: the hold after a reference step
         self.detune = DetuneMemory()  #: the detuned notch's warm starts
         self._detune_job: Job | None = None
         self.notch = NotchDesigner(self)  #: designs a tone set's model
@@ -85,19 +85,22 @@ class RobustAdaptive(AdaptiveBase):
         """The observer's spectrum monitor."""
         return self.sea.monitor
 
-    def set_guards(self, guards: AdaptiveGuards) -> None:
-        """New rules, for every part (the sea's included); not on the real-time path."""
-        super().set_guards(guards)
-        self.sea.guards = guards
+    @property
+    def guards(self) -> AdaptiveGuards:
+        """The rules, read by every part at each use: new rules apply from the next
+        sample (the sea's part included)."""
+        return self._guards
+
+    @guards.setter
+    def guards(self, g: AdaptiveGuards) -> None:
+        self._guards = g
+        sea = getattr(self, "sea", None)
+        if sea is not None:
+            sea.guards = g
 
     def put_tones(self, tones: tuple[Tone, ...]) -> None:
         """The tones whose model is now in (the designer's, having installed it)."""
         self._tones = tones
-
-    @property
-    def clock(self) -> int:
-        """Samples learned from."""
-        return self._clock
 
     def _shape_central(self) -> None:
         sh = self.central.shaped
@@ -127,8 +130,8 @@ class RobustAdaptive(AdaptiveBase):
         # no tone is added for tone_hold_s but those known at the step: installed, and
         # (a sea's shaping in force, which set the notches aside) those the tracker shows
         known = [*self._tones, *self.estimator.tones()]
-        until = self._clock + round(self.guards.tone_hold_s / plant.ts_s)
-        self._hold.start(until, tuple(t.w_rad for t in known))
+        until = self.clock + round(self.guards.tone_hold_s / plant.ts_s)
+        self.hold.start(until, tuple(t.w_rad for t in known))
         self._sea_do(self.sea.clear())  # the observer is another signal on the new model
         self.estimator.set_model(plant.a, level=self._p_level())
         if self._tones:
@@ -153,7 +156,7 @@ class RobustAdaptive(AdaptiveBase):
                 if self._tones:  # the sea's peaks were notched: the shaping replaces them
                     self.fall_back()
                     self._tried = ()
-                    self._trial = None
+                    self.trial = None
                 d = a.design
                 self.changes.do(SetBroadband(d.pole, d.coef, d.fixed))
                 st.broadband = True
@@ -196,13 +199,13 @@ class RobustAdaptive(AdaptiveBase):
                 self.sea.monitor.clear()
             self.sea.monitor.push(est.last_p)
             if self.adapt:
-                self._judge(r - y)
-                self._follow()
+                self.judge(r - y)
+                self.follow()
                 if self.guards.broadband and self.fixed_w_rad is None:
                     self._sea_do(
                         self.sea.step(
-                            self._clock, r - y, central=self.central, tones=self._sea_tones,
-                            power=self._power.value, noise=self._noise,
+                            self.clock, r - y, central=self.central, tones=self._sea_tones,
+                            power=self.power.value, noise=self.noise,
                             background=self.background,
                         )
                     )  # fmt: skip
@@ -210,9 +213,9 @@ class RobustAdaptive(AdaptiveBase):
             self.changes.staging = False
 
     def _sea_tones(self) -> list[float]:
-        return [t.w_rad for t in self.estimator.tones() if not self._bans.banned(t.w_rad)]
+        return [t.w_rad for t in self.estimator.tones() if not self.bans.banned(t.w_rad)]
 
-    def _judge(self, e: float) -> None:
+    def judge(self, e: float) -> None:
         """Do no harm: the tracking error's power before a new tone set went in against
         its mean power over ``harm_window_s`` once the set has had its fade and three
         time constants of its notch; no better by ``harm_ratio`` and the new tones are
@@ -221,19 +224,19 @@ class RobustAdaptive(AdaptiveBase):
         window starts after the settling: an average that still remembered the install's
         transient took out notches that were working (0.2 deg of noise at Ts = 0.1 s)."""
         g = self.guards
-        self._power.push(e)
-        self._clock += 1
-        self._bans.expire(self._clock)
-        trial = self._trial
+        self.power.push(e, math.exp(-self.plant.ts_s / g.harm_window_s))
+        self.clock += 1
+        self.bans.expire(self.clock)
+        trial = self.trial
         if trial is None:
             return
-        after = trial.observe(self._clock, e, empty=self._power.value)
+        after = trial.observe(self.clock, e, empty=self.power.value)
         if after is None:
             return
-        self._trial = None
+        self.trial = None
         added = trial.subject
         if trial.harmed(after) and added:
-            self._bans.add(added, self._clock + round(g.harm_ban_s / self.plant.ts_s))
+            self.bans.add(added, self.clock + round(g.harm_ban_s / self.plant.ts_s))
             self.status.harm_trips += 1
             ts = self.plant.ts_s
             self.refuse(
@@ -248,23 +251,23 @@ class RobustAdaptive(AdaptiveBase):
             else:
                 self.fall_back()
 
-    def _follow(self) -> None:
+    def follow(self) -> None:
         """Follow the tracker's significant tones: design a new or moved tone set once,
         and put a set with a new tone on trial."""
         if self.status.broadband:
             return  # the loop is shaped for the measured spectrum: the sea decides
         self._detune_step()
-        found = tuple(t for t in self.estimator.tones() if not self._bans.banned(t.w_rad))
-        if self._hold.active(self._clock):  # after a reference step: no ringing
+        found = tuple(t for t in self.estimator.tones() if not self.bans.banned(t.w_rad))
+        if self.hold.active(self.clock):  # after a reference step: no ringing
             need = round(self.guards.hold_steady_s / self.plant.ts_s)
-            found = self._hold.admit(found, self._tones, self._clock, need)
+            found = self.hold.admit(found, self._tones, self.clock, need)
         g = self.guards
         rate = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
         width = rate * self.plant.ts_s
         # a refinement (a settled tone that moved a little) at most once a minute: a
         # slowly drifting tone would otherwise be redesigned every estimation step
         settled = all(t.wander < 1e-3 for t in found)
-        refine = settled and self._clock - self._refined >= round(60.0 / self.plant.ts_s)
+        refine = settled and self.clock - self._refined >= round(60.0 / self.plant.ts_s)
         tol = (g.refine_tol_frac if refine else g.redesign_tol_frac) * width
         if not found:
             self._tried = ()
@@ -280,9 +283,9 @@ class RobustAdaptive(AdaptiveBase):
             return
         self._tried = seen  # a new tone set (or one that moved): design it once
         if refine:
-            self._refined = self._clock
+            self._refined = self.clock
         before = self._tones
-        trial = self._trial
+        trial = self.trial
         if self.install_tones(found) and (trial is None or self._trial_grown < 2):
             added = tuple(
                 t.w_rad for t in self._tones if not any(same_tone(t.w_rad, b.w_rad) for b in before)
@@ -303,16 +306,16 @@ class RobustAdaptive(AdaptiveBase):
         rate_now = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
         settle = round((g.fade_s + 3.0 / rate_now) / ts)
         end = settle + round(g.harm_window_s / ts)
-        self._bans.clear()
+        self.bans.clear()
         prev: tuple[float, ...] = ()
         if trial is None:
             self._trial_grown = 0
-            base = self._power.value
+            base = self.power.value
         else:
             self._trial_grown += 1
             base, prev = trial.before, trial.subject
         threshold = g.harm_ratio * (1.0 + g.harm_tolerance)
-        self._trial = Trial(self._clock + settle, self._clock + end, base, threshold, prev + added)
+        self.trial = Trial(self.clock + settle, self.clock + end, base, threshold, prev + added)
 
     # --- the detuned notch's background search --------------------------------------
 
@@ -322,7 +325,7 @@ class RobustAdaptive(AdaptiveBase):
         mem = self.detune
         job = self._detune_job
         if job is not None:
-            done = self.background.take(job, self._clock)
+            done = self.background.take(job, self.clock)
             if done is None:
                 return
             self._detune_job = None
@@ -334,7 +337,7 @@ class RobustAdaptive(AdaptiveBase):
                 return
             mem.warm[len(found.offsets)] = (found.rate, found.offsets, found.f)
             self._tried = ()  # the same tones, designed again now
-        elif mem.retry and self._clock >= mem.next_at:
+        elif mem.retry and self.clock >= mem.next_at:
             mem.retry = False
             self._tried = ()  # the put-off search may run now: the same tones again
 
@@ -346,7 +349,7 @@ class RobustAdaptive(AdaptiveBase):
         if self.background.inline:
             return detune_all(self.central, self.guards, ws, s0_at, warm)
         self._detune_job = self.background.start(
-            "detune", self._clock, _detune_job, self.central, self.guards, ws, s0_at, warm
+            "detune", self.clock, _detune_job, self.central, self.guards, ws, s0_at, warm
         )
         return None
 
@@ -361,7 +364,7 @@ class RobustAdaptive(AdaptiveBase):
         if self.guards.noise_pay_factor <= 0 or self.fixed_w_rad is not None:
             return 0.0
         stale = round(2.0 * self.guards.broadband_every_s / self.plant.ts_s)
-        return self._noise.variance(self.sea.monitor, self._clock, stale)
+        return self.noise.variance(self.sea.monitor, self.clock, stale)
 
     def reset(self, *, y0: float, u0: float) -> None:
         """Bumpless restart from a steady state."""

@@ -136,7 +136,13 @@ class SeaShaping:
 
     @property
     def in_force(self) -> bool:
+        """A shaping is in force."""
         return self.design is not None
+
+    @property
+    def busy(self) -> bool:
+        """A design is under way in the background."""
+        return self._job is not None
 
     def remove(self) -> SeaAction:
         """Take the shaping out (faded)."""

@@ -9,27 +9,25 @@ the baseline and the change did harm.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from controller.adaptive.guards import same_tone
 
 
 class ErrorPower:
-    """The tracking error's power, an exponential average over ``window_s`` divided by
-    the weight it has had (unbiased from the start: an average from zero read 74 % of
-    the power at 80 s, and a baseline taken then made working notches look no better)."""
+    """The tracking error's power, an exponential average divided by the weight it has
+    had (unbiased from the start: an average from zero read 74 % of the power at 80 s,
+    and a baseline taken then made working notches look no better)."""
 
-    __slots__ = ("_k", "_raw", "_seen", "value")
+    __slots__ = ("_raw", "_seen", "value")
 
-    def __init__(self, ts_s: float, window_s: float) -> None:
-        self._k = math.exp(-ts_s / window_s)
+    def __init__(self) -> None:
         self._raw = 0.0
         self._seen = 0.0
         self.value = 0.0  #: the power now (rad^2)
 
-    def push(self, e: float) -> None:
-        k = self._k
+    def push(self, e: float, k: float) -> None:
+        """One sample's error ``e``; ``k = exp(-Ts / window)`` the average's decay."""
         self._raw = k * self._raw + (1.0 - k) * e * e
         self._seen = k * self._seen + (1.0 - k)
         self.value = self._raw / self._seen
