@@ -39,6 +39,7 @@ class AdaptiveRS(Protocol):
     method: str
     status: AdaptiveStatus
     rst: YoulaRST
+    changes: Staged
     adapt: bool
     fixed_w_rad: float | None
     background: Background

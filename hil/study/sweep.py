@@ -476,7 +476,7 @@ class _Margins:
     def step(self, r: float, y: float) -> float:
         u = self.ctrl.step(r, y)
         red = self.ctrl.status.redesigns
-        staged = bool(getattr(self.ctrl.ctrl, "_staged", None))  # not in force until next
+        staged = bool(self.ctrl.ctrl.changes.pending)  # not in force until the next sample
         if red != self.seen and self.k % self.every == 0 and not staged:  # a new design
             self.seen = red
             self.check()
