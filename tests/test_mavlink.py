@@ -10,8 +10,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
 from hil.ground.mav import MavLink, signing_timestamp, split_packets
+from hil.onboard.groundlink import GroundLink, Param, ParamStore, Telemetry
 
 KEY = bytes(range(32))
 

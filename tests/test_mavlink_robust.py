@@ -16,8 +16,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.ground.groundlink import COUNT_CATEGORIES
 from hil.ground.mav import MAV_DROP_CATEGORIES, MavLink, signing_timestamp
+from hil.onboard.groundlink import COUNT_CATEGORIES
 from tests.test_mavlink import KEY, Vehicle, _gather, pair
 
 DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE

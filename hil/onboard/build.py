@@ -20,9 +20,9 @@ import can
 
 from hil.config import Config, ConfigError
 from hil.controllers import LoopSetup
-from hil.ground.groundlink import GroundLink
 from hil.ground.mav import MavError, MavLink, load_key
 from hil.onboard import persist
+from hil.onboard.groundlink import GroundLink
 from hil.onboard.loop import ControlLoop
 from hil.onboard.persist import Persister
 from hil.onboard.sdnotify import Notifier

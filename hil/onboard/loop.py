@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import can
 
-from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
 from hil.onboard.canlink import STATS_RING, ControllerLink
+from hil.onboard.groundlink import GroundLink, Param, ParamStore, Telemetry
 from hil.onboard.persist import Persister, Saved
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Event, Mode, Supervisor
