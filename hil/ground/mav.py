@@ -234,6 +234,12 @@ class MavLink:
             raise MavError("a serial link has no local port")
         return int(self.sock.getsockname()[1])
 
+    @property
+    def tlog_failing(self) -> bool:
+        """True while a telemetry log was asked for and no file of it is open: a write
+        failed, and a new file is tried after the backoff (see :meth:`_log`)."""
+        return self.tlog_path is not None and self._tlog is None
+
     # --- out
     def _transmit(self, buf: bytes) -> None:
         if self.serial_fd is not None:

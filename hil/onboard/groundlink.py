@@ -225,7 +225,7 @@ class GroundLink:
     def _tlog_health(self) -> None:
         """A failing telemetry log is said once, and once more when it resumes."""
         link = self.link
-        failing = link.tlog_path is not None and link._tlog is None
+        failing = link.tlog_failing
         if failing and not self._tlog_failing:
             self._tlog_failing = True
             self._send_text("warning", f"tlog not written: {link.tlog_last_error}")
