@@ -89,7 +89,7 @@ def _act(gs: GroundStation, args: argparse.Namespace) -> int:
     end = time.monotonic() + args.seconds
     while time.monotonic() < end:
         for msg in gs.link.wait(min(0.5, end - time.monotonic())):
-            gs._absorb(msg)
+            gs.absorb(msg)
             print(msg)
     return 0
 

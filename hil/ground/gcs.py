@@ -42,7 +42,9 @@ class GroundStation:
         key = load_key(key_file) if key_file else None
         return cls(MavLink(url, system_id=system_id, component_id=190, key=key, link_id=1))
 
-    def _absorb(self, msg: Any) -> None:
+    def absorb(self, msg: Any) -> None:
+        """Take in what ``msg`` says: the vehicle's HEARTBEAT (and so its address), its
+        named values, its attitude and its STATUSTEXTs; other messages change nothing."""
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             self.heartbeat = msg
@@ -64,7 +66,7 @@ class GroundStation:
         while True:
             while self.backlog:
                 msg = self.backlog.popleft()
-                self._absorb(msg)
+                self.absorb(msg)
                 if until is not None and until(msg):
                     return msg
             remaining = end - time.monotonic()
