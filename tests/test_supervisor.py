@@ -178,3 +178,14 @@ def test_a_controller_that_fails_while_learning_puts_the_vehicle_in_failsafe() -
     assert res.mode == Mode.ADAPTIVE_RS  # this tick's command was computed, to be sent
     rig.sup.after_command(rig.t)
     assert rig.sup.mode == Mode.FAILSAFE and "singular" in rig.sup.failsafe_reason
+
+
+def test_controller_is_the_one_built_for_a_mode_and_none_for_a_mode_without_one() -> None:
+    from controller.pid import PID
+    from hil.controllers import ScheduledRS
+
+    sup = Rig().sup
+    assert isinstance(sup.controller(Mode.PID), PID)
+    assert isinstance(sup.controller(Mode.RS), ScheduledRS)
+    assert isinstance(sup.controller(Mode.ADAPTIVE_RS), ScheduledRS)
+    assert sup.controller(Mode.FAILSAFE) is None  # no controller: the slider parks

@@ -26,7 +26,7 @@ from controller.adaptive import AdaptiveGuards
 from hil import netns
 from hil.commands.common import check_output_file, console, write_json
 from hil.commands.lockstep import lockstep_virtual
-from hil.controllers import LoopSetup, make_rs
+from hil.controllers import LoopSetup, ScheduledRS, make_rs
 from hil.netns import in_namespace
 from plant_sim.board import BoardConfig
 from plant_sim.glider import GliderParams
@@ -306,7 +306,10 @@ def _loop_run(
     if sea_solve_every_s is not None:
         from controller.broadband import SpectrumMonitor
 
-        ctrl = loop.sup._controllers[Mode.ADAPTIVE_RS].ctrl  # type: ignore[union-attr]
+        adaptive = loop.sup.controller(Mode.ADAPTIVE_RS)
+        if not isinstance(adaptive, ScheduledRS):  # no adaptive design at this period
+            raise KeyError(Mode.ADAPTIVE_RS)
+        ctrl = adaptive.ctrl
         ctrl.spectrum = SpectrumMonitor(period, window_s=64.0, segment_s=32.0)
         ctrl.guards = dataclasses.replace(
             ctrl.guards, broadband_min_s=40.0, broadband_every_s=sea_solve_every_s

@@ -461,5 +461,10 @@ class Supervisor:
             raise ValueError("no adaptive design at this period")
         self._adaptive().estimator.set_forgetting(lam)
 
+    def controller(self, mode: Mode) -> ScheduledRS | PID | None:
+        """The controller built for ``mode``, or None when its design failed at this
+        period (the reason is in :attr:`design_errors`). Not on the real-time path."""
+        return self._controllers.get(mode)
+
 
 _PID_FIELDS = {"PID_KP": "kp", "PID_KI": "ki", "PID_KD": "kd"}
