@@ -190,6 +190,11 @@ class BoardCore:
             pitch_rad=y, rate_rad_s=rate, seq=self.seq, sample_time_ms=int(self.t_s * 1000) % 65536
         )
 
+    def garbage_payload(self) -> bytes:
+        """Eight random bytes from the board's seeded generator: what fault
+        ``pitch_garbage`` puts on the bus in place of a PITCH_STATE payload."""
+        return bytes(self._rng.integers(0, 256, size=8, dtype=np.uint8).tolist())
+
     # --- the actuator
     def on_setpoint(self, sp: SliderSetpoint) -> None:
         """A valid setpoint arrived now: it takes effect after the transport delay."""
@@ -341,7 +346,7 @@ class BoardNode:
             return
         arb, data = self.sender.encode(frame)
         if frame.NAME == "PITCH_STATE" and "pitch_garbage" in self.core.faults:
-            data = bytes(self.core._rng.integers(0, 256, size=8, dtype=np.uint8).tolist())
+            data = self.core.garbage_payload()
         self._send_raw(arb, data)
         if "can_error" in self.core.faults:  # error-passive: protocol errors on every frame
             self._send_raw(*error_frame("passive"), error=True)
