@@ -13,6 +13,8 @@ import dataclasses
 import math
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +28,7 @@ from hil.onboard.groundlink import GroundLink
 from hil.onboard.loop import ControlLoop
 from hil.onboard.persist import Persister
 from hil.onboard.sdnotify import Notifier
-from hil.onboard.supervisor import MODE_BY_NAME, Mode, Supervisor
+from hil.onboard.supervisor import MODE_BY_NAME, Event, Mode, Supervisor
 from hil.record import Recorder
 
 #: Outgoing MAVLink messages the recording does not keep as text (they are plotted, and
@@ -46,136 +48,218 @@ def build_loop(
     reopen_bus: Callable[[], can.BusABC] | None = None,
 ) -> ControlLoop:
     """The onboard composition: supervisor, CAN link, ground link, recorder, and the
-    persisted operator state (restored here, before the first tick)."""
-    theta0 = math.radians(cfg.design.theta_trim_deg)
-    setup = LoopSetup(
-        cfg.glider,
-        cfg.loop.period_s,
-        theta0,
-        poles=cfg.poles,
-        method=cfg.adaptive.method,
-        tones=cfg.adaptive.tones,
-        pitch_filter=cfg.design.pitch_filter,
-    )
-    sup = Supervisor(setup, cfg.supervisor)
-    try:
-        key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
-    except (OSError, MavError) as exc:
-        raise ConfigError(f"mavlink.key_file: {exc}") from exc
-    url = mav_url or cfg.mavlink.url
-    stamp_file = cfg.mavlink.signing_timestamp_file
-    if stamp_file is None and key is not None and cfg.persist.path:
-        stamp_file = str(Path(cfg.persist.path).parent / "mavlink-signing.timestamp")
+    persisted operator state (restored here, before the first tick).
 
-    def ground(loop: ControlLoop) -> GroundLink:
-        link = MavLink(
-            url,
-            system_id=cfg.mavlink.system_id,
-            component_id=cfg.mavlink.component_id,
-            key=key,
-            tlog=tlog or cfg.mavlink.tlog,
-            timestamp_file=stamp_file,
-        )
-        if recorder is not None:
-
-            def record(direction: str, msg: Any) -> None:
-                # the telemetry stream itself is plotted already (pitch, estimate) and in
-                # the tlog: the text log keeps everything else, both ways
-                if direction == "in" or msg.get_type() not in NOT_RECORDED_AS_TEXT:
-                    recorder.mavlink(loop.t_s, direction, str(msg))
-
-            link.on_message = record
-        return GroundLink(
-            link,
-            request_mode=loop.request_mode,
-            params=loop.params,
-            telemetry=loop.snapshot,
-            attitude_rate_hz=min(cfg.mavlink.attitude_rate_hz, 1.0 / cfg.loop.period_s),
-            modes=loop.available_modes,
-            can_forward=cfg.mavlink.can_forward,
-        )
-
-    next_poles = [0.0]
-    last_health: list[tuple[int, int] | None] = [None]
-
-    said = {"recording": ""}
-
-    def tick_hook(t_s: float, ps: Any, res: Any) -> None:
-        if recorder is not None and recorder.last_error != said["recording"]:
-            said["recording"] = recorder.last_error  # each new trouble (or its end), once
-            sup.report(t_s, "warning", recorder.last_error)
-        if recorder is not None:
-            tm = loop.telemetry
-            recorder.tick(
-                t_s,
-                tm.pitch_rad,
-                tm.reference_rad,
-                res.command_m,
-                int(res.mode),
-                tm.f_est_hz,
-                tm.a_est_deg,
-            )
-            health = (tm.can_state, tm.can_errors)
-            if health != last_health[0]:  # the CAN bus state, when it changes
-                recorder.frame(t_s, "bus_health", {"state": health[0], "error_frames": health[1]})
-                last_health[0] = health
-            if t_s >= next_poles[0]:  # the designed poles and the drop counts, once a second
-                recorder.poles(t_s, sup.poles_z())
-                drops = {f"can/{k}": v for k, v in loop.link.decoder.drops.items()}
-                if loop.ground is not None:
-                    drops.update({f"mavlink/{k}": v for k, v in loop.ground.link.drops.items()})
-                recorder.counters(t_s, drops)
-                next_poles[0] = t_s + 1.0
-        if on_tick is not None:
-            on_tick(t_s, ps, res)
-
-    persister = None
-    if cfg.persist.path:
-        folder = Path(cfg.persist.path).parent
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError(f"persist.path: cannot make {folder}: {exc.strerror}") from exc
-        if not os.access(folder, os.W_OK):
-            raise ConfigError(f"persist.path: {folder} is not writable by this process")
-        persister = Persister(cfg.persist.path)
+    ``mav_url`` and ``tlog`` override the configuration's; ``on_tick(t_s, sample,
+    result)`` runs after each tick (after the recording's own hook)."""
+    sup = Supervisor(_loop_setup(cfg), cfg.supervisor)
+    mav = _MavlinkSetup.from_config(cfg, url=mav_url, tlog=tlog)
+    persister = _make_persister(cfg)
     loop = ControlLoop(
         bus,
         sup,
         clock=cfg.loop.clock,
-        ground=ground,
-        on_tick=tick_hook,
+        ground=partial(_ground_link, cfg=cfg, mav=mav),
+        on_tick=on_tick,
         notifier=notifier,
         persister=persister,
         reopen_bus=reopen_bus,
     )
     if cfg.mavlink.can_forward and loop.ground is not None:
-        ground_link = loop.ground
-        loop.link.on_raw = lambda m: ground_link.forward_can(m.arbitration_id, bytes(m.data))
+        _forward_can(loop, loop.ground)
     if recorder is not None:
+        _LoopRecording(recorder, loop).attach()
+    start_mode = _initial_mode(cfg, loop)
+    if start_mode != Mode.FAILSAFE:
+        sup.auto_mode = start_mode
+    return loop
 
-        def on_frame(f: Any) -> None:
-            signals = {k: float(v) for k, v in dataclasses.asdict(f).items()}
-            recorder.frame(loop.t_s, f.NAME, signals)
 
-        loop.link.on_frame = on_frame
-    if recorder is not None:
-        prev = sup.on_event
+def _loop_setup(cfg: Config) -> LoopSetup:
+    """What the controllers are designed from: the glider, the period, the trim pitch
+    (``design.theta_trim_deg``), the central poles and the adaptive scheme's choices."""
+    return LoopSetup(
+        cfg.glider,
+        cfg.loop.period_s,
+        math.radians(cfg.design.theta_trim_deg),
+        poles=cfg.poles,
+        method=cfg.adaptive.method,
+        tones=cfg.adaptive.tones,
+        pitch_filter=cfg.design.pitch_filter,
+    )
 
-        def _event(ev: Any) -> None:
-            recorder.event(ev.t_s, ev.text, "WARN" if ev.severity != "info" else "INFO")
-            if prev is not None:
-                prev(ev)
 
-        sup.on_event = _event
-    initial = MODE_BY_NAME[cfg.loop.initial_mode]
+@dataclass(frozen=True, slots=True)
+class _MavlinkSetup:
+    """Where the vehicle's MAVLink link goes, how it is signed and where it is logged."""
+
+    #: The endpoint (``udpout:HOST:PORT``, ``udpin:HOST:PORT``, ``serial:DEVICE:BAUD``).
+    url: str
+    #: The 32-byte signing key (None: unsigned).
+    key: bytes | None
+    #: Where the signing timestamp is kept across restarts (None: nowhere).
+    timestamp_file: str | None
+    #: The telemetry log (None: none).
+    tlog: str | None
+
+    @classmethod
+    def from_config(cls, cfg: Config, *, url: str | None, tlog: str | None) -> _MavlinkSetup:
+        """The configuration's ``[mavlink]`` table, ``url`` and ``tlog`` overriding it.
+        With a key and a persisted state but no timestamp file, the timestamp is kept
+        beside the state. Raises ConfigError for a key file that cannot be used."""
+        try:
+            key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
+        except (OSError, MavError) as exc:
+            raise ConfigError(f"mavlink.key_file: {exc}") from exc
+        stamp_file = cfg.mavlink.signing_timestamp_file
+        if stamp_file is None and key is not None and cfg.persist.path:
+            stamp_file = str(Path(cfg.persist.path).parent / "mavlink-signing.timestamp")
+        return cls(
+            url=url or cfg.mavlink.url,
+            key=key,
+            timestamp_file=stamp_file,
+            tlog=tlog or cfg.mavlink.tlog,
+        )
+
+
+def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> GroundLink:
+    """The vehicle's side of the MAVLink link for ``loop`` (called by the loop as it is
+    built): the link opened as ``mav`` says, serving the loop's modes, parameters and
+    telemetry. Attitude goes out at the configured rate, at most once a period."""
+    link = MavLink(
+        mav.url,
+        system_id=cfg.mavlink.system_id,
+        component_id=cfg.mavlink.component_id,
+        key=mav.key,
+        tlog=mav.tlog,
+        timestamp_file=mav.timestamp_file,
+    )
+    return GroundLink(
+        link,
+        request_mode=loop.request_mode,
+        params=loop.params,
+        telemetry=loop.snapshot,
+        attitude_rate_hz=min(cfg.mavlink.attitude_rate_hz, 1.0 / cfg.loop.period_s),
+        modes=loop.available_modes,
+        can_forward=cfg.mavlink.can_forward,
+    )
+
+
+def _forward_can(loop: ControlLoop, ground: GroundLink) -> None:
+    """Offer every frame the loop's CAN link sees to the ground link, which forwards
+    it while a ground station asks (``mavlink.can_forward``)."""
+    loop.link.on_raw = lambda m: ground.forward_can(m.arbitration_id, bytes(m.data))
+
+
+def _make_persister(cfg: Config) -> Persister | None:
+    """The writer of the operator's state to ``persist.path`` (None: not persisted).
+    Its folder is made here; ConfigError if it cannot be made or is not writable."""
+    if not cfg.persist.path:
+        return None
+    folder = Path(cfg.persist.path).parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"persist.path: cannot make {folder}: {exc.strerror}") from exc
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"persist.path: {folder} is not writable by this process")
+    return Persister(cfg.persist.path)
+
+
+def _initial_mode(cfg: Config, loop: ControlLoop) -> Mode:
+    """The mode to start in: the configured ``[loop] initial_mode``, or with a persisted
+    state the one :func:`restore` resumes (which applies the saved parameters first)."""
+    mode = MODE_BY_NAME[cfg.loop.initial_mode]
     if cfg.persist.path:
         resumed = restore(loop, cfg.persist.path, cfg.persist.restart_policy)
         if resumed is not None:
-            initial = resumed
-    if initial != Mode.FAILSAFE:
-        sup.auto_mode = initial
-    return loop
+            mode = resumed
+    return mode
+
+
+class _LoopRecording:
+    """What the recorder hears from a loop: each tick, each CAN frame, each event and
+    the MAVLink traffic as text. :meth:`attach` puts its hooks in the loop's; the
+    hooks already there (the caller's ``on_tick``, the loop's event handler) run after
+    them. The hooks run on the loop's thread (the MAVLink one on the link's thread) and
+    only put records on the recorder's queue."""
+
+    def __init__(self, recorder: Recorder, loop: ControlLoop) -> None:
+        self.recorder = recorder
+        self.loop = loop
+        #: The recorder's trouble as last reported (each new one, or its end, once).
+        self.error_said = ""
+        #: The CAN bus health (state, error frames) as last recorded.
+        self.bus_health: tuple[int, int] | None = None
+        #: Loop time (s) at which the designed poles and drop counts are next recorded.
+        self.next_poles_s = 0.0
+        #: The loop's tick hook before :meth:`attach` (the caller's), run after this one's.
+        self.then_tick: Callable[[float, object, object], None] | None = None
+        #: The supervisor's event hook before :meth:`attach` (the loop's), run after.
+        self.then_event: Callable[[Event], None] | None = None
+
+    def attach(self) -> None:
+        """Hook into the loop: its ticks, its CAN link's frames, its supervisor's events,
+        and its ground link's messages."""
+        loop = self.loop
+        self.then_tick, loop.on_tick = loop.on_tick, self.on_tick
+        self.then_event, loop.sup.on_event = loop.sup.on_event, self.on_event
+        loop.link.on_frame = self.on_frame
+        if loop.ground is not None:
+            loop.ground.link.on_message = self.on_mavlink
+
+    def on_tick(self, t_s: float, sample: object, result: Any) -> None:
+        """After each tick: the recorder's trouble (said once each), the tick, the bus
+        health when it changes, the poles and drop counts once a second of loop time."""
+        recorder = self.recorder
+        if recorder.last_error != self.error_said:
+            self.error_said = recorder.last_error
+            self.loop.sup.report(t_s, "warning", recorder.last_error)
+        tm = self.loop.telemetry
+        recorder.tick(
+            t_s,
+            tm.pitch_rad,
+            tm.reference_rad,
+            result.command_m,
+            int(result.mode),
+            tm.f_est_hz,
+            tm.a_est_deg,
+        )
+        health = (tm.can_state, tm.can_errors)
+        if health != self.bus_health:
+            recorder.frame(t_s, "bus_health", {"state": health[0], "error_frames": health[1]})
+            self.bus_health = health
+        if t_s >= self.next_poles_s:
+            self._record_poles_and_drops(t_s)
+            self.next_poles_s = t_s + 1.0
+        if self.then_tick is not None:
+            self.then_tick(t_s, sample, result)
+
+    def _record_poles_and_drops(self, t_s: float) -> None:
+        """The designed closed-loop poles, and the CAN and MAVLink drop counts so far."""
+        loop = self.loop
+        self.recorder.poles(t_s, loop.sup.poles_z())
+        drops = {f"can/{k}": v for k, v in loop.link.decoder.drops.items()}
+        if loop.ground is not None:
+            drops.update({f"mavlink/{k}": v for k, v in loop.ground.link.drops.items()})
+        self.recorder.counters(t_s, drops)
+
+    def on_frame(self, frame: Any) -> None:
+        """A decoded CAN frame, each signal as a number."""
+        signals = {k: float(v) for k, v in dataclasses.asdict(frame).items()}
+        self.recorder.frame(self.loop.t_s, frame.NAME, signals)
+
+    def on_event(self, ev: Event) -> None:
+        """A supervisor event, as a text log line (then to the loop's own handler)."""
+        self.recorder.event(ev.t_s, ev.text, "WARN" if ev.severity != "info" else "INFO")
+        if self.then_event is not None:
+            self.then_event(ev)
+
+    def on_mavlink(self, direction: str, msg: Any) -> None:
+        """A MAVLink message in or out, as text: all that comes in, and what goes out but
+        the telemetry stream (plotted already, and in the tlog)."""
+        if direction == "in" or msg.get_type() not in NOT_RECORDED_AS_TEXT:
+            self.recorder.mavlink(self.loop.t_s, direction, str(msg))
 
 
 def restore(loop: ControlLoop, path: str, policy: str) -> Mode | None:
