@@ -1,6 +1,7 @@
 """Rerun recording, from a queue, off the real-time path.
 
-The loop puts small tuples on a queue (in real time never blocking: when the
+The loop puts small typed records on a queue (one frozen dataclass per kind:
+:class:`TickRecord`, :class:`FrameRecord`, ...; in real time never blocking: when the
 queue is full the event is counted as dropped; on simulated time, where nothing
 waits for the loop, a put may wait a bounded ``block_s`` for room, so a lockstep
 run that outruns the writer loses nothing); a consumer thread logs them in batches on
@@ -21,7 +22,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, assert_never
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -117,6 +118,81 @@ def _batching(sink: str) -> rr.ChunkBatcherConfig:
     )
 
 
+@dataclass(frozen=True, slots=True)
+class Stamped:
+    """When a record was made: the base of every record the writer thread takes."""
+
+    #: The loop's (vehicle's) time, s: the ``sim_time`` timeline.
+    t_s: float
+    #: The wall clock, s since the epoch: the ``wall`` timeline.
+    wall_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord(Stamped):
+    """One control tick: pitch and reference, the command, the mode, the tone estimate."""
+
+    #: The measured pitch, rad (plotted in degrees).
+    pitch_rad: float
+    #: The pitch reference, rad (plotted in degrees).
+    ref_rad: float
+    #: The slider command, m (plotted in mm).
+    cmd_m: float
+    #: The mode (its MAVLink custom_mode number): a row of the state timeline on a change.
+    mode: int
+    #: The tone frequency estimate, Hz (NaN: none, nothing plotted).
+    f_est_hz: float
+    #: The tone amplitude estimate, deg.
+    a_est_deg: float
+
+
+@dataclass(frozen=True, slots=True)
+class FrameRecord(Stamped):
+    """A CAN frame's decoded signals (or the bus's health, ``bus_health``)."""
+
+    #: The frame's name in the DBC (upper case), or a lower-case name for the bus itself.
+    name: str
+    #: Each signal as a number.
+    signals: dict[str, float]
+
+
+@dataclass(frozen=True, slots=True)
+class EventRecord(Stamped):
+    """A supervisor event, a line of the events log."""
+
+    text: str
+    #: Rerun's text log level (``INFO``, ``WARN``).
+    level: str
+
+
+@dataclass(frozen=True, slots=True)
+class MavlinkRecord(Stamped):
+    """A MAVLink message as text."""
+
+    #: ``in`` or ``out``: the log it goes to.
+    direction: str
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class PolesRecord(Stamped):
+    """The designed closed-loop poles, as points of the z-plane."""
+
+    #: (Re z, Im z) of each pole.
+    points: tuple[tuple[float, float], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class CountersRecord(Stamped):
+    """Cumulative drop counts, by reason."""
+
+    drops: dict[str, int]
+
+
+#: What the producer hands the writer thread: one record of one of these kinds.
+Record = TickRecord | FrameRecord | EventRecord | MavlinkRecord | PolesRecord | CountersRecord
+
+
 @dataclass(slots=True)
 class RecorderStats:
     logged: int = 0
@@ -181,7 +257,7 @@ class Recorder:
             self.rec.serve_grpc(default_blueprint=bp)
         else:
             raise ValueError(f"unknown recording sink {sink!r}")
-        self.q: queue.Queue[tuple[Any, ...] | None] = queue.Queue(maxsize=maxsize)
+        self.q: queue.Queue[Record | None] = queue.Queue(maxsize=maxsize)
         self._next_disk_check = 0.0
         self._flushed_t: float | None = None  # loop time of the last flush (file sinks)
         self._last_mode: int | None = None
@@ -234,16 +310,18 @@ class Recorder:
         )
 
     # --- producer side (never blocks in real time; bounded waits on simulated time)
-    def put(self, *item: Any) -> None:
+    def put(self, record: Record) -> None:
+        """Queue ``record`` for the writer: at once, or (``block_s`` > 0) after a bounded
+        wait for room; else it is counted as dropped. Runs on the real-time path."""
         try:
-            self.q.put_nowait(item)
+            self.q.put_nowait(record)
             return
         except queue.Full:
             pass
         if self.block_s > 0.0:
             if not self._stalled:
                 try:
-                    self.q.put(item, timeout=self.block_s)
+                    self.q.put(record, timeout=self.block_s)
                     self.stats.waits += 1
                     return
                 except queue.Full:
@@ -261,61 +339,87 @@ class Recorder:
         f_est_hz: float,
         a_est_deg: float,
     ) -> None:
-        self.put("tick", t_s, time.time(), pitch_rad, ref_rad, cmd_m, mode, f_est_hz, a_est_deg)
+        self.put(
+            TickRecord(
+                t_s,
+                time.time(),
+                pitch_rad=pitch_rad,
+                ref_rad=ref_rad,
+                cmd_m=cmd_m,
+                mode=mode,
+                f_est_hz=f_est_hz,
+                a_est_deg=a_est_deg,
+            )
+        )
 
     def frame(self, t_s: float, name: str, signals: dict[str, float]) -> None:
-        self.put("frame", t_s, time.time(), name, {k: float(v) for k, v in signals.items()})
+        self.put(FrameRecord(t_s, time.time(), name, {k: float(v) for k, v in signals.items()}))
 
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
-        self.put("event", t_s, time.time(), text, level)
+        self.put(EventRecord(t_s, time.time(), text, level))
 
     def mavlink(self, t_s: float, direction: str, text: str) -> None:
-        self.put("mavlink", t_s, time.time(), direction, text)
+        self.put(MavlinkRecord(t_s, time.time(), direction, text))
 
     def poles(self, t_s: float, poles: list[complex]) -> None:
-        self.put("poles", t_s, time.time(), [(z.real, z.imag) for z in poles])
+        self.put(PolesRecord(t_s, time.time(), tuple((z.real, z.imag) for z in poles)))
 
-    # --- consumer side
     def counters(self, t_s: float, drops: dict[str, int]) -> None:
         """Cumulative drop counts by reason (plotted), e.g. once a second."""
-        self.put("counters", t_s, time.time(), dict(drops))
+        self.put(CountersRecord(t_s, time.time(), dict(drops)))
 
-    def _log_one(self, item: tuple[Any, ...]) -> None:
-        kind, t_s, wall = item[0], item[1], item[2]
+    # --- consumer side
+    def _log_one(self, record: Record) -> None:
+        """Log one record at its times, by its kind (the writer thread only)."""
         rec = self.rec
-        rec.set_time(TIMELINE, duration=t_s)
-        rec.set_time("wall", timestamp=wall)
-        if kind == "tick":
-            _, _, _, pitch, ref, cmd, mode, f_hz, a_deg = item
-            rec.log("pitch/measured", rr.Scalars(math.degrees(pitch)))
-            rec.log("pitch/reference", rr.Scalars(math.degrees(ref)))
-            rec.log("command/slider_mm", rr.Scalars(cmd * 1e3))
-            if mode != self._last_mode:  # a state timeline: one row per change
-                rec.log("mode", rr.StateChange(state=MODE_LABELS.get(mode, f"mode {mode}")))
-                self._last_mode = mode
-            if math.isfinite(f_hz):
-                rec.log("estimate/freq_hz", rr.Scalars(f_hz))
-                rec.log("estimate/amp_deg", rr.Scalars(a_deg))
-        elif kind == "frame":
-            _, _, _, name, signals = item
-            rec.log(f"can/{name}", rr.AnyValues(**signals))
-            if name == "SLIDER_STATUS" and "pos_m" in signals:
-                rec.log("command/slider_pos_mm", rr.Scalars(signals["pos_m"] * 1e3))
-            if name.isupper():  # a frame of the DBC, not the bus's health
-                self._count_frame(t_s, name)
-        elif kind == "event":
-            rec.log("events", rr.TextLog(item[3], level=item[4]))
-        elif kind == "mavlink":
-            rec.log(f"mavlink/{item[3]}", rr.TextLog(item[4]))
-        elif kind == "poles":
-            rec.log(
-                "design/poles",
-                rr.Points2D(item[3], radii=0.04, colors=[214, 39, 40], labels="pole"),
-            )
-        elif kind == "counters":
-            for why, n in item[3].items():
-                rec.log(f"traffic/drops/{why}", rr.Scalars(float(n)))
+        rec.set_time(TIMELINE, duration=record.t_s)
+        rec.set_time("wall", timestamp=record.wall_s)
+        match record:
+            case TickRecord():
+                self._log_tick(record)
+            case FrameRecord():
+                self._log_frame(record)
+            case EventRecord():
+                rec.log("events", rr.TextLog(record.text, level=record.level))
+            case MavlinkRecord():
+                rec.log(f"mavlink/{record.direction}", rr.TextLog(record.text))
+            case PolesRecord():
+                points = list(record.points)
+                rec.log(
+                    "design/poles",
+                    rr.Points2D(points, radii=0.04, colors=[214, 39, 40], labels="pole"),
+                )
+            case CountersRecord():
+                for why, n in record.drops.items():
+                    rec.log(f"traffic/drops/{why}", rr.Scalars(float(n)))
+            case _:
+                assert_never(record)
         self.stats.logged += 1
+
+    def _log_tick(self, tick: TickRecord) -> None:
+        """Pitch, reference and command; the mode when it changes; the estimate if any."""
+        rec = self.rec
+        rec.log("pitch/measured", rr.Scalars(math.degrees(tick.pitch_rad)))
+        rec.log("pitch/reference", rr.Scalars(math.degrees(tick.ref_rad)))
+        rec.log("command/slider_mm", rr.Scalars(tick.cmd_m * 1e3))
+        mode = tick.mode
+        if mode != self._last_mode:  # a state timeline: one row per change
+            rec.log("mode", rr.StateChange(state=MODE_LABELS.get(mode, f"mode {mode}")))
+            self._last_mode = mode
+        if math.isfinite(tick.f_est_hz):
+            rec.log("estimate/freq_hz", rr.Scalars(tick.f_est_hz))
+            rec.log("estimate/amp_deg", rr.Scalars(tick.a_est_deg))
+
+    def _log_frame(self, frame: FrameRecord) -> None:
+        """The frame's signals (the slider's position also on the command plot), and its
+        rate if it is a frame of the DBC."""
+        name, signals = frame.name, frame.signals
+        columns: dict[str, Any] = signals  # each signal a column (AnyValues' **kwargs)
+        self.rec.log(f"can/{name}", rr.AnyValues(**columns))
+        if name == "SLIDER_STATUS" and "pos_m" in signals:
+            self.rec.log("command/slider_pos_mm", rr.Scalars(signals["pos_m"] * 1e3))
+        if name.isupper():  # a frame of the DBC, not the bus's health
+            self._count_frame(frame.t_s, name)
 
     def _count_frame(self, t_s: float, name: str) -> None:
         """Frames per second of loop time, per frame name, logged once a second."""
@@ -362,7 +466,7 @@ class Recorder:
             if end:
                 return
 
-    def _log_batch(self, batch: list[tuple[Any, ...]]) -> None:
+    def _log_batch(self, batch: list[Record]) -> None:
         """Log, unless the disk is full (then drop and count); never raises: the thread
         that the recording runs on must outlive any error."""
         self._check_disk()
@@ -373,7 +477,7 @@ class Recorder:
             for it in batch:
                 self._log_one(it)
             self._stalled = False  # the writer is back: waiting is worth it again
-            self._flush_on_loop_time(batch[-1][1])
+            self._flush_on_loop_time(batch[-1].t_s)
             self._maybe_rotate()
         except Exception as exc:
             self._error(f"recording: {type(exc).__name__}: {exc}")
