@@ -131,7 +131,8 @@ class Supervisor:
         return None if self._adaptive_mode is None else self._adaptive_mode.ctrl
 
     def controller(self, mode: Mode) -> ModeController | None:
-        """The controller of ``mode`` (None: no valid design at this period)."""
+        """The controller built for ``mode``, or None when its design failed at this
+        period (the reason is in :attr:`design_errors`). Not on the real-time path."""
         return self._controllers.get(mode)
 
     # --- the operator's side
