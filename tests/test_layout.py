@@ -45,8 +45,12 @@ def _own_names(tree: ast.Module) -> set[str]:
             names.add(node.id)
         elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
             names.add(node.target.id)
-        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
-            names.add(node.value)  # __slots__ entries
+        if (
+            isinstance(node, ast.Assign)
+            and any(getattr(t, "id", "") == "__slots__" for t in node.targets)
+            and isinstance(node.value, ast.Tuple | ast.List)
+        ):
+            names.update(str(getattr(e, "value", "")) for e in node.value.elts)
     return names
 
 
@@ -58,6 +62,17 @@ def test_no_module_reaches_into_another_modules_private_names(path: Path) -> Non
     own = _own_names(tree)
     bad = []
     for node in ast.walk(tree):
+        if (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "id", "") in ("getattr", "setattr", "hasattr")
+            and len(node.args) >= 2
+            and isinstance(node.args[1], ast.Constant)
+            and isinstance(node.args[1].value, str)
+        ):
+            name = node.args[1].value
+            if name.startswith("_") and not name.startswith("__") and name not in own:
+                bad.append(f"line {node.lineno}: {ast.unparse(node)}")
+            continue
         if not isinstance(node, ast.Attribute):
             continue
         name = node.attr
