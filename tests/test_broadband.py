@@ -112,7 +112,7 @@ def test_the_broadband_design_against_python_control() -> None:
     """The installed loop's expanded R and S (Qb in) in python-control: its stability
     margin against ours from the factored Syp."""
     control = pytest.importorskip("control")
-    from tests.test_robust import _stability_margins
+    from tests.helpers.control import stability_margins
 
     a = _central(1.0)
     sea = WaveSpectrum(peak_period_s=20.0, hs_deg=2.0)
@@ -121,7 +121,7 @@ def test_the_broadband_design_against_python_control() -> None:
     )
     a.rst.set_broadband(d.pole, d.coef, d.fixed)
     r, s, _ = a.current_rs()
-    sm = _stability_margins(control, a.plant, r, s)
+    sm = stability_margins(control, a.plant, r, s)
     assert min(sm) == pytest.approx(a.margins()[0], rel=5e-3)
 
 

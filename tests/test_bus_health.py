@@ -12,7 +12,7 @@ from hil.onboard.supervisor import Mode
 from protocols import canerr
 from protocols.canerr import BusHealth, classify, error_frame, implied_state
 from protocols.codec import PitchState, Sender
-from tests.test_loop import Rig
+from tests.helpers.loop import Rig
 
 
 def test_error_classes_are_the_kernel_header_bits() -> None:

@@ -12,7 +12,7 @@ from controller.adaptive import AdaptiveGuards, AdaptiveRS
 from controller.design import PoleSpec, central_poles, output_sensitivity
 from controller.poly import delay, mul
 from controller.rls import RLS, RLSConfig, ToneEstimator
-from tests.conftest import setup_at
+from tests.helpers.control import setup_at
 
 
 def test_rls_converges_on_seeded_arx_data() -> None:

@@ -13,7 +13,7 @@ from controller.pid import PAPER_EQ65, PID, PIDGains, pid_as_rst, tune_pid
 from controller.poly import add as padd
 from controller.poly import delay, mul
 from controller.rst import YoulaRST
-from tests.conftest import setup_at
+from tests.helpers.control import setup_at
 
 
 def _closed_loop_linear(

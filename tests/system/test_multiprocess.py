@@ -18,7 +18,7 @@ import can
 import pytest
 
 from hil import netns
-from tests.procs import HIL, Output
+from tests.helpers.procs import HIL, Output
 
 OK, WHY = netns.available()
 pytestmark = pytest.mark.skipif(not OK, reason=f"needs a private network namespace: {WHY}")

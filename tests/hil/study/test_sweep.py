@@ -18,8 +18,7 @@ from hil.study import metrics, sweep
 from hil.study.paper import Job, run_job
 from hil.study.sim import simulate, substeps_for
 from plant_sim.glider import GliderParams, trim
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
 
 
 def _one(**raw: Any) -> sweep.ScenarioSpec:
@@ -357,8 +356,7 @@ def test_the_shipped_scenario_files_parse(name: str) -> None:
     hull at every rate, 0.3 Hz at every rate, two and three tones at every rate)."""
     from hil.study.sweep import load
 
-    root = Path(__file__).resolve().parent.parent
-    specs = load(root / "configs" / "sweeps" / name)
+    specs = load(ROOT / "configs" / "sweeps" / name)
     assert specs and len({s.name for s in specs}) == len(specs)
     if name == "robustness.toml":
         rates = {0.1, 0.2, 0.5, 1.0}

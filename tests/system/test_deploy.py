@@ -25,9 +25,8 @@ from hil.bus import unique_virtual_channel
 from hil.config import load
 from hil.onboard.build import build_loop
 from hil.onboard.sdnotify import Notifier
-from tests.procs import HIL
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
+from tests.helpers.procs import HIL
 
 
 class FakeSystemd:

@@ -23,7 +23,7 @@ from controller.design import (
     youla_q,
 )
 from controller.poly import DesignError, bezout, divmod_exact, evaluate, integrator, mul, roots
-from tests.conftest import setup_at
+from tests.helpers.control import setup_at
 
 FREQS = [0.01, 0.05, 0.1, 0.3]
 

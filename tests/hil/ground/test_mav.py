@@ -10,58 +10,16 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
-from hil.ground.mav import MavLink, signing_timestamp, split_packets
-
-KEY = bytes(range(32))
-
-
-class Vehicle:
-    """A GroundLink whose mode requests and parameters are recorded."""
-
-    def __init__(self, url: str, key: bytes | None = None) -> None:
-        self.link = MavLink(url, key=key)
-        self.requests: list[int] = []
-        self.applied: list[float] = []
-        self.store = ParamStore([Param("PITCH_REF_DEG", -17.0, -45.0, 45.0, self.applied.append)])
-        self.gl = GroundLink(
-            self.link, request_mode=self._req, params=self.store, telemetry=Telemetry
-        )
-
-    def _req(self, mode: int) -> tuple[bool, str]:
-        self.requests.append(mode)
-        return (mode != 2), ("accepted" if mode != 2 else "refused: no valid RS design")
-
-    def service(self, n: int = 5) -> None:
-        for _ in range(n):
-            self.link.readable(0.05)
-            self.gl.service(time.monotonic())
-
-
-def pair(key: bytes | None = None, gcs_key: bytes | None = None) -> tuple[Vehicle, MavLink]:
-    gcs = MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190, key=gcs_key, link_id=1)
-    veh = Vehicle(f"udpout:127.0.0.1:{gcs.local_port}", key=key)
-    veh.gl.service(time.monotonic())  # heartbeat: the gcs learns the vehicle's address
-    gcs.wait(1.0)
-    return veh, gcs
-
-
-def _gather(gcs: MavLink, veh: Vehicle, kind: str) -> list[object]:
-    got: list[object] = []
-    for _ in range(10):
-        veh.service(1)
-        got += [m for m in gcs.poll() if m.get_type() == kind]
-        if got:
-            break
-    return got
+from hil.ground.mav import signing_timestamp, split_packets
+from tests.helpers.mav import KEY, Vehicle, gather, pair
 
 
 def test_heartbeat_says_submarine_with_custom_mode() -> None:
     veh, gcs = pair()
     try:
-        gcs_hb = [m for m in gcs.wait(0.5)] or _gather(gcs, veh, "HEARTBEAT")
+        gcs_hb = [m for m in gcs.wait(0.5)] or gather(gcs, veh, "HEARTBEAT")
         veh.gl._next_hb = 0.0
-        hb = _gather(gcs, veh, "HEARTBEAT")[0]
+        hb = gather(gcs, veh, "HEARTBEAT")[0]
         assert hb.type == mavlink.MAV_TYPE_SUBMARINE
         assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         assert (
@@ -82,7 +40,7 @@ def test_do_set_mode_is_acked_and_refusals_say_why() -> None:
                 1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0
             )
         )
-        ack = _gather(gcs, veh, "COMMAND_ACK")[0]
+        ack = gather(gcs, veh, "COMMAND_ACK")[0]
         assert ack.result == mavlink.MAV_RESULT_ACCEPTED and veh.requests == [3]
         gcs.send(
             mavlink.MAVLink_command_long_message(
@@ -100,7 +58,7 @@ def test_do_set_mode_is_acked_and_refusals_say_why() -> None:
                 1, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0
             )
         )
-        ack = _gather(gcs, veh, "COMMAND_ACK")[0]
+        ack = gather(gcs, veh, "COMMAND_ACK")[0]
         assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
         gcs.send(mavlink.MAVLink_set_mode_message(1, 1, 1))
         veh.service(2)
@@ -114,7 +72,7 @@ def test_parameters_are_range_checked() -> None:
     veh, gcs = pair()
     try:
         gcs.send(mavlink.MAVLink_param_request_list_message(1, 1))
-        pv = _gather(gcs, veh, "PARAM_VALUE")[0]
+        pv = gather(gcs, veh, "PARAM_VALUE")[0]
         assert pv.param_id == "PITCH_REF_DEG" and pv.param_count == 1 and pv.param_index == 0
         gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"PITCH_REF_DEG", 80.0, 9))
         veh.service(3)
@@ -124,7 +82,7 @@ def test_parameters_are_range_checked() -> None:
         assert any("refused" in m.text for m in msgs if m.get_type() == "STATUSTEXT")
         assert veh.applied == []
         gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"PITCH_REF_DEG", 12.5, 9))
-        pv = _gather(gcs, veh, "PARAM_VALUE")[0]
+        pv = gather(gcs, veh, "PARAM_VALUE")[0]
         assert pv.param_value == 12.5 and veh.applied == [12.5]
     finally:
         veh.link.close()

@@ -18,8 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hil.cli import main
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
 
 #: (argv, what the one line must name). Every one of these exits 2 before any work.
 BAD_ARGS: list[tuple[list[str], str]] = [

@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from hil.ground.groundlink import COUNT_CATEGORIES
 from hil.ground.mav import MAV_DROP_CATEGORIES, MavLink, signing_timestamp
-from tests.test_mavlink import KEY, Vehicle, _gather, pair
+from tests.helpers.mav import KEY, Vehicle, gather, pair
 
 DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
 CUSTOM = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
@@ -56,7 +56,7 @@ def test_a_bad_do_set_mode_is_refused_and_the_link_lives_on(p1: float, p2: float
         acks = [m for m in _drain(veh, gcs) if m.get_type() == "COMMAND_ACK"]
         assert [a.result for a in acks] == [mavlink.MAV_RESULT_ACCEPTED] and veh.requests == [1]
         veh.gl._next_hb = 0.0
-        assert _gather(gcs, veh, "HEARTBEAT")  # still alive
+        assert gather(gcs, veh, "HEARTBEAT")  # still alive
     finally:
         veh.link.close()
         gcs.close()
@@ -178,7 +178,7 @@ def test_a_handler_that_raises_is_counted_reported_once_and_the_link_goes_on() -
         assert veh.gl.counts["handler_error"] == 3
         assert [t for t in texts if "error" in t] == ["MAVLink COMMAND_LONG error: RuntimeError"]
         veh.gl._next_hb = 0.0
-        assert _gather(gcs, veh, "HEARTBEAT")
+        assert gather(gcs, veh, "HEARTBEAT")
     finally:
         veh.link.close()
         gcs.close()

@@ -21,7 +21,7 @@ from hil.onboard.build import build_loop
 from hil.onboard.persist import Persister, PersistError, Saved, write_atomic
 from hil.onboard.supervisor import Mode
 from plant_sim.board import BoardConfig, BoardCore, BoardNode
-from tests.procs import HIL
+from tests.helpers.procs import HIL
 
 
 class Crash(Exception):

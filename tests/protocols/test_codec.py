@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import cantools.autosar
 import pytest
@@ -27,8 +26,7 @@ from protocols.codec import (
     e2e_crc,
     encode,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
 
 
 def _crc8h2f(data: bytes) -> int:

@@ -38,7 +38,7 @@ from protocols.codec import (
     SliderSetpoint,
     SliderStatus,
 )
-from tests.procs import HIL, Output
+from tests.helpers.procs import HIL, Output
 
 CHANNEL = os.environ.get("PETREL_VCAN", "")
 DBC_PATH = Path(protocols.__file__).with_name("petrel.dbc")

@@ -8,7 +8,7 @@ import scipy.signal
 
 from controller.design import PoleSpec, central_poles, design_rs, tone_w
 from controller.hinf import closed_loop_roots, hinf_norm, hinf_state_feedback, state_space
-from tests.conftest import setup_at
+from tests.helpers.control import setup_at
 
 
 @pytest.mark.parametrize("ts", [1.0, 0.1])

@@ -21,7 +21,7 @@ from hil.study.sim import simulate, substeps_for
 from plant_sim.board import BoardConfig
 from plant_sim.glider import GliderParams
 from protocols.codec import wire_command, wire_pitch
-from tests.procs import HIL
+from tests.helpers.procs import HIL
 
 NETNS_OK, NETNS_WHY = netns.available()
 
