@@ -1,4 +1,5 @@
-"""RS design verified as maths: Bezout identity, poles (python-control oracle), sensitivity."""
+"""RS design verified as maths: Bezout identity, poles and the delay margin (python-control
+oracle), sensitivity."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from controller.design import (
     PoleSpec,
     central_poles,
     continuous_pair,
+    delay_margin_s,
     design_rs,
     fold,
     modulus_margin,
@@ -23,7 +25,9 @@ from controller.design import (
     youla_q,
 )
 from controller.poly import DesignError, bezout, divmod_exact, evaluate, integrator, mul, roots
-from tests.helpers.control import setup_at
+from hil.controllers import LoopSetup
+from plant_sim.glider import GliderParams
+from tests.helpers.control import THETA0, setup_at
 
 FREQS = [0.01, 0.05, 0.1, 0.3]
 
@@ -152,3 +156,29 @@ def test_unstable_requested_poles_are_refused() -> None:
     n = plant.a.size - 1 + plant.b.size - 1 + plant.d
     with pytest.raises(DesignError, match="unit circle"):
         central_design(plant, from_roots([1.05] + [0.2] * (n - 1)))
+
+
+@pytest.mark.parametrize(("ts_s", "tone_hz"), [(1.0, 0.01), (1.0, 0.05), (0.5, 0.05), (1.0, 0.1)])
+def test_delay_margin_against_python_control(ts_s: float, tone_hz: float) -> None:
+    """The delay margin against python-control's crossovers and phase margins (all of
+    them): the smallest clockwise turn onto -1 over its crossover frequency."""
+    control = pytest.importorskip("control")
+    setup = LoopSetup(GliderParams(), ts_s, THETA0)
+    plant = setup.plant()
+    d = design_rs(plant, central_poles(plant, PoleSpec()), w_rad=tone_w(tone_hz, ts_s))
+    num = np.convolve(np.concatenate([np.zeros(plant.d), plant.b]), d.r)
+    den = np.convolve(plant.a, d.s)
+    n = max(num.size, den.size)
+    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
+    loop = control.tf(num, den, ts_s)  # coefficients in z^-1 = in z of the same degree
+    _, pm_deg, _, _, wc_rad_s, _ = control.stability_margins(loop, returnall=True)
+    # python-control finds |L| = 1 as polynomial roots; near the slider servo's poles (kept
+    # in P, so nearly cancelled in L) it reports crossovers where |L| is 0.9: keep the real ones
+    real = [
+        (p, w)
+        for p, w in zip(pm_deg, wc_rad_s, strict=True)
+        if abs(abs(loop(np.exp(1j * w * ts_s))) - 1.0) < 1e-6
+    ]
+    assert real
+    oracle = min(math.radians(p % 360.0) / w for p, w in real)
+    assert delay_margin_s(plant, d.r, d.s) == pytest.approx(oracle, rel=1e-4)

@@ -16,8 +16,7 @@ from controller.poly import add as padd
 from controller.poly import delay, evaluate, mul, roots
 from hil.controllers import LoopSetup, make_impid, make_pid
 from plant_sim.glider import GliderParams
-
-THETA0 = math.radians(-17.0)
+from tests.helpers.control import THETA0
 
 
 def _setup(ts_s: float) -> LoopSetup:

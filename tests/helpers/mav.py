@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import time
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
 
 from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
 from hil.ground.mav import MavLink
 
 #: the signing key both ends share in the signing tests
 KEY = bytes(range(32))
+#: DO_SET_MODE, and its first parameter for a custom mode
+DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+CUSTOM = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
 
 
 class Vehicle:
@@ -49,3 +55,35 @@ def gather(gcs: MavLink, veh: Vehicle, kind: str) -> list[object]:
         if got:
             break
     return got
+
+
+def do_set_mode(p1: float, p2: float, *, target: tuple[int, int] = (1, 1)) -> Any:
+    """A COMMAND_LONG DO_SET_MODE (p1 the base mode, p2 the custom mode) for ``target``."""
+    return mavlink.MAVLink_command_long_message(*target, DO_SET_MODE, 0, p1, p2, 0, 0, 0, 0, 0)
+
+
+def drain(veh: Vehicle, gcs: MavLink, n: int = 4) -> list[Any]:
+    """What the ground station hears while the vehicle is served ``n`` times."""
+    got: list[Any] = []
+    for _ in range(n):
+        veh.service(1)
+        got += gcs.poll()
+    return got
+
+
+def packed(
+    msg: Any, *, key: bytes | None = None, timestamp: int = 0, src: tuple[int, int] = (255, 190)
+) -> bytes:
+    class Sink:
+        data = b""
+
+        def write(self, b: bytes) -> None:
+            Sink.data = bytes(b)
+
+    mav = mavlink.MAVLink(Sink(), srcSystem=src[0], srcComponent=src[1])
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = timestamp
+    mav.send(msg)
+    return Sink.data

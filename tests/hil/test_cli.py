@@ -297,14 +297,3 @@ def test_every_command_has_help_with_defaults(capsys: pytest.CaptureFixture[str]
     for word in ("FAILSAFE", "PID", "RS", "ADAPTIVE_RS", "any case", "numbers"):
         assert word in gcs
     assert "udpin:127.0.0.1:14550" in gcs
-
-
-def test_lockstep_that_stops_short_says_why(capsys: pytest.CaptureFixture[str]) -> None:
-    code = main(
-        ["lockstep", "--interface", "virtual", "--channel", "nobody-answers", "--samples", "5",
-         "--timeout-s", "0.05", "--max-timeouts", "2"]
-    )  # fmt: skip
-    captured = capsys.readouterr()
-    assert code == 1
-    assert "stopped short: 0 of 5 samples" in captured.err
-    assert json.loads(captured.out)["stopped_short"].startswith("0 of 5 samples")

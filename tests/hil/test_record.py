@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 import rerun.chunk
 
-from hil.config import ConfigError, RecordConfig
 from hil.record import Recorder
 
 
@@ -52,13 +51,6 @@ def test_without_a_limit_the_recording_is_one_file(tmp_path: Path) -> None:
     _, rows = _read(tmp_path / "one.rrd")
     assert rows["/pitch/measured"] == 3000 + 1  # every tick, and the static series style
     assert rows["/estimate/freq_hz"] == 1  # no estimate: its styling only, no samples
-
-
-def test_record_limits_are_validated() -> None:
-    with pytest.raises(ConfigError, match=r"record\.max_file_mb"):
-        RecordConfig(sink="rrd", max_file_mb=0)
-    with pytest.raises(ConfigError, match=r"record\.keep_files"):
-        RecordConfig(sink="rrd", keep_files=0)
 
 
 def _blueprint(path: Path) -> tuple[str, dict[tuple[str, str], str]]:

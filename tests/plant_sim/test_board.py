@@ -1,4 +1,5 @@
-"""The simulated board on simulated time: watchdog, every fault, transport delay, the bus."""
+"""The simulated board on simulated time: watchdog, every fault, transport delay, the bus,
+the averaging pitch sensor."""
 
 from __future__ import annotations
 
@@ -10,9 +11,12 @@ import pytest
 
 from hil.bus import unique_virtual_channel
 from hil.onboard.canlink import ControllerLink
+from hil.onboard.supervisor import Mode
 from plant_sim.board import FAULTS, BoardConfig, BoardCore, BoardError, BoardNode
 from plant_sim.glider import GliderParams
 from protocols.codec import FAULT_CODES, FaultInject, PitchState, Sender, SliderSetpoint
+from tests.helpers.control import THETA0
+from tests.helpers.loop import Rig
 
 
 def core(**kw: object) -> BoardCore:
@@ -271,19 +275,6 @@ def test_realtime_clock_follows_wall_time_times_the_speed() -> None:
         listener_bus.shutdown()
 
 
-def test_config_can_table_opens_the_bus(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from hil.cli import main
-
-    cfg = tmp_path / "c.toml"
-    cfg.write_text('[can]\ninterface = "virtual"\nchannel = "cfg-test"\n')
-    assert (
-        main(["plant", "--config", str(cfg), "--duration-s", "0.2", "--lockstep-timeout-s", "0.01"])
-        == 0
-    )
-    cfg.write_text('[can]\nchannel = "x"\n')
-    assert main(["plant", "--config", str(cfg), "--duration-s", "0.2"]) == 2
-
-
 def test_a_bus_off_without_a_duration_clears_on_fault_inject() -> None:
     """The board is deaf to the controller while bus-off, but hears the simulator's
     FAULT_INJECT, so an open-ended bus_off is cleared like every other fault."""
@@ -310,3 +301,39 @@ def test_a_bus_off_without_a_duration_clears_on_fault_inject() -> None:
     finally:
         board_bus.shutdown()
         tool.shutdown()
+
+
+def test_a_timed_bus_off_ends_by_itself_like_the_kernels_restart_ms() -> None:
+    rig = Rig(lockstep_timeout_s=0.2)
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=5)
+        rig.core.set_fault("bus_off", True, 0.5)  # 0.5 s of simulated time
+        rig.loop.run(ticks=12)
+        assert "bus_off" not in rig.core.faults
+        h = rig.loop.link.health
+        assert h.bus_off_count == 1 and h.by_class.get("restarted") == 1
+        assert h.state == "active"
+        assert rig.loop.sup.mode == Mode.FAILSAFE  # latched until an operator selects a mode
+    finally:
+        rig.close()
+
+
+def test_the_board_reports_the_average_when_asked() -> None:
+    from plant_sim.board import BoardConfig, BoardCore
+
+    cores = {
+        pf: BoardCore(GliderParams(), BoardConfig(period_s=1.0, watchdog_s=1e6, pitch_filter=pf))
+        for pf in ("none", "mean")
+    }
+    for core in cores.values():
+        core.disturbance = lambda t: math.radians(1.0) * math.sin(2 * math.pi * 1.0 * t + 0.3)
+        core.sample()
+    ys = {pf: [] for pf in cores}
+    for _ in range(20):
+        for pf, core in cores.items():
+            core.advance(1.0)
+            ys[pf].append(core.sample().pitch_rad)  # type: ignore[union-attr]
+    # a 1 Hz tone sampled at 1 Hz: the instant sees its phase every time, the mean ~nothing
+    assert abs(np.mean(ys["none"]) - THETA0) > math.radians(0.2)
+    assert abs(np.mean(ys["mean"]) - THETA0) < math.radians(0.01)

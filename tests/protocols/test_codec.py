@@ -9,7 +9,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocols import candoc
 from protocols.codec import (
     DROP_CATEGORIES,
     BoardHeartbeat,
@@ -26,7 +25,6 @@ from protocols.codec import (
     e2e_crc,
     encode,
 )
-from tests.helpers import ROOT
 
 
 def _crc8h2f(data: bytes) -> int:
@@ -229,12 +227,6 @@ def test_sender_rolls_the_counter() -> None:
     s = Sender()
     counters = [s.encode(SliderSetpoint(0.0, 0, 0))[1][1] & 0x0F for _ in range(18)]
     assert counters == [*list(range(16)), 0, 1]
-
-
-def test_docs_can_md_is_generated_from_the_dbc() -> None:
-    assert (ROOT / "docs" / "can.md").read_text() == candoc.render(), (
-        "docs/can.md is stale: run `python -m protocols.candoc > docs/can.md`"
-    )
 
 
 def _pitch(counter: int, seq: int, pitch: float = 0.1) -> tuple[int, bytes]:

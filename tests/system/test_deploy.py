@@ -1,158 +1,24 @@
-"""Deployment: the systemd notify protocol (a stand-in for systemd), the watchdog fed
-only by the control loop, and the unit files as systemd itself reads them."""
+"""Deployment: hil run under a stand-in for systemd, the unit files as systemd itself reads
+them, install.sh, and hil run on a full disk."""
 
 from __future__ import annotations
 
 import configparser
-import dataclasses
-import itertools
 import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
-import can
 import pytest
 
-from hil.bus import unique_virtual_channel
 from hil.config import load
-from hil.onboard.build import build_loop
-from hil.onboard.sdnotify import Notifier
 from tests.helpers import ROOT
 from tests.helpers.procs import HIL
-
-
-class FakeSystemd:
-    """The receiving end of NOTIFY_SOCKET: records (time, thread-free) datagrams."""
-
-    def __init__(self, folder: Path) -> None:
-        self.path = str(folder / "notify.sock")
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(self.path)
-        self.sock.settimeout(0.05)
-        self.got: list[tuple[float, str]] = []
-        self._arrived = threading.Condition()
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._recv, daemon=True)
-        self._t.start()
-
-    def _recv(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(4096)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            with self._arrived:
-                self.got.append((time.monotonic(), data.decode()))
-                self._arrived.notify_all()
-
-    def wait_for(self, what: Callable[[], bool], timeout_s: float) -> bool:
-        """Until ``what()`` holds for the datagrams received (woken by each arrival)."""
-        with self._arrived:
-            return self._arrived.wait_for(what, timeout=timeout_s)
-
-    def pings(self, since: float = 0.0, until: float = float("inf")) -> list[float]:
-        return [t for t, m in self.got if "WATCHDOG=1" in m.split("\n") and since <= t < until]
-
-    def has(self, line: str) -> bool:
-        return any(line in m.split("\n") for _, m in self.got)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._t.join(timeout=2)
-        self.sock.close()
-
-
-def test_notifier_speaks_the_sd_notify_protocol(tmp_path: Path) -> None:
-    sd = FakeSystemd(tmp_path)
-    try:
-        n = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "400000"})
-        assert n.enabled and n.watchdog_s == pytest.approx(0.4)
-        n.ready("starting")
-        n.ready("twice")  # READY is sent once
-        for t in (0.0, 0.05, 0.12, 0.13, 0.25, 0.4):  # at most one ping per 0.1 s
-            n.watchdog(now_s=100.0 + t)
-        n.stopping()
-        sd.wait_for(lambda: len(sd.got) >= 6, 2.0)
-        msgs = [m for _, m in sd.got]
-        assert msgs[0] == "READY=1\nSTATUS=starting"
-        assert msgs.count("WATCHDOG=1") == 4  # t = 0, 0.12, 0.25, 0.4
-        assert msgs[-1] == "STOPPING=1" and sum("READY=1" in m for m in msgs) == 1
-    finally:
-        sd.close()
-    # outside systemd, or when the watchdog is meant for another process: silent no-ops
-    assert not Notifier({}).enabled and not Notifier({}).notify("READY=1")
-    other = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "1000", "WATCHDOG_PID": "1"})
-    assert other.watchdog_s is None
-    assert Notifier({"NOTIFY_SOCKET": "@abstract-name"}).address == "\0abstract-name"
-
-
-def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> None:
-    """The loop stalls inside a tick while the MAVLink thread goes on: the pings stop
-    for exactly that long, and every ping comes from the loop's thread."""
-    sd = FakeSystemd(tmp_path)
-    cfg = load(None)
-    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, period_s=0.02))
-    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("sd"))
-    notifier = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "200000"})
-    senders: list[str] = []
-    original = notifier.notify
-
-    def recording_notify(message: str) -> bool:
-        if message == "WATCHDOG=1":
-            senders.append(threading.current_thread().name)
-        return original(message)
-
-    notifier.notify = recording_notify  # type: ignore[method-assign]
-    stall = threading.Event()
-    release = threading.Event()
-    stalled_at: list[float] = []
-
-    def on_tick(t_s: float, ps: object, res: object) -> None:
-        if stall.is_set() and not stalled_at:
-            stalled_at.append(time.monotonic())
-            release.wait(10.0)  # the control loop hangs here, inside a tick
-            stalled_at.append(time.monotonic())
-
-    loop = build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9", on_tick=on_tick, notifier=notifier)
-    ground_alive: list[bool] = []
-    runner = threading.Thread(target=loop.run, kwargs={"duration_s": 1e9}, name="control-loop")
-    try:
-        runner.start()
-        sd.wait_for(lambda: len(sd.pings()) >= 6, 10.0)  # the loop runs and feeds it
-        stall.set()
-        time.sleep(1.0)  # the stall itself: wall time is what the watchdog measures
-        ground_alive.append(loop._ground_thread is not None and loop._ground_thread.is_alive())
-        release.set()
-        sd.wait_for(lambda: len(stalled_at) == 2 and len(sd.pings(since=stalled_at[1])) >= 6, 10.0)
-    finally:
-        release.set()
-        loop.stop_requested = True
-        runner.join(timeout=5)
-        loop.shutdown()
-        if loop.ground is not None:
-            loop.ground.link.close()
-        bus.shutdown()
-        sd.close()
-    t0, t1 = stalled_at
-    before = sd.pings(until=t0)
-    during = sd.pings(since=t0 + 0.2, until=t1)  # 0.2 s: a datagram already in flight
-    after = sd.pings(since=t1)
-    assert sd.has("READY=1")
-    assert len(before) >= 5 and len(after) >= 5  # every 50 ms while it runs
-    assert during == []  # nothing while the loop is stuck (pings come every 50 ms otherwise)
-    assert max(b - a for a, b in itertools.pairwise(before)) < 0.2
-    assert set(senders) == {"control-loop"}
-    assert ground_alive == [True]  # the MAVLink thread went on; it does not feed the watchdog
+from tests.helpers.systemd import FakeSystemd
 
 
 def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) -> None:

@@ -1,4 +1,5 @@
-"""Separate processes in a private network namespace: board, hil run, ground stations.
+"""Separate processes in a private network namespace: board, hil run, hil lockstep, ground
+stations.
 
 The CAN bus is udp_multicast and MAVLink is loopback UDP, both inside a
 namespace that has nothing but ``lo``, so no packet can leave the machine.
@@ -227,3 +228,70 @@ def test_board_run_gcs_and_mavproxy_then_sigkill_puts_the_board_safe(tmp_path: P
     # step notices and one status period (0.1 s) until SLIDER_STATUS reports it; 50 ms
     # for a loaded machine's scheduling
     assert first_trip - setpoints[-1] <= 0.5 + 0.1 + 0.1 + 0.05
+
+
+@pytest.mark.skipif(not OK, reason=f"multi-process CAN test needs a private netns: {WHY}")
+def test_board_and_controller_processes_over_udp_multicast_in_a_private_netns(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "client.json"
+    board_json = tmp_path / "board.json"
+    with netns.private_namespace("petrel-test") as ns:
+        board = subprocess.Popen(
+            netns.in_namespace(
+                ns,
+                [
+                    *HIL,
+                    "plant",
+                    "--interface",
+                    "udp_multicast",
+                    "--clock",
+                    "lockstep",
+                    "--duration-s",
+                    "1e9",
+                    "--lockstep-timeout-s",
+                    "0.05",
+                    "--fault",
+                    "pitch_intermittent=0.2",
+                    "--json",
+                    str(board_json),
+                ],
+            ),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        try:
+            client = subprocess.run(
+                netns.in_namespace(
+                    ns,
+                    [
+                        *HIL,
+                        "lockstep",
+                        "--interface",
+                        "udp_multicast",
+                        "--samples",
+                        "300",
+                        "--timeout-s",
+                        "0.3",
+                        "--max-timeouts",
+                        "200",
+                        "--json",
+                        str(out),
+                    ],
+                ),
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+        finally:
+            board.terminate()
+            board.wait(timeout=20)
+    assert client.returncode == 0, client.stderr
+    res = json.loads(out.read_text())
+    assert res["samples"] == 300
+    # a lossy link: samples were lost, each loss counted, and nothing crashed
+    assert res["missed_samples"] > 0
+    assert board.returncode == 0
+    board_res = json.loads(board_json.read_text())
+    assert board_res["cycles"] >= 300 + res["missed_samples"]
+    assert board_res["lockstep_timeouts"] >= res["missed_samples"]

@@ -164,7 +164,7 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
         # the paper's scheme: the robust one's start-up solve (cvxpy) dies with SIGSEGV in
         # numpy's sort under the CI guest's software-emulated CPU (qemu 7.2 TCG), which
         # this suite needs for its vcan0; the robust scheme runs on vcan elsewhere
-        # (tests/test_loop.py on the same loop code over a virtual bus)
+        # (tests/hil/onboard/test_loop.py on the same loop code over a virtual bus)
         '[adaptive]\nmethod = "paper"\n'
     )
     capture = out / "candump.log"

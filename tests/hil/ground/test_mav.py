@@ -1,92 +1,22 @@
-"""The MAVLink link at the byte level: signing gate, malformed input, modes, parameters."""
+"""The MAVLink transport at the byte level: the signing gate and its clock, malformed and
+unknown input, the serial radio, a full disk under the tlog."""
 
 from __future__ import annotations
 
 import io
+import itertools
 import os
 import socket
+import struct
 import time
+from pathlib import Path
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.ground.mav import signing_timestamp, split_packets
-from tests.helpers.mav import KEY, Vehicle, gather, pair
-
-
-def test_heartbeat_says_submarine_with_custom_mode() -> None:
-    veh, gcs = pair()
-    try:
-        gcs_hb = [m for m in gcs.wait(0.5)] or gather(gcs, veh, "HEARTBEAT")
-        veh.gl._next_hb = 0.0
-        hb = gather(gcs, veh, "HEARTBEAT")[0]
-        assert hb.type == mavlink.MAV_TYPE_SUBMARINE
-        assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        assert (
-            hb.system_status == mavlink.MAV_STATE_ACTIVE
-            or hb.system_status == mavlink.MAV_STATE_CRITICAL
-        )
-        assert gcs_hb is not None
-    finally:
-        veh.link.close()
-        gcs.close()
-
-
-def test_do_set_mode_is_acked_and_refusals_say_why() -> None:
-    veh, gcs = pair()
-    try:
-        gcs.send(
-            mavlink.MAVLink_command_long_message(
-                1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0
-            )
-        )
-        ack = gather(gcs, veh, "COMMAND_ACK")[0]
-        assert ack.result == mavlink.MAV_RESULT_ACCEPTED and veh.requests == [3]
-        gcs.send(
-            mavlink.MAVLink_command_long_message(
-                1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 2, 0, 0, 0, 0, 0
-            )
-        )
-        veh.service(3)
-        msgs = gcs.poll()
-        acks = [m for m in msgs if m.get_type() == "COMMAND_ACK"]
-        texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
-        assert acks and acks[0].result == mavlink.MAV_RESULT_DENIED
-        assert any("no valid RS design" in t for t in texts)
-        gcs.send(
-            mavlink.MAVLink_command_long_message(
-                1, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0
-            )
-        )
-        ack = gather(gcs, veh, "COMMAND_ACK")[0]
-        assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
-        gcs.send(mavlink.MAVLink_set_mode_message(1, 1, 1))
-        veh.service(2)
-        assert veh.requests[-1] == 1
-    finally:
-        veh.link.close()
-        gcs.close()
-
-
-def test_parameters_are_range_checked() -> None:
-    veh, gcs = pair()
-    try:
-        gcs.send(mavlink.MAVLink_param_request_list_message(1, 1))
-        pv = gather(gcs, veh, "PARAM_VALUE")[0]
-        assert pv.param_id == "PITCH_REF_DEG" and pv.param_count == 1 and pv.param_index == 0
-        gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"PITCH_REF_DEG", 80.0, 9))
-        veh.service(3)
-        msgs = gcs.poll()
-        pvs = [m for m in msgs if m.get_type() == "PARAM_VALUE"]
-        assert pvs and pvs[0].param_value == -17.0  # unchanged, and said so
-        assert any("refused" in m.text for m in msgs if m.get_type() == "STATUSTEXT")
-        assert veh.applied == []
-        gcs.send(mavlink.MAVLink_param_set_message(1, 1, b"PITCH_REF_DEG", 12.5, 9))
-        pv = gather(gcs, veh, "PARAM_VALUE")[0]
-        assert pv.param_value == 12.5 and veh.applied == [12.5]
-    finally:
-        veh.link.close()
-        gcs.close()
+from hil.ground.mav import MavLink, signing_timestamp, split_packets
+from tests.helpers.mav import CUSTOM, KEY, Vehicle, do_set_mode, drain, packed, pair
 
 
 def _raw_send(port: int, data: bytes) -> None:
@@ -215,12 +145,142 @@ def test_serial_radio_link_over_a_pty_reassembles_a_byte_stream() -> None:
         os.close(slave)
 
 
-@pytest.mark.parametrize(
-    "url", ["serial:/dev/ttyUSB0", "serial::57600", "serial:/dev/ttyUSB0:12345", "tcp:x:1"]
-)
-def test_bad_link_urls_are_refused_with_the_forms_that_work(url: str) -> None:
-    from hil.ground.mav import MavError, parse_url
+def test_unknown_ids_and_incompat_flags_are_counted_apart() -> None:
+    veh = Vehicle("udpin:127.0.0.1:0")
+    try:
+        pkt = bytearray(packed(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)))
+        unknown = bytearray(pkt)
+        unknown[7:10] = (0xFFFF00).to_bytes(3, "little")  # no dialect defines it
+        flagged = bytearray(pkt)
+        flagged[2] = 0x02
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for p in (unknown, flagged):
+            s.sendto(bytes(p), ("127.0.0.1", veh.link.local_port))
+        s.close()
+        veh.service(3)
+        assert veh.link.drops["unknown_message"] == 1
+        assert veh.link.drops["unknown_incompat_flag"] == 1
+        assert veh.link.drops["bad_crc"] == 0
+    finally:
+        veh.link.close()
 
-    with pytest.raises(MavError, match="expected"):
-        parse_url(url)
-    assert parse_url("serial:/dev/ttyAMA0:115200") == ("serial", "/dev/ttyAMA0", 115200)
+
+# --- signing on the clock -----------------------------------------------------------------
+
+
+class Clock:
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _strict_receiver(now_s: float) -> Any:
+    """pymavlink as a strict ground station would run it: signing on, unsigned refused,
+    its own clock at ``now_s`` (so the one-minute rule applies to a new stream)."""
+    rx = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    rx.signing.secret_key = KEY
+    rx.signing.sign_outgoing = False
+    rx.signing.allow_unsigned_callback = None
+    rx.signing.timestamp = signing_timestamp(now_s)
+    rx.robust_parsing = True
+    return rx
+
+
+def test_a_vehicle_up_for_two_minutes_is_accepted_by_a_strict_receiver(tmp_path: Path) -> None:
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.settimeout(2.0)
+    clock = Clock(1.8e9)
+    veh = MavLink(f"udpout:127.0.0.1:{sink.getsockname()[1]}", key=KEY, clock=clock)
+    try:
+        stamps = []
+        for _ in range(120):  # two minutes of the vehicle's clock, a heartbeat a second
+            clock.t += 1.0
+            veh.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
+            stamps.append(_timestamp(sink.recv(512)))
+        assert all(b > a for a, b in itertools.pairwise(stamps))  # strictly increasing
+        assert abs(stamps[-1] - signing_timestamp(clock.t)) <= 2  # on the clock, not behind
+        rx = _strict_receiver(clock.t)  # a ground station that starts listening now
+        veh.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
+        msg = rx.parse_char(bytearray(sink.recv(512)))
+        assert msg is not None and msg.get_type() == "HEARTBEAT"
+    finally:
+        veh.close()
+        sink.close()
+
+
+def test_the_signing_timestamp_never_goes_back_across_a_restart(tmp_path: Path) -> None:
+    stamp = tmp_path / "signing.timestamp"
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.settimeout(2.0)
+    url = f"udpout:127.0.0.1:{sink.getsockname()[1]}"
+    try:
+        first = MavLink(url, key=KEY, clock=Clock(1.8e9), timestamp_file=stamp)
+        first.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
+        last = _timestamp(sink.recv(512))
+        first.close()
+        assert int(stamp.read_text()) >= last
+        # the clock went back an hour (no RTC, NTP not yet in): the stream still moves on
+        second = MavLink(url, key=KEY, clock=Clock(1.8e9 - 3600), timestamp_file=stamp)
+        second.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
+        assert _timestamp(sink.recv(512)) > last
+        second.close()
+    finally:
+        sink.close()
+
+
+def test_a_forged_future_timestamp_never_locks_out_the_ground_station() -> None:
+    veh, gcs = pair(key=KEY, gcs_key=KEY)
+    try:
+        forged = bytearray(packed(do_set_mode(CUSTOM, 3.0), key=bytes(32), timestamp=2**47))
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.sendto(bytes(forged), ("127.0.0.1", veh.link.local_port))
+        s.close()
+        veh.service(2)
+        assert veh.link.drops["bad_signature"] == 1 and veh.requests == []
+        gcs.send(do_set_mode(CUSTOM, 1.0))
+        acks = [m for m in drain(veh, gcs) if m.get_type() == "COMMAND_ACK"]
+        assert acks and acks[0].result == mavlink.MAV_RESULT_ACCEPTED and veh.requests == [1]
+    finally:
+        veh.link.close()
+        gcs.close()
+
+
+def _timestamp(pkt: bytes) -> int:
+    tlow, thigh = struct.unpack("<IH", pkt[-12:-6])
+    return int(tlow + (thigh << 32))
+
+
+def test_a_full_disk_under_the_tlog_is_counted_and_the_log_resumes_in_a_new_file(
+    tmp_path: Path,
+) -> None:
+    import errno
+
+    class Full:
+        def write(self, b: bytes) -> int:
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self) -> None:
+            pass
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    link = MavLink(f"udpout:127.0.0.1:{sink.getsockname()[1]}", tlog=tmp_path / "t.tlog")
+    try:
+        hb = mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3)
+        link.send(hb)
+        link._tlog = Full()  # type: ignore[assignment]  # the disk fills
+        link.send(hb)
+        link.send(hb)  # backing off: not even tried
+        assert link.tlog_errors == 1 and link.tlog_last_error == "No space left on device"
+        assert link.sent["HEARTBEAT"] == 3  # the link itself went on
+        link._tlog_retry_at = 0.0  # the backoff has passed and the disk has room again
+        link.send(hb)
+        assert (tmp_path / "t-0001.tlog").stat().st_size > 0
+        assert (tmp_path / "t.tlog").stat().st_size > 0
+    finally:
+        link.close()
+        sink.close()

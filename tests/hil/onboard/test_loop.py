@@ -1,25 +1,28 @@
-"""The onboard loop with the board and a ground station, in-process, and hil demo end to end."""
+"""The onboard loop in-process, with the board on a virtual bus and a ground station on
+loopback: modes and parameters over MAVLink, failsafes, deadlines under a flood, the
+watchdogs, a bus that refuses frames or fails, health, learning after the command."""
 
 from __future__ import annotations
 
-import collections
-import json
+import dataclasses
+import itertools
 import math
 import os
 import socket
 import threading
+import time
 from pathlib import Path
 
 import can
-import cantools
-import numpy as np
-import rerun.chunk
-from pymavlink import mavutil
 
-from hil.cli import main
+from hil.bus import unique_virtual_channel
+from hil.config import load
+from hil.onboard.build import build_loop
+from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Mode
-from tests.helpers import ROOT
+from tests.helpers.control import THETA0
 from tests.helpers.loop import Rig
+from tests.helpers.systemd import FakeSystemd
 
 
 def test_operator_switches_mode_and_tunes_over_mavlink_while_the_loop_runs() -> None:
@@ -100,58 +103,6 @@ def test_malformed_mavlink_flood_does_not_cost_the_realtime_loop_its_deadlines()
         rig.close()
 
 
-def test_demo_writes_its_run_folder(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    assert main(["demo", "--out", str(out), "--duration-s", "800", "--switch-at-s", "400"]) == 0
-    for name in ("recording.rrd", "can.log", "telemetry.tlog", "summary.json", "demo.png"):
-        assert (out / name).stat().st_size > 0, name
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["switch"]["accepted"]
-    assert [p["controller"] for p in summary["phases"]] == ["PID", "ADAPTIVE_RS"]
-    assert set(summary["modes_seen"]) >= {"PID", "ADAPTIVE_RS"}
-    # the raw CAN log decodes with the project's DBC, frame by frame
-    db = cantools.database.load_file(str(ROOT / "protocols" / "petrel.dbc"))
-    frames = list(can.LogReader(str(out / "can.log")))
-    assert len(frames) > 800
-    for f in frames[:500]:
-        db.decode_message(f.arbitration_id, f.data)
-    # the tlog holds the vehicle's heartbeats
-    tlog = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
-    kinds = set()
-    while (m := tlog.recv_match()) is not None:
-        kinds.add(m.get_type())
-    assert "HEARTBEAT" in kinds and "COMMAND_ACK" in kinds
-    assert np.isfinite(summary["phases"][1]["segments"][0]["es_deg"])
-    assert summary["recording_dropped"] == 0  # lockstep: the recorder waits, loses nothing
-    # the Rerun recording, read back: decoded CAN signals, MAVLink both ways, the
-    # controller's internals and the designed poles, on both timelines
-    rows: collections.Counter[str] = collections.Counter()
-    timelines: set[str] = set()
-    for chunk in rerun.chunk.RrdReader(out / "recording.rrd").stream():
-        rows[chunk.entity_path] += chunk.num_rows
-        timelines.update(chunk.timeline_names)
-    assert {"sim_time", "wall"} <= timelines
-    n = 800  # ticks: 800 s of Case 2 at Ts = 1 s
-    for entity in (
-        "/pitch/measured",
-        "/pitch/reference",
-        "/command/slider_mm",
-        "/command/slider_pos_mm",
-        "/can/PITCH_STATE",
-        "/can/SLIDER_SETPOINT",
-        "/can/SLIDER_STATUS",
-    ):
-        assert rows[entity] >= n - 10, (entity, rows[entity])
-    assert rows["/design/poles"] >= n // 2 - 10  # once a second of loop time, at Ts = 1 s
-    assert rows["/traffic/rate_hz/PITCH_STATE"] >= n // 2 - 10
-    assert rows["/estimate/freq_hz"] > 0  # once the adaptive controller runs
-    # out: HEARTBEATs, the ACK, STATUSTEXTs (the periodic telemetry is plotted, not text)
-    assert rows["/mavlink/out"] >= 3 and rows["/mavlink/in"] >= 1  # the switch came in
-    assert rows["/events"] >= 1
-    assert rows["/can/bus_health"] >= 1
-    assert 2 <= rows["/mode"] < 10  # a state timeline: one row per change (+ its styling)
-
-
 def test_a_refused_mode_is_one_line_with_the_vehicles_reason() -> None:
     """The ground station hears why, once: one STATUSTEXT, not the supervisor's and the
     link's both."""
@@ -206,47 +157,6 @@ def test_rs_tone_over_param_set_redesigns_and_refuses_at_nyquist() -> None:
             assert "Nyquist 1 Hz" in why, why
     finally:
         rig.close()
-
-
-def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> None:
-    from hil.commands.run import status_line
-
-    cfg = tmp_path / "run.toml"
-    cfg.write_text(
-        '[can]\ninterface = "virtual"\nchannel = "nobody-here"\n'
-        '[loop]\nperiod_s = 0.1\nclock = "lockstep"\n'
-        '[mavlink]\nurl = "udpout:127.0.0.1:9"\n'
-    )
-    summary = tmp_path / "out" / "summary.json"
-    summary.parent.mkdir()
-    code = main(["run", "--config", str(cfg), "--duration-s", "0.3", "--quiet",
-                 "--summary", str(summary)])  # fmt: skip
-    err = capsys.readouterr().err  # type: ignore[attr-defined]
-    assert code == 1
-    assert "never received a PITCH_STATE on nobody-here" in err
-    data = json.loads(summary.read_text())
-    assert data["samples"] == 0 and data["ticks"] == 3 and data["mode"] == "FAILSAFE"
-    rig = Rig()
-    try:
-        rig.loop.sup.auto_mode = Mode.PID
-        rig.loop.run(ticks=20)
-        line = status_line(rig.loop, silent_s=0.0, channel="x")
-        assert "PID" in line and "samples 20/20" in line and "NO BOARD" not in line
-        assert "NO BOARD: no PITCH_STATE on x for 12 s" in status_line(
-            rig.loop, silent_s=12.0, channel="x"
-        )
-        assert "errors" not in line
-        rig.loop.link.stats.recv_errors = 3
-        assert "errors: can 3" in status_line(rig.loop, silent_s=0.0, channel="x")
-    finally:
-        rig.close()
-
-
-def test_the_demo_can_log_names_the_bus_for_both_sides(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    assert main(["demo", "--out", str(out), "--duration-s", "60", "--switch-at-s", "30"]) == 0
-    channels = {m.channel for m in can.LogReader(str(out / "can.log"))}
-    assert len(channels) == 1 and next(iter(channels)).startswith("demo-"), channels
 
 
 def test_the_watchdog_is_fed_only_while_the_mavlink_thread_lives() -> None:
@@ -371,7 +281,7 @@ def test_rs_diverging_under_noise_is_left_for_pid_by_the_health_monitor() -> Non
     """The paper's known-tone RS at Ts = 0.1 s with 0.02 deg of sensor noise diverges
     (issue 12: pitch 33 deg off, the slider at its stops). The supervisor notices, says
     why, falls back to PID, and does not go back by itself. (The robust scheme does not
-    diverge there: tests/test_robust.py.)"""
+    diverge there: tests/controller/adaptive/test_robust.py.)"""
     rig = Rig(noise_deg=0.02, method="paper")
     try:
         rig.loop.sup.auto_mode = Mode.RS
@@ -387,7 +297,7 @@ def test_rs_diverging_under_noise_is_left_for_pid_by_the_health_monitor() -> Non
         assert len(trip) == 1 and trip[0].startswith("RS unhealthy") and "PID" in trip[0]
         rig.loop.run(ticks=3000)  # five minutes more: PID holds it, and it stays PID
         assert rig.loop.sup.mode == Mode.PID
-        assert abs(rig.core.true_pitch() - math.radians(-17.0)) < math.radians(3.0)
+        assert abs(rig.core.true_pitch() - THETA0) < math.radians(3.0)
     finally:
         rig.close()
 
@@ -462,3 +372,141 @@ def test_onboard_the_sea_shaping_is_solved_off_the_loop_and_lands() -> None:
         assert rig.loop.stats.tick_errors == 0 and rig.loop.stats.missed_ticks == 0
     finally:
         rig.close()
+
+
+def test_a_bus_that_refuses_frames_is_counted_and_the_loop_goes_on() -> None:
+    """socketcan raises on send when the interface is down or its queue is full
+    (bus-off): the loop counts it and keeps its ticks, and the controller's heartbeat
+    goes out once a second of loop time when the bus takes frames."""
+    rig = Rig(lockstep_timeout_s=0.2)
+    spy = can.Bus(interface="virtual", channel=rig.channel)
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=25)  # 2.5 s of loop time at 10 Hz
+        seen = []
+        while (msg := spy.recv(timeout=0.0)) is not None:
+            seen.append(msg.arbitration_id)
+        assert seen.count(0x702) == 3  # t = 0, 1, 2 s
+        sent_before = rig.loop.link.stats.setpoints
+
+        def refuse(msg: can.Message, timeout: float | None = None) -> None:
+            raise can.CanOperationError("Transmit buffer full", error_code=105)
+
+        real_send = rig.cb.send
+        rig.cb.send = refuse  # type: ignore[method-assign]
+        rig.loop.run(ticks=4)
+        assert rig.loop.link.stats.send_errors == 4
+        rig.cb.send = real_send  # type: ignore[method-assign]
+        rig.loop.run(ticks=5)
+        assert rig.loop.link.stats.setpoints >= sent_before + 5
+    finally:
+        spy.shutdown()
+        rig.close()
+
+
+def test_a_recv_that_raises_is_counted_failsafe_follows_and_the_bus_is_reopened() -> None:
+    """What socketcan raises when can0 goes down (ENETDOWN): the loop goes on, the vehicle
+    fails safe as samples stop, the link reopens the bus, and the operator can resume."""
+    rig = Rig(lockstep_timeout_s=0.2)
+    reopened: list[can.BusABC] = []
+
+    def reopen() -> can.BusABC:
+        bus = can.Bus(interface="virtual", channel=rig.channel)
+        reopened.append(bus)
+        return bus
+
+    rig.loop.link.reopen = reopen
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        failures = {"n": 0}
+
+        def down(timeout: float | None = None) -> can.Message | None:
+            failures["n"] += 1
+            raise can.CanOperationError("Network is down [Error Code 100]", error_code=100)
+
+        rig.cb.recv = down  # type: ignore[method-assign]
+        reopen_calls = []
+
+        def not_yet() -> can.BusABC:
+            reopen_calls.append(1)
+            raise OSError("No such device")
+
+        rig.loop.link.reopen = not_yet
+        rig.loop.run(ticks=6)  # no samples: stale, FAILSAFE; the link tries to reopen
+        assert failures["n"] >= 1 and rig.loop.link.stats.recv_errors >= 1
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        assert reopen_calls  # it tried, the interface was not back yet
+        texts = [e.text for e in rig.loop.sup.events]
+        assert sum("CAN receive failing" in t for t in texts) == 1
+        rig.loop.link.reopen = reopen  # the interface is back: the next retry reopens it
+        rig.loop.link._retry_at = 0.0
+        rig.loop.run(ticks=8)
+        assert reopened and rig.loop.link.bus is reopened[0]
+        assert rig.loop.link.stats.reopens == 1
+        assert rig.loop.telemetry.mode == Mode.FAILSAFE  # latched
+        assert any("CAN receive back" in e.text for e in rig.loop.sup.events)
+    finally:
+        for b in reopened:
+            b.shutdown()
+        rig.close()
+
+
+def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> None:
+    """The loop stalls inside a tick while the MAVLink thread goes on: the pings stop
+    for exactly that long, and every ping comes from the loop's thread."""
+    sd = FakeSystemd(tmp_path)
+    cfg = load(None)
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, period_s=0.02))
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("sd"))
+    notifier = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "200000"})
+    senders: list[str] = []
+    original = notifier.notify
+
+    def recording_notify(message: str) -> bool:
+        if message == "WATCHDOG=1":
+            senders.append(threading.current_thread().name)
+        return original(message)
+
+    notifier.notify = recording_notify  # type: ignore[method-assign]
+    stall = threading.Event()
+    release = threading.Event()
+    stalled_at: list[float] = []
+
+    def on_tick(t_s: float, ps: object, res: object) -> None:
+        if stall.is_set() and not stalled_at:
+            stalled_at.append(time.monotonic())
+            release.wait(10.0)  # the control loop hangs here, inside a tick
+            stalled_at.append(time.monotonic())
+
+    loop = build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9", on_tick=on_tick, notifier=notifier)
+    ground_alive: list[bool] = []
+    runner = threading.Thread(target=loop.run, kwargs={"duration_s": 1e9}, name="control-loop")
+    try:
+        runner.start()
+        sd.wait_for(lambda: len(sd.pings()) >= 6, 10.0)  # the loop runs and feeds it
+        stall.set()
+        time.sleep(1.0)  # the stall itself: wall time is what the watchdog measures
+        ground_alive.append(loop._ground_thread is not None and loop._ground_thread.is_alive())
+        release.set()
+        sd.wait_for(lambda: len(stalled_at) == 2 and len(sd.pings(since=stalled_at[1])) >= 6, 10.0)
+    finally:
+        release.set()
+        loop.stop_requested = True
+        runner.join(timeout=5)
+        loop.shutdown()
+        if loop.ground is not None:
+            loop.ground.link.close()
+        bus.shutdown()
+        sd.close()
+    t0, t1 = stalled_at
+    before = sd.pings(until=t0)
+    during = sd.pings(since=t0 + 0.2, until=t1)  # 0.2 s: a datagram already in flight
+    after = sd.pings(since=t1)
+    assert sd.has("READY=1")
+    assert len(before) >= 5 and len(after) >= 5  # every 50 ms while it runs
+    assert during == []  # nothing while the loop is stuck (pings come every 50 ms otherwise)
+    assert max(b - a for a, b in itertools.pairwise(before)) < 0.2
+    assert set(senders) == {"control-loop"}
+    assert ground_alive == [True]  # the MAVLink thread went on; it does not feed the watchdog

@@ -121,16 +121,6 @@ def test_an_unusable_file_is_an_error_naming_the_problem(
         persist.load(path)
 
 
-def test_persist_section_is_validated(tmp_path: Path) -> None:
-    cfg = tmp_path / "c.toml"
-    cfg.write_text('[persist]\npath = "x.json"\nrestart_policy = "sometimes"\n')
-    with pytest.raises(ConfigError, match=r"persist\.restart_policy"):
-        load(cfg)
-    cfg.write_text('[persist]\npath = "x.json"\nkeep = 1\n')
-    with pytest.raises(ConfigError, match=r"persist\.keep"):
-        load(cfg)
-
-
 class Vehicle:
     """One 'boot' of the onboard process against a board on a virtual bus."""
 

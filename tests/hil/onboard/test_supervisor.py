@@ -1,16 +1,22 @@
-"""Modes, bumpless switches, refusals and the latched failsafe, on simulated time."""
+"""Modes, bumpless switches, refusals and the latched failsafe, on simulated time; and the
+CAN bus state through the whole onboard loop (bus-off a failsafe, latched or resumed after
+the recovery, its notices summarised)."""
 
 from __future__ import annotations
 
 import math
 
+import can
 import numpy as np
 
 from hil.controllers import LoopSetup
 from hil.onboard.supervisor import Mode, Supervisor
 from plant_sim.board import BoardConfig, BoardCore
 from plant_sim.glider import GliderParams
+from protocols.canerr import error_frame
 from protocols.codec import SliderSetpoint
+from tests.helpers.control import THETA0
+from tests.helpers.loop import Rig as LoopRig
 
 TS = 1.0
 
@@ -22,7 +28,7 @@ class Rig:
         params = GliderParams()
         self.core = BoardCore(params, BoardConfig(period_s=TS, watchdog_s=2.5 * TS))
         self.core.disturbance = lambda t: math.radians(0.5) * math.cos(2 * math.pi * 0.05 * t)
-        self.sup = Supervisor(LoopSetup(params, TS, math.radians(-17.0)))
+        self.sup = Supervisor(LoopSetup(params, TS, THETA0))
         self.t = 0.0
         self.u: list[float] = []
         self.modes: list[Mode] = []
@@ -73,7 +79,7 @@ def test_pid_to_adaptive_switch_is_bumpless() -> None:
     assert jump <= max(_max_normal_step(steady), 1e-6) * 1.5
     rig.run(400)
     # and the adaptive loop then rejects the tone the PID could not
-    pitch_err = [abs(h - math.radians(-17.0)) for h in list(rig.core.history)[-30:]]
+    pitch_err = [abs(h - THETA0) for h in list(rig.core.history)[-30:]]
     assert max(pitch_err) < math.radians(0.05)
 
 
@@ -178,3 +184,94 @@ def test_a_controller_that_fails_while_learning_puts_the_vehicle_in_failsafe() -
     assert res.mode == Mode.ADAPTIVE_RS  # this tick's command was computed, to be sent
     rig.sup.after_command(rig.t)
     assert rig.sup.mode == Mode.FAILSAFE and "singular" in rig.sup.failsafe_reason
+
+
+# --- the CAN bus state, through the whole onboard loop ------------------------------------
+
+
+def _bus_off_then_clear(rig: LoopRig) -> None:
+    rig.loop.sup.auto_mode = Mode.RS
+    rig.loop.run(ticks=10)
+    assert rig.loop.sup.mode == Mode.RS
+    rig.core.set_fault("bus_off", True)
+    rig.loop.run(ticks=3)
+    assert rig.loop.sup.mode == Mode.FAILSAFE
+    assert rig.loop.link.health.state == "bus_off"
+    assert rig.loop.telemetry.can_state == 3 and rig.loop.telemetry.can_errors >= 1
+    ok, why = rig.loop.request_mode(int(Mode.RS))
+    assert not ok and "bus-off" in why
+    rig.core.set_fault("bus_off", False)
+    rig.loop.run(ticks=12)  # bus notices go out at most once a second of loop time
+    assert rig.loop.link.health.state == "active"
+
+
+def test_bus_off_is_a_failsafe_reported_over_mavlink_and_latched_after_recovery() -> None:
+    rig = LoopRig(lockstep_timeout_s=0.2)
+    try:
+        _bus_off_then_clear(rig)
+        assert rig.loop.sup.mode == Mode.FAILSAFE  # latched: the operator decides
+        texts = [e.text for e in rig.loop.sup.events]
+        assert any("bus-off" in t for t in texts) and any("recovered" in t for t in texts)
+        st = rig.gcs.status(timeout_s=5.0)
+        assert st["values"]["can_errs"] >= 2  # the bus-off and the restart
+        assert st["values"]["can_state"] == 0
+        ok, _ = rig.loop.request_mode(int(Mode.RS))
+        assert ok
+        rig.loop.run(ticks=2)
+        assert rig.loop.sup.mode == Mode.RS
+    finally:
+        rig.close()
+
+
+def test_bus_recovery_resumes_the_previous_mode_when_configured() -> None:
+    rig = LoopRig(lockstep_timeout_s=0.2, resume_after_bus_recovery=True)
+    try:
+        _bus_off_then_clear(rig)
+        assert rig.loop.sup.mode == Mode.RS
+        assert any("resuming RS" in e.text for e in rig.loop.sup.events)
+    finally:
+        rig.close()
+
+
+def _inject_error(spy: can.BusABC, state: str) -> None:
+    arb, data = error_frame(state)
+    spy.send(can.Message(arbitration_id=arb, data=data, is_error_frame=True, is_extended_id=False))
+
+
+def test_a_bus_off_that_comes_and_goes_between_two_ticks_is_still_a_failsafe() -> None:
+    rig = LoopRig(lockstep_timeout_s=0.2)
+    spy = can.Bus(interface="virtual", channel=rig.channel)
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        # the kernel says bus-off, then the board's next frame proves the bus is back:
+        # both arrive before the tick reads the bus state
+        _inject_error(spy, "bus_off")
+        rig.loop.run(ticks=1)
+        assert rig.loop.link.health.state == "active"
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        assert any("CAN bus-off" in e.text for e in rig.loop.sup.events)
+    finally:
+        spy.shutdown()
+        rig.close()
+
+
+def test_a_flapping_bus_is_summarised_not_announced_change_by_change() -> None:
+    rig = LoopRig(lockstep_timeout_s=0.2)
+    spy = can.Bus(interface="virtual", channel=rig.channel)
+    try:
+        rig.loop.run(ticks=5)
+        before = len(rig.loop.sup.events)
+        for k in range(40):  # 4 s of loop time, the state changing every other tick
+            if k % 4 in (0, 2):
+                _inject_error(spy, "passive" if k % 4 == 0 else "active")
+            rig.loop.run(ticks=1)
+        changes = [t for t in rig.loop.link.health.transitions if "passive" in t]
+        assert len(changes) == 20
+        notices = [e.text for e in list(rig.loop.sup.events)[before:] if "CAN bus" in e.text]
+        assert 3 <= len(notices) <= 5  # about one a second, not 40
+        assert any("changes" in t for t in notices)
+    finally:
+        spy.shutdown()
+        rig.close()

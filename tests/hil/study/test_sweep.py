@@ -1,4 +1,5 @@
-"""hil sweep: the scenario parser, the runs against independent computations, the executors."""
+"""The robustness sweep: the scenario parser, the runs against independent computations,
+the executors (joblib, Dask), the verdict, the shipped scenario files."""
 
 from __future__ import annotations
 
@@ -10,15 +11,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.design import PoleSpec, central_poles, delay_margin_s, design_rs, tone_w
 from hil.cli import main
 from hil.config import ConfigError
 from hil.controllers import LoopSetup, make_pid
 from hil.study import metrics, sweep
 from hil.study.paper import Job, run_job
-from hil.study.sim import simulate, substeps_for
-from plant_sim.glider import GliderParams, trim
+from hil.study.sim import simulate
+from plant_sim.glider import GliderParams
 from tests.helpers import ROOT
+from tests.helpers.control import THETA0
+from tests.helpers.sweeps import scenario_results
 
 
 def _one(**raw: Any) -> sweep.ScenarioSpec:
@@ -159,17 +161,6 @@ def test_bad_files_are_refused(doc: dict[str, Any], needle: str) -> None:
     assert needle in str(err.value)
 
 
-def test_the_command_refuses_a_bad_file_in_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    f = tmp_path / "bad.toml"
-    f.write_text('[[scenario]]\nname = "fast one"\nts_s = -1\n')
-    assert main(["sweep", str(f)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "scenario 'fast one': ts_s must be > 0" in err[0]
-    assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
-
-
 # --- the runs, against independent computations ---------------------------------------------
 
 
@@ -185,7 +176,7 @@ def test_a_tone_scenario_reproduces_the_paper_case_1_numbers_exactly() -> None:
 def test_no_disturbance_and_no_noise_gives_the_step_response_alone() -> None:
     spec = _one(ts_s=1.0, duration_s=600.0, controllers=["pid"])
     ours = sweep.run_one(spec, "pid")
-    setup = LoopSetup(GliderParams(), 1.0, math.radians(-17.0))
+    setup = LoopSetup(GliderParams(), 1.0, THETA0)
     res = simulate(
         setup.params,
         make_pid(setup),
@@ -203,59 +194,6 @@ def test_no_disturbance_and_no_noise_gives_the_step_response_alone() -> None:
     assert ours["es_deg"] == es
     assert ours["transient_events"] == 0 and ours["transient_s"] is None
     assert ours["stable"] and ours["settling_s"] is not None
-
-
-def test_a_delay_shifts_the_command_by_exactly_that_many_samples() -> None:
-    """Open loop: a command sequence delayed by 2 samples moves the slider 2 samples late."""
-    p = GliderParams()
-    x0 = trim(p, math.radians(-17.0))
-
-    class Steps:
-        def __init__(self) -> None:
-            self.k = 0
-
-        def step(self, r: float, y: float) -> float:
-            self.k += 1
-            return x0[2] + (0.01 if self.k > 10 else 0.0)
-
-    runs = [
-        simulate(
-            p, Steps(), ts_s=1.0, t_end_s=60.0, reference=np.zeros_like,
-            disturbance=np.zeros_like, x0=x0, input_delay_s=d,
-        )
-        for d in (0.0, 2.0)
-    ]  # fmt: skip
-    m = substeps_for(1.0)
-    np.testing.assert_allclose(runs[1].slider_fine[2 * m :], runs[0].slider_fine[: -2 * m])
-    with pytest.raises(ValueError, match="input_delay_s"):
-        simulate(p, Steps(), ts_s=1.0, t_end_s=5.0, reference=np.zeros_like,
-                 disturbance=np.zeros_like, x0=x0, input_delay_s=-1.0)  # fmt: skip
-
-
-@pytest.mark.parametrize(("ts_s", "tone_hz"), [(1.0, 0.01), (1.0, 0.05), (0.5, 0.05), (1.0, 0.1)])
-def test_delay_margin_against_python_control(ts_s: float, tone_hz: float) -> None:
-    """The delay margin against python-control's crossovers and phase margins (all of
-    them): the smallest clockwise turn onto -1 over its crossover frequency."""
-    control = pytest.importorskip("control")
-    setup = LoopSetup(GliderParams(), ts_s, math.radians(-17.0))
-    plant = setup.plant()
-    d = design_rs(plant, central_poles(plant, PoleSpec()), w_rad=tone_w(tone_hz, ts_s))
-    num = np.convolve(np.concatenate([np.zeros(plant.d), plant.b]), d.r)
-    den = np.convolve(plant.a, d.s)
-    n = max(num.size, den.size)
-    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
-    loop = control.tf(num, den, ts_s)  # coefficients in z^-1 = in z of the same degree
-    _, pm_deg, _, _, wc_rad_s, _ = control.stability_margins(loop, returnall=True)
-    # python-control finds |L| = 1 as polynomial roots; near the slider servo's poles (kept
-    # in P, so nearly cancelled in L) it reports crossovers where |L| is 0.9: keep the real ones
-    real = [
-        (p, w)
-        for p, w in zip(pm_deg, wc_rad_s, strict=True)
-        if abs(abs(loop(np.exp(1j * w * ts_s))) - 1.0) < 1e-6
-    ]
-    assert real
-    oracle = min(math.radians(p % 360.0) / w for p, w in real)
-    assert delay_margin_s(plant, d.r, d.s) == pytest.approx(oracle, rel=1e-4)
 
 
 def test_stability_marks_divergence_and_limit_cycles() -> None:
@@ -283,10 +221,6 @@ def _small_file(tmp_path: Path) -> Path:
     return f
 
 
-def _results(path: Path) -> list[dict[str, Any]]:
-    return json.loads(path.read_text())["scenarios"]
-
-
 def test_local_jobs_and_a_dask_cluster_give_identical_results(tmp_path: Path) -> None:
     distributed = pytest.importorskip("distributed")
     f = _small_file(tmp_path)
@@ -299,7 +233,7 @@ def test_local_jobs_and_a_dask_cluster_give_identical_results(tmp_path: Path) ->
     ) as cluster:  # fmt: skip
         assert main(["sweep", str(f), "--scheduler", cluster.scheduler_address,
                      "--json", str(dask)]) == 0  # fmt: skip
-    assert _results(one) == _results(two) == _results(dask)
+    assert scenario_results(one) == scenario_results(two) == scenario_results(dask)
     assert json.loads(dask.read_text())["summary"]["scheduler"].startswith("tcp://127.0.0.1")
 
 
@@ -326,19 +260,6 @@ def test_a_scenario_that_raises_is_reported_and_the_others_finish(
     assert "es_deg" in done[0]["results"]["pid"] and "es_deg" in done[2]["results"]["pid"]
     summary = sweep.summarise(done)
     assert summary["failed_runs"] == 1 and summary["pid"]["stable"] == 2
-
-
-def test_the_report_has_a_figure_per_group_and_an_index(tmp_path: Path) -> None:
-    f = tmp_path / "g.toml"
-    f.write_text(
-        '[defaults]\nduration_s = 200.0\n[grid]\nname = "noise"\nnoise_deg = [0.0, 0.1]\n'
-        '[[scenario]]\nname = "plain"\n'
-    )
-    out = tmp_path / "report"
-    assert main(["sweep", str(f), "--jobs", "1", "--report", str(out)]) == 0
-    assert sorted(p.suffix for p in out.iterdir()) == [".html", ".json", ".png", ".png"]
-    index = (out / "index.html").read_text()
-    assert "noise: noise_deg=0.1" in index and "<img" in index
 
 
 def test_the_verdict_marks_worse_but_not_rounding() -> None:
@@ -369,28 +290,3 @@ def test_the_shipped_scenario_files_parse(name: str) -> None:
             assert {s.ts_s for s in specs if len({t.freq_hz for t in s.tones}) == n} >= rates
     else:
         assert len({s.seed for s in specs}) == 12
-
-
-def test_groups_can_be_run_or_left_out_and_a_wrong_name_is_refused(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """--group runs only a group's scenarios, --skip-group leaves one out (CI leaves the
-    hull and Monte Carlo groups out); a name that is no group of the file is refused in
-    one line that lists the groups there are, and nothing runs."""
-    f = tmp_path / "g.toml"
-    f.write_text(
-        "[defaults]\nduration_s = 60.0\n"
-        '[[grid]]\nname = "a"\nts_s = [1.0]\ntones = [[{ hz = 0.05, deg = 1.0 }]]\n'
-        '[[grid]]\nname = "b"\nts_s = [1.0]\nnoise_deg = [0.02, 0.05]\n'
-    )
-    out = tmp_path / "o.json"
-    assert main(["sweep", str(f), "--jobs", "1", "--skip-group", "b", "--json", str(out)]) == 0
-    assert {s["group"] for s in _results(out)} == {"a"}
-    assert main(["sweep", str(f), "--jobs", "1", "--group", "b", "--json", str(out)]) == 0
-    got = _results(out)
-    assert {s["group"] for s in got} == {"b"} and len(got) == 2
-    capsys.readouterr()
-    assert main(["sweep", str(f), "--group", "c", "--json", str(out)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--group 'c'" in err[0] and "'a', 'b'" in err[0]
-    assert main(["sweep", str(f), "--group", "a", "--skip-group", "a"]) == 2

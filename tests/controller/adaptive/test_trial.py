@@ -1,0 +1,90 @@
+"""The do-no-harm trial of a change: a tone set, or a broadband shaping, that does not lower
+the tracking error is taken out and barred; the baseline is unbiased, a tie is no harm,
+the install's transient is not judged."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from controller.adaptive import AdaptiveGuards
+from controller.design import tone_w
+from hil.controllers import make_rs
+from tests.helpers.control import THETA0, robust
+from tests.helpers.sweeps import run_with_controller
+
+
+def test_the_harm_monitor_takes_out_a_tone_that_does_not_help() -> None:
+    setup = robust(1.0)
+    a = make_rs(setup, freq_hz=None, adaptive=True).ctrl
+    a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
+    from controller.tones import Tone
+
+    w = tone_w(0.1, 1.0)
+    assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
+    a._trial = (a._clock + 2, a._clock + 6, 1e-8, (w,))  # before: almost no error
+    for _ in range(10):
+        a._harm(THETA0, THETA0 + math.radians(1.0))  # after: 1 deg of error
+    assert a.status.harm_trips == 1 and not a.status.installed_tones
+    assert "no better" in a.status.last_refusal
+    assert a._banned(w) and not a._banned(2 * w)
+
+
+def test_the_harm_verdict_ignores_the_install_transient() -> None:
+    """The error after a new tone set is measured from the end of its settling: a large
+    transient before that (an install under noise) does not take out a notch that then
+    works; the same error inside the window does."""
+    from controller.tones import Tone
+
+    w = tone_w(0.1, 1.0)
+    for spike_at, tripped in ((1, 0), (4, 1)):
+        a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+        a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
+        assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
+        a._trial = (a._clock + 3, a._clock + 8, 1e-6, (w,))  # before: 0.06 deg rms
+        for k in range(10):
+            big = k == spike_at  # 6 deg once: in the settling, or inside the window
+            a._harm(THETA0, THETA0 + math.radians(6.0 if big else 0.01))
+        assert a.status.harm_trips == tripped, spike_at
+
+
+def test_the_error_power_is_unbiased_from_the_start() -> None:
+    """The do-no-harm baseline: an exponential average from zero read 74 % of the power
+    at 80 s; divided by the weight it has had, a constant error's power is exact at once."""
+    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+    for _ in range(5):
+        a._harm(THETA0, THETA0 + 0.01)
+    assert a._perf == pytest.approx(1e-4, rel=1e-9)
+
+
+def test_a_tie_is_no_harm_and_a_new_set_lifts_the_bans() -> None:
+    """A tone set whose error power is within harm_tolerance (5 %) of the power before is
+    kept (notches on real tones beside a larger one not yet found); 20 % worse is taken
+    out and barred; a new tone in the set lifts the bar (the verdict held for the set it
+    judged)."""
+    from controller.tones import Tone
+
+    w = tone_w(0.1, 1.0)
+    for worse, tripped in ((1.02, 0), (1.2, 1)):
+        a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
+        a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
+        assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
+        a._trial = (a._clock + 1, a._clock + 6, 1e-4, (w,))
+        for _ in range(10):
+            a._harm(THETA0, THETA0 + 0.01 * math.sqrt(worse))
+        assert a.status.harm_trips == tripped, worse
+    assert a._banned(w)
+    a.estimator.tones = lambda: (Tone(tone_w(0.03, 1.0), math.radians(1.0), 100.0),)  # type: ignore[method-assign]
+    a._robust_step()
+    assert a.status.installed_tones and not a._banned(w)
+
+
+def test_a_shaping_that_does_not_help_is_taken_out_and_barred() -> None:
+    """Do no harm: with a verdict that nothing passes (harm_ratio 0), the shaping put on
+    the sea is taken out after its trial and not tried again for harm_ban_s."""
+    spec = {"ts_s": 1.0, "duration_s": 1600.0, "sea": {"peak_period_s": 20.0, "hs_deg": 2.0}}
+    _, a = run_with_controller(spec, harm_ratio=0.0, harm_ban_s=5000.0)
+    assert a.status.broadband_designs == 1  # once, then barred
+    assert not a.status.broadband
+    assert "broadband" in a.status.last_refusal or a.status.harm_trips >= 1

@@ -1,0 +1,95 @@
+"""hil run: no board is said, with exit 1 and the status line; as a process, a NaN packet
+is refused and a command for another system ignored."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from hil.cli import main
+from hil.ground.mav import MavLink
+from hil.onboard.supervisor import Mode
+from tests.helpers.loop import Rig
+from tests.helpers.mav import CUSTOM, do_set_mode
+
+
+def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> None:
+    from hil.commands.run import status_line
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "nobody-here"\n'
+        '[loop]\nperiod_s = 0.1\nclock = "lockstep"\n'
+        '[mavlink]\nurl = "udpout:127.0.0.1:9"\n'
+    )
+    summary = tmp_path / "out" / "summary.json"
+    summary.parent.mkdir()
+    code = main(["run", "--config", str(cfg), "--duration-s", "0.3", "--quiet",
+                 "--summary", str(summary)])  # fmt: skip
+    err = capsys.readouterr().err  # type: ignore[attr-defined]
+    assert code == 1
+    assert "never received a PITCH_STATE on nobody-here" in err
+    data = json.loads(summary.read_text())
+    assert data["samples"] == 0 and data["ticks"] == 3 and data["mode"] == "FAILSAFE"
+    rig = Rig()
+    try:
+        rig.loop.sup.auto_mode = Mode.PID
+        rig.loop.run(ticks=20)
+        line = status_line(rig.loop, silent_s=0.0, channel="x")
+        assert "PID" in line and "samples 20/20" in line and "NO BOARD" not in line
+        assert "NO BOARD: no PITCH_STATE on x for 12 s" in status_line(
+            rig.loop, silent_s=12.0, channel="x"
+        )
+        assert "errors" not in line
+        rig.loop.link.stats.recv_errors = 3
+        assert "errors: can 3" in status_line(rig.loop, silent_s=0.0, channel="x")
+    finally:
+        rig.close()
+
+
+def test_the_real_process_survives_a_nan_packet_and_ignores_foreign_targets(
+    tmp_path: Path,
+) -> None:
+    """hil run as a process: a NaN DO_SET_MODE is refused, a command for system 42 changes
+    nothing, and the next valid DO_SET_MODE is ACCEPTED, the HEARTBEAT flowing throughout."""
+    import subprocess
+    import sys
+
+    from hil.ground.gcs import GroundStation
+
+    gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "nan-test"\n'
+        '[loop]\nperiod_s = 0.1\nclock = "realtime"\n'
+        f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        gcs.connect(timeout_s=60.0)
+
+        def ack_for(msg: Any, timeout_s: float = 5.0) -> Any:
+            gcs.link.send(msg)
+            return gcs.pump(timeout_s, lambda m: m.get_type() == "COMMAND_ACK")
+
+        nan_ack = ack_for(do_set_mode(CUSTOM, math.nan))
+        assert nan_ack is not None and nan_ack.result == mavlink.MAV_RESULT_DENIED
+        assert ack_for(do_set_mode(CUSTOM, 0.0, target=(42, 1)), timeout_s=1.0) is None
+        ok = ack_for(do_set_mode(CUSTOM, 0.0))  # FAILSAFE: accepted without a board
+        assert ok is not None and ok.result == mavlink.MAV_RESULT_ACCEPTED
+        gcs.heartbeat = None
+        assert gcs.connect(timeout_s=5.0) is not None  # still beating
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=30)
+        gcs.close()
+    assert "Traceback" not in out
