@@ -460,21 +460,23 @@ class _Margins:
 
     def check(self) -> None:
         a = self.ctrl.ctrl
-        if a.robust:  # the factored form: the expanded polynomials lose digits at Ts 0.1
+        if (
+            a.method == "robust"
+        ):  # the factored form: the expanded polynomials lose digits at Ts 0.1
             mm, dm_s = a.margins()
         else:
             r, s, p = a.current_rs()
             mm, dm_s = modulus_margin(a.plant, r, s, p), delay_margin_s(a.plant, r, s, n=1024)
         self.mm = min(self.mm, mm)
         self.dm_s = min(self.dm_s, dm_s)
-        if a.robust and a.status.installed_tones:
+        if a.method == "robust" and a.status.installed_tones:
             self.depth = min(self.depth, a.status.notch_depth)
         self.checked += 1
 
     def step(self, r: float, y: float) -> float:
         u = self.ctrl.step(r, y)
         red = self.ctrl.status.redesigns
-        staged = bool(getattr(self.ctrl.ctrl, "_staged", None))  # not in force until next
+        staged = bool(self.ctrl.ctrl.changes.pending)  # not in force until the next sample
         if red != self.seen and self.k % self.every == 0 and not staged:  # a new design
             self.seen = red
             self.check()

@@ -7,8 +7,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.ground.groundlink import GroundLink, Param, ParamStore, Telemetry
 from hil.ground.mav import MavLink
+from hil.onboard.groundlink import GroundLink, Param, ParamStore, Telemetry
 
 #: the signing key both ends share in the signing tests
 KEY = bytes(range(32))

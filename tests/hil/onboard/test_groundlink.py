@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.ground.groundlink import COUNT_CATEGORIES
 from hil.ground.mav import MAV_DROP_CATEGORIES, MavLink
+from hil.onboard.groundlink import COUNT_CATEGORIES
 from tests.helpers.mav import CUSTOM, Vehicle, do_set_mode, drain, gather, packed, pair
 
 
