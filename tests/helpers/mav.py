@@ -1,0 +1,89 @@
+"""A vehicle's MAVLink side (a GroundLink) and a ground station's link, on loopback."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from hil.ground.mav import MavLink
+from hil.onboard.groundlink import GroundLink, Param, ParamStore, Telemetry
+
+#: the signing key both ends share in the signing tests
+KEY = bytes(range(32))
+#: DO_SET_MODE, and its first parameter for a custom mode
+DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+CUSTOM = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+
+
+class Vehicle:
+    """A GroundLink whose mode requests and parameters are recorded."""
+
+    def __init__(self, url: str, key: bytes | None = None) -> None:
+        self.link = MavLink(url, key=key)
+        self.requests: list[int] = []
+        self.applied: list[float] = []
+        self.store = ParamStore([Param("PITCH_REF_DEG", -17.0, -45.0, 45.0, self.applied.append)])
+        self.gl = GroundLink(
+            self.link, request_mode=self._req, params=self.store, telemetry=Telemetry
+        )
+
+    def _req(self, mode: int) -> tuple[bool, str]:
+        self.requests.append(mode)
+        return (mode != 2), ("accepted" if mode != 2 else "refused: no valid RS design")
+
+    def service(self, n: int = 5) -> None:
+        for _ in range(n):
+            self.link.readable(0.05)
+            self.gl.service(time.monotonic())
+
+
+def pair(key: bytes | None = None, gcs_key: bytes | None = None) -> tuple[Vehicle, MavLink]:
+    gcs = MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190, key=gcs_key, link_id=1)
+    veh = Vehicle(f"udpout:127.0.0.1:{gcs.local_port}", key=key)
+    veh.gl.service(time.monotonic())  # heartbeat: the gcs learns the vehicle's address
+    gcs.wait(1.0)
+    return veh, gcs
+
+
+def gather(gcs: MavLink, veh: Vehicle, kind: str) -> list[object]:
+    got: list[object] = []
+    for _ in range(10):
+        veh.service(1)
+        got += [m for m in gcs.poll() if m.get_type() == kind]
+        if got:
+            break
+    return got
+
+
+def do_set_mode(p1: float, p2: float, *, target: tuple[int, int] = (1, 1)) -> Any:
+    """A COMMAND_LONG DO_SET_MODE (p1 the base mode, p2 the custom mode) for ``target``."""
+    return mavlink.MAVLink_command_long_message(*target, DO_SET_MODE, 0, p1, p2, 0, 0, 0, 0, 0)
+
+
+def drain(veh: Vehicle, gcs: MavLink, n: int = 4) -> list[Any]:
+    """What the ground station hears while the vehicle is served ``n`` times."""
+    got: list[Any] = []
+    for _ in range(n):
+        veh.service(1)
+        got += gcs.poll()
+    return got
+
+
+def packed(
+    msg: Any, *, key: bytes | None = None, timestamp: int = 0, src: tuple[int, int] = (255, 190)
+) -> bytes:
+    class Sink:
+        data = b""
+
+        def write(self, b: bytes) -> None:
+            Sink.data = bytes(b)
+
+    mav = mavlink.MAVLink(Sink(), srcSystem=src[0], srcComponent=src[1])
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = timestamp
+    mav.send(msg)
+    return Sink.data

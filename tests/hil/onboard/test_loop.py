@@ -1,0 +1,512 @@
+"""The onboard loop in-process, with the board on a virtual bus and a ground station on
+loopback: modes and parameters over MAVLink, failsafes, deadlines under a flood, the
+watchdogs, a bus that refuses frames or fails, health, learning after the command."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import os
+import socket
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from hil.bus import unique_virtual_channel
+from hil.config import load
+from hil.onboard.build import build_loop
+from hil.onboard.sdnotify import Notifier
+from hil.onboard.supervisor import Mode
+from tests.helpers.control import THETA0
+from tests.helpers.loop import Rig
+from tests.helpers.systemd import FakeSystemd
+
+
+def test_operator_switches_mode_and_tunes_over_mavlink_while_the_loop_runs() -> None:
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=20)
+        st = rig.gcs.status(timeout_s=5.0)
+        assert st["mode"] == "FAILSAFE" and st["failsafe"]
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["mode"] = rig.gcs.set_mode(int(Mode.PID))
+            result["ref"] = rig.gcs.param_set("PITCH_REF_DEG", -10.0)
+            result["bad"] = rig.gcs.param_set("PITCH_REF_DEG", 90.0)
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=5)
+        assert result["mode"] == (True, "ACCEPTED")
+        ok, got, _ = result["ref"]  # type: ignore[misc]
+        assert ok and got == -10.0
+        ok, got, why = result["bad"]  # type: ignore[misc]
+        assert not ok and got == -10.0 and "outside" in why
+        rig.loop.run(ticks=300)
+        assert rig.loop.sup.mode == Mode.PID
+        assert abs(rig.core.x[0] - math.radians(-10.0)) < math.radians(1.0)  # the new reference
+        assert rig.loop.stats.samples >= 300
+    finally:
+        rig.close()
+
+
+def test_failsafe_on_board_fault_is_reported_and_latched() -> None:
+    rig = Rig()
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        rig.core.set_fault("slider_stuck", True)
+        rig.loop.run(ticks=5)
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        rig.core.set_fault("slider_stuck", False)
+        rig.loop.run(ticks=5)
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        texts = [e.text for e in rig.loop.sup.events]
+        assert any("FAILSAFE" in t for t in texts)
+    finally:
+        rig.close()
+
+
+def test_malformed_mavlink_flood_does_not_cost_the_realtime_loop_its_deadlines() -> None:
+    rig = Rig(clock="realtime", period_s=0.1)
+    stop = threading.Event()
+    port = rig.loop.ground.link.local_port if rig.loop.ground else 0
+
+    def flood() -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        n = 0
+        while not stop.is_set() and n < 20000:
+            s.sendto(os.urandom(200) + b"\xfd\x09" + os.urandom(30), ("127.0.0.1", port))
+            n += 1
+            if n % 50 == 0:
+                stop.wait(0.001)
+        s.close()
+
+    try:
+        rig.loop.start_ground()
+        t = threading.Thread(target=flood, daemon=True)
+        t.start()
+        stats = rig.loop.run(duration_s=3.0)
+        stop.set()
+        t.join(timeout=5)
+        assert stats.ticks >= 25
+        assert stats.missed_ticks == 0
+        assert sum(rig.loop.ground.link.drops.values()) > 100  # type: ignore[union-attr]
+    finally:
+        stop.set()
+        rig.close()
+
+
+def test_a_refused_mode_is_one_line_with_the_vehicles_reason() -> None:
+    """The ground station hears why, once: one STATUSTEXT, not the supervisor's and the
+    link's both."""
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=10)
+        rig.core.set_fault("slider_stuck", True)  # a board fault: RS is refused
+        rig.loop.run(ticks=5)
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            rig.gcs.texts.clear()
+            result["rs"] = rig.gcs.set_mode(int(Mode.RS))
+            rig.gcs.pump(0.5)  # anything more the vehicle says about it
+            result["texts"] = [t for t in rig.gcs.texts if "refused" in t]
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=2)
+        ok, why = result["rs"]  # type: ignore[misc]
+        assert not ok
+        assert why == "RS refused: board fault (slider_fault)"
+        assert result["texts"] == [why]  # one refusal, one line
+    finally:
+        rig.close()
+
+
+def test_rs_tone_over_param_set_redesigns_and_refuses_at_nyquist() -> None:
+    rig = Rig(period_s=0.5)  # Nyquist 1 Hz
+    try:
+        rig.loop.run(ticks=4)
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["ok"] = rig.gcs.param_set("RS_TONE_HZ", 0.08)
+            result["nyq"] = rig.gcs.param_set("RS_TONE_HZ", 1.0)
+            result["above"] = rig.gcs.param_set("RS_TONE_HZ", 1.7)
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=2)
+        ok, got, _ = result["ok"]  # type: ignore[misc]
+        assert ok and math.isclose(got, 0.08, rel_tol=1e-6)
+        assert math.isclose(rig.loop.sup.cfg.rs_disturbance_hz, 0.08, rel_tol=1e-6)  # REAL32
+        w = 2 * math.pi * 0.08 * 0.5
+        assert math.isclose(rig.loop.sup.designed_tone_w(), w, rel_tol=1e-6)
+        for key in ("nyq", "above"):
+            ok, got, why = result[key]  # type: ignore[misc]
+            assert not ok and math.isclose(got, 0.08, rel_tol=1e-6)
+            assert "Nyquist 1 Hz" in why, why
+    finally:
+        rig.close()
+
+
+def test_the_watchdog_is_fed_only_while_the_mavlink_thread_lives() -> None:
+    """A dead MAVLink thread stops the systemd watchdog (so systemd restarts the service),
+    and the loop says so once."""
+    rig = Rig()
+    pings: list[float] = []
+    rig.loop.notifier.watchdog = lambda: pings.append(rig.loop.t_s)  # type: ignore[method-assign]
+    try:
+        rig.loop.run(ticks=10)
+        assert len(pings) == 10
+        thread = rig.loop._ground_thread
+        assert thread is not None and thread.is_alive()
+        dead = threading.Thread(target=lambda: None)
+        dead.start()
+        dead.join()
+        rig.loop._ground_thread = dead  # the MAVLink thread has died
+        rig.loop.run(ticks=10)
+        assert len(pings) == 10  # not fed since
+        texts = [e.text for e in rig.loop.sup.events]
+        assert texts.count("thread died: mavlink") == 1
+        rig.loop._ground_thread = thread
+        rig.loop.run(ticks=3)
+        assert len(pings) == 13  # alive again: fed again
+    finally:
+        rig.close()
+
+
+def _operate(rig: Rig, fn: object) -> dict[str, object]:
+    """Run ``fn(result)`` in an operator thread while the loop ticks in this one."""
+    result: dict[str, object] = {}
+    op = threading.Thread(target=fn, args=(result,))  # type: ignore[arg-type]
+    op.start()
+    while op.is_alive():
+        rig.loop.run(ticks=2)
+    return result
+
+
+def test_standard_modes_are_published_for_the_all_dialect() -> None:
+    """AVAILABLE_MODES (435) on request, CURRENT_MODE (436) on change and at 1 Hz,
+    AVAILABLE_MODES_MONITOR (437), read with pymavlink's all dialect."""
+    from pymavlink.dialects.v20 import all as dialect
+
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=10)
+
+        def operator(result: dict[str, object]) -> None:
+            gs = rig.gcs
+            gs.connect(5.0)
+            gs.link.send(
+                dialect.MAVLink_command_long_message(
+                    1, 1, dialect.MAV_CMD_REQUEST_MESSAGE, 0,
+                    dialect.MAVLINK_MSG_ID_AVAILABLE_MODES, 0, 0, 0, 0, 0, 0,
+                )
+            )  # fmt: skip
+            modes = []
+            while len(modes) < 4:
+                m = gs.pump(5.0, lambda m: m.get_type() == "AVAILABLE_MODES")
+                if m is None:
+                    break
+                modes.append(m)
+            result["modes"] = modes
+            result["mode_ok"] = gs.set_mode(int(Mode.PID))
+            current = None
+            for _ in range(20):
+                current = gs.pump(2.0, lambda m: m.get_type() == "CURRENT_MODE")
+                if current is not None and current.custom_mode == int(Mode.PID):
+                    break
+            result["current"] = current
+            result["monitor"] = gs.pump(3.0, lambda m: m.get_type() == "AVAILABLE_MODES_MONITOR")
+
+        result = _operate(rig, operator)
+        modes = result["modes"]
+        assert isinstance(modes, list) and len(modes) == 4
+        names = {m.custom_mode: m.mode_name for m in modes}  # type: ignore[attr-defined]
+        assert names == {0: "FAILSAFE", 1: "PID", 2: "RS", 3: "ADAPTIVE_RS"}
+        assert all(m.number_modes == 4 and m.properties == 0 for m in modes)  # type: ignore[attr-defined]
+        assert result["mode_ok"] == (True, "ACCEPTED")
+        current = result["current"]
+        assert current is not None and current.custom_mode == 1  # type: ignore[attr-defined]
+        assert result["monitor"] is not None
+    finally:
+        rig.close()
+
+
+def test_can_over_mavlink_is_off_by_default_and_forwards_filtered_frames_when_on() -> None:
+    from protocols.codec import PitchState, frame_id
+
+    off = Rig()
+    try:
+        off.loop.run(ticks=5)
+
+        def refused(result: dict[str, object]) -> None:
+            try:
+                off.gcs.can_monitor(1.0, lambda a, d: None)
+            except Exception as exc:
+                result["why"] = str(exc)
+
+        assert "CAN forward off" in str(_operate(off, refused)["why"])
+    finally:
+        off.close()
+    on = Rig(mavlink={"can_forward": True})
+    pitch_id = frame_id(PitchState)
+    try:
+        on.loop.run(ticks=5)
+
+        def monitor(result: dict[str, object]) -> None:
+            frames: list[tuple[int, bytes]] = []
+            on.gcs.can_monitor(1.5, lambda a, d: frames.append((a, d)), ids=[pitch_id])
+            result["frames"] = frames
+
+        frames = _operate(on, monitor)["frames"]
+        assert isinstance(frames, list) and len(frames) >= 5
+        assert {a for a, _ in frames} == {pitch_id}  # the filter held
+        assert all(len(d) == 8 for _, d in frames)
+    finally:
+        on.close()
+
+
+def test_rs_diverging_under_noise_is_left_for_pid_by_the_health_monitor() -> None:
+    """The paper's known-tone RS at Ts = 0.1 s with 0.02 deg of sensor noise diverges
+    (issue 12: pitch 33 deg off, the slider at its stops). The supervisor notices, says
+    why, falls back to PID, and does not go back by itself. (The robust scheme does not
+    diverge there: tests/controller/adaptive/test_robust.py.)"""
+    rig = Rig(noise_deg=0.02, method="paper")
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        for _ in range(60):  # up to 30 min of loop time
+            rig.loop.run(ticks=300)
+            if rig.loop.sup.mode != Mode.RS:
+                break
+        assert rig.loop.sup.mode == Mode.PID
+        texts = [e.text for e in rig.loop.sup.events]
+        trip = [t for t in texts if "unhealthy" in t]
+        assert len(trip) == 1 and trip[0].startswith("RS unhealthy") and "PID" in trip[0]
+        rig.loop.run(ticks=3000)  # five minutes more: PID holds it, and it stays PID
+        assert rig.loop.sup.mode == Mode.PID
+        assert abs(rig.core.true_pitch() - THETA0) < math.radians(3.0)
+    finally:
+        rig.close()
+
+
+def test_a_healthy_adaptive_loop_is_never_tripped() -> None:
+    rig = Rig(period_s=1.0)
+    rig.core.disturbance = lambda t: math.radians(1.0) * math.cos(2 * math.pi * 0.05 * t)
+    try:
+        rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
+        rig.loop.run(ticks=1200)  # 20 min at Ts = 1 s: settled, the tone rejected
+        assert rig.loop.sup.mode == Mode.ADAPTIVE_RS
+        assert rig.loop.sup.health_trips == 0
+    finally:
+        rig.close()
+
+
+def test_the_setpoint_goes_out_before_the_controller_learns() -> None:
+    """In ADAPTIVE_RS the loop sends each setpoint and only then runs the controller's
+    estimation and redesign (the sample-to-command latency excludes them)."""
+    rig = Rig(period_s=1.0)
+    rig.core.disturbance = lambda t: math.radians(1.0) * math.cos(2 * math.pi * 0.05 * t)
+    order: list[str] = []
+    sched = rig.loop.sup._controllers[Mode.ADAPTIVE_RS]
+    send, learn = rig.loop.link.send_setpoint, sched.learn
+
+    def sending(*a: object, **kw: object) -> bool:
+        order.append("send")
+        return send(*a, **kw)  # type: ignore[arg-type]
+
+    def learning() -> None:
+        order.append("learn")
+        learn()
+
+    rig.loop.link.send_setpoint = sending  # type: ignore[method-assign]
+    sched.learn = learning  # type: ignore[method-assign]
+    try:
+        rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
+        rig.loop.run(ticks=400)
+        assert rig.loop.sup.mode == Mode.ADAPTIVE_RS
+        adaptive = order[order.index("learn") - 1 :]
+        assert adaptive[: 2 * 300] == ["send", "learn"] * 300  # every tick: send, then learn
+        assert sched.status.installed_tones  # and it still learns: the tone went in
+    finally:
+        rig.close()
+
+
+def test_onboard_the_sea_shaping_is_solved_off_the_loop_and_lands() -> None:
+    """The onboard loop (lockstep, Ts = 1 s) on a 20 s sea in ADAPTIVE_RS: the broadband
+    design is solved in the worker thread (Supervisor.background_design) and installed by
+    a later learn; no tick is missed and nothing raises."""
+    import numpy as np
+
+    from hil.study.scenarios import WaveSpectrum
+
+    rig = Rig(period_s=1.0)
+    sea = WaveSpectrum(peak_period_s=20.0, hs_deg=2.0)
+    rig.core.disturbance = lambda t: float(sea.at(np.array([t]))[0])
+    try:
+        rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
+        ctrl = rig.loop.sup._controllers[Mode.ADAPTIVE_RS].ctrl  # type: ignore[union-attr]
+        # lockstep outruns the solve (a few hundred ticks a second of wall time against
+        # 0.2-0.5 s of solve): the design lands some ticks after its decision, at most
+        # one decision period (120 ticks) later when the machine is idle
+        rig.loop.run(ticks=560)
+        for _ in range(60):
+            if ctrl.status.broadband:
+                break
+            rig.loop.run(ticks=25)
+        assert rig.loop.sup.mode == Mode.ADAPTIVE_RS
+        assert ctrl.design_in_background
+        assert ctrl.status.broadband and ctrl.status.broadband_designs >= 1
+        assert rig.loop.stats.tick_errors == 0 and rig.loop.stats.missed_ticks == 0
+    finally:
+        rig.close()
+
+
+def test_a_bus_that_refuses_frames_is_counted_and_the_loop_goes_on() -> None:
+    """socketcan raises on send when the interface is down or its queue is full
+    (bus-off): the loop counts it and keeps its ticks, and the controller's heartbeat
+    goes out once a second of loop time when the bus takes frames."""
+    rig = Rig(lockstep_timeout_s=0.2)
+    spy = can.Bus(interface="virtual", channel=rig.channel)
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=25)  # 2.5 s of loop time at 10 Hz
+        seen = []
+        while (msg := spy.recv(timeout=0.0)) is not None:
+            seen.append(msg.arbitration_id)
+        assert seen.count(0x702) == 3  # t = 0, 1, 2 s
+        sent_before = rig.loop.link.stats.setpoints
+
+        def refuse(msg: can.Message, timeout: float | None = None) -> None:
+            raise can.CanOperationError("Transmit buffer full", error_code=105)
+
+        real_send = rig.cb.send
+        rig.cb.send = refuse  # type: ignore[method-assign]
+        rig.loop.run(ticks=4)
+        assert rig.loop.link.stats.send_errors == 4
+        rig.cb.send = real_send  # type: ignore[method-assign]
+        rig.loop.run(ticks=5)
+        assert rig.loop.link.stats.setpoints >= sent_before + 5
+    finally:
+        spy.shutdown()
+        rig.close()
+
+
+def test_a_recv_that_raises_is_counted_failsafe_follows_and_the_bus_is_reopened() -> None:
+    """What socketcan raises when can0 goes down (ENETDOWN): the loop goes on, the vehicle
+    fails safe as samples stop, the link reopens the bus, and the operator can resume."""
+    rig = Rig(lockstep_timeout_s=0.2)
+    reopened: list[can.BusABC] = []
+
+    def reopen() -> can.BusABC:
+        bus = can.Bus(interface="virtual", channel=rig.channel)
+        reopened.append(bus)
+        return bus
+
+    rig.loop.link.reopen = reopen
+    try:
+        rig.loop.sup.auto_mode = Mode.RS
+        rig.loop.run(ticks=10)
+        assert rig.loop.sup.mode == Mode.RS
+        failures = {"n": 0}
+
+        def down(timeout: float | None = None) -> can.Message | None:
+            failures["n"] += 1
+            raise can.CanOperationError("Network is down [Error Code 100]", error_code=100)
+
+        rig.cb.recv = down  # type: ignore[method-assign]
+        reopen_calls = []
+
+        def not_yet() -> can.BusABC:
+            reopen_calls.append(1)
+            raise OSError("No such device")
+
+        rig.loop.link.reopen = not_yet
+        rig.loop.run(ticks=6)  # no samples: stale, FAILSAFE; the link tries to reopen
+        assert failures["n"] >= 1 and rig.loop.link.stats.recv_errors >= 1
+        assert rig.loop.sup.mode == Mode.FAILSAFE
+        assert reopen_calls  # it tried, the interface was not back yet
+        texts = [e.text for e in rig.loop.sup.events]
+        assert sum("CAN receive failing" in t for t in texts) == 1
+        rig.loop.link.reopen = reopen  # the interface is back: the next retry reopens it
+        rig.loop.link._retry_at = 0.0
+        rig.loop.run(ticks=8)
+        assert reopened and rig.loop.link.bus is reopened[0]
+        assert rig.loop.link.stats.reopens == 1
+        assert rig.loop.telemetry.mode == Mode.FAILSAFE  # latched
+        assert any("CAN receive back" in e.text for e in rig.loop.sup.events)
+    finally:
+        for b in reopened:
+            b.shutdown()
+        rig.close()
+
+
+def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> None:
+    """The loop stalls inside a tick while the MAVLink thread goes on: the pings stop
+    for exactly that long, and every ping comes from the loop's thread."""
+    sd = FakeSystemd(tmp_path)
+    cfg = load(None)
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, period_s=0.02))
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("sd"))
+    notifier = Notifier({"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "200000"})
+    senders: list[str] = []
+    original = notifier.notify
+
+    def recording_notify(message: str) -> bool:
+        if message == "WATCHDOG=1":
+            senders.append(threading.current_thread().name)
+        return original(message)
+
+    notifier.notify = recording_notify  # type: ignore[method-assign]
+    stall = threading.Event()
+    release = threading.Event()
+    stalled_at: list[float] = []
+
+    def on_tick(t_s: float, ps: object, res: object) -> None:
+        if stall.is_set() and not stalled_at:
+            stalled_at.append(time.monotonic())
+            release.wait(10.0)  # the control loop hangs here, inside a tick
+            stalled_at.append(time.monotonic())
+
+    loop = build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9", on_tick=on_tick, notifier=notifier)
+    ground_alive: list[bool] = []
+    runner = threading.Thread(target=loop.run, kwargs={"duration_s": 1e9}, name="control-loop")
+    try:
+        runner.start()
+        sd.wait_for(lambda: len(sd.pings()) >= 6, 10.0)  # the loop runs and feeds it
+        stall.set()
+        time.sleep(1.0)  # the stall itself: wall time is what the watchdog measures
+        ground_alive.append(loop._ground_thread is not None and loop._ground_thread.is_alive())
+        release.set()
+        sd.wait_for(lambda: len(stalled_at) == 2 and len(sd.pings(since=stalled_at[1])) >= 6, 10.0)
+    finally:
+        release.set()
+        loop.stop_requested = True
+        runner.join(timeout=5)
+        loop.shutdown()
+        if loop.ground is not None:
+            loop.ground.link.close()
+        bus.shutdown()
+        sd.close()
+    t0, t1 = stalled_at
+    before = sd.pings(until=t0)
+    during = sd.pings(since=t0 + 0.2, until=t1)  # 0.2 s: a datagram already in flight
+    after = sd.pings(since=t1)
+    assert sd.has("READY=1")
+    assert len(before) >= 5 and len(after) >= 5  # every 50 ms while it runs
+    assert during == []  # nothing while the loop is stuck (pings come every 50 ms otherwise)
+    assert max(b - a for a, b in itertools.pairwise(before)) < 0.2
+    assert set(senders) == {"control-loop"}
+    assert ground_alive == [True]  # the MAVLink thread went on; it does not feed the watchdog

@@ -1,0 +1,325 @@
+"""Operator state across restarts: atomic writes (crash mid-write), both restart policies."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import random
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.bus import unique_virtual_channel
+from hil.config import ConfigError, PersistConfig, load
+from hil.onboard import persist
+from hil.onboard.build import build_loop
+from hil.onboard.persist import Persister, PersistError, Saved, write_atomic
+from hil.onboard.supervisor import Mode
+from plant_sim.board import BoardConfig, BoardCore, BoardNode
+from tests.helpers.procs import HIL
+
+
+class Crash(Exception):
+    pass
+
+
+def test_a_crash_mid_write_leaves_the_old_file(tmp_path: Path) -> None:
+    path = tmp_path / "params.json"
+    old = persist.encode(Saved(mode=2, params={"PITCH_REF_DEG": -17.0}))
+    write_atomic(path, old)
+    big = Saved(mode=3, params={f"P{i}": float(i) for i in range(2000)})  # several chunks
+
+    def crash(written: int) -> None:
+        if written >= 4096:
+            raise Crash
+
+    with pytest.raises(Crash):
+        write_atomic(path, persist.encode(big), _between=crash)
+    assert path.read_bytes() == old
+    assert persist.load(path) == Saved(mode=2, params={"PITCH_REF_DEG": -17.0})
+    assert not list(tmp_path.glob(".*.tmp"))  # the half-written file is gone
+    write_atomic(path, persist.encode(big))
+    assert persist.load(path) == big
+
+
+def test_leftover_temporary_files_from_a_killed_writer_are_ignored(tmp_path: Path) -> None:
+    path = tmp_path / "params.json"
+    write_atomic(path, persist.encode(Saved(mode=1)))
+    (tmp_path / ".params.json.999.tmp").write_bytes(b'{"format": "petrel-hil/para')  # cut off
+    assert persist.load(path) == Saved(mode=1)
+    assert not (tmp_path / ".params.json.999.tmp").exists()
+
+
+WRITER = """
+import sys
+from hil.onboard import persist
+path, n = sys.argv[1], 0
+while True:
+    n += 1
+    state = persist.Saved(mode=n % 4, params={f"P{i}": float(n) for i in range(3000)})
+    persist.write_atomic(path, persist.encode(state))
+    print(n, flush=True)  # one whole write done; the next one starts at once
+"""
+
+
+def test_sigkill_at_random_moments_never_leaves_a_broken_file(tmp_path: Path) -> None:
+    """A real crash: a writer process rewriting the file as fast as it can is killed
+    15 times, each time after a seeded random number of completed writes, so the kill
+    lands somewhere inside the next write; every time, the file is a whole state, the
+    last one reported complete or the one after it."""
+    path = tmp_path / "params.json"
+    rng = random.Random(7)
+    seen: set[float] = set()
+    for _ in range(15):
+        proc = subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
+        )
+        assert proc.stdout is not None
+        target = rng.randint(1, 12)
+        done = 0
+        while done < target:
+            line = proc.stdout.readline()
+            assert line, "the writer stopped by itself"
+            done = int(line)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        proc.stdout.close()
+        saved = persist.load(path)
+        assert saved is not None
+        values = set(saved.params.values())
+        assert len(values) == 1 and len(saved.params) == 3000  # one whole state
+        n = values.pop()
+        assert n in (float(done), float(done + 1))  # old or new, nothing in between
+        assert saved.mode == int(n) % 4
+        seen.add(n)
+    assert len(seen) >= 2  # it did rewrite between kills
+
+
+@pytest.mark.parametrize(
+    ("content", "why"),
+    [
+        (b"{not json", "not valid JSON"),
+        (b'{"format": "other"}', "not a petrel-hil/params file"),
+        (b'{"format": "petrel-hil/params", "version": 9}', "version 9"),
+        (
+            b'{"format": "petrel-hil/params", "version": 1, "mode": 1, "params": {"X": "a"}}',
+            "params.X is not a finite number",
+        ),
+    ],
+)
+def test_an_unusable_file_is_an_error_naming_the_problem(
+    tmp_path: Path, content: bytes, why: str
+) -> None:
+    path = tmp_path / "p.json"
+    path.write_bytes(content)
+    with pytest.raises(PersistError, match=why):
+        persist.load(path)
+
+
+class Vehicle:
+    """One 'boot' of the onboard process against a board on a virtual bus."""
+
+    def __init__(self, state: Path, policy: str) -> None:
+        cfg = load(None)
+        self.cfg = dataclasses.replace(
+            cfg,
+            loop=dataclasses.replace(cfg.loop, clock="lockstep"),
+            persist=PersistConfig(path=str(state), restart_policy=policy),
+        )
+        ch = unique_virtual_channel("persist")
+        self.bb = can.Bus(interface="virtual", channel=ch)
+        self.cb = can.Bus(interface="virtual", channel=ch)
+        self.core = BoardCore(self.cfg.glider, BoardConfig(period_s=self.cfg.loop.period_s))
+        self.node = BoardNode(self.bb, self.core, lockstep_timeout_s=1.0)
+        self.loop = build_loop(self.cfg, self.cb, mav_url="udpout:127.0.0.1:9")
+        self.node.start()
+
+    def run(self, ticks: int) -> None:
+        for _ in range(ticks):
+            got = self.loop.link.receive_sample(timeout_s=2.0)
+            assert got is not None
+            self.loop._tick(got[0], got[1])
+            self.loop.t_s += self.loop.sup.setup.ts_s
+            self.node.poll(timeout_s=2.0)
+
+    def crash(self) -> None:
+        """Stop without any orderly shutdown beyond what is already on disk."""
+        assert self.loop.persister is not None
+        self.loop.persister.flush()
+        if self.loop.ground is not None:
+            self.loop.ground.link.close()
+        self.bb.shutdown()
+        self.cb.shutdown()
+
+
+def _operate(state: Path, policy: str) -> None:
+    v = Vehicle(state, policy)
+    try:
+        v.run(3)
+        assert v.loop.sup.mode == Mode.FAILSAFE
+        assert v.loop.request_mode(int(Mode.RS))[0]
+        assert v.loop.params.set("PITCH_REF_DEG", -12.5)[0]
+        assert v.loop.params.set("RLS_LAMBDA", 0.985)[0]
+        assert not v.loop.params.set("RLS_LAMBDA", 1.5)[0]  # refused: not persisted
+        v.run(3)
+        assert v.loop.sup.mode == Mode.RS
+    finally:
+        v.crash()
+    body = json.loads(state.read_text())
+    assert body["mode"] == int(Mode.RS)
+    assert body["params"]["PITCH_REF_DEG"] == -12.5 and body["params"]["RLS_LAMBDA"] == 0.985
+    assert "SIM_FAULT" not in body["params"]
+
+
+def test_restart_policy_failsafe_keeps_the_parameters_and_starts_in_failsafe(
+    tmp_path: Path,
+) -> None:
+    state = tmp_path / "state" / "params.json"
+    _operate(state, "failsafe")
+    v = Vehicle(state, "failsafe")
+    try:
+        assert v.loop.sup.reference_rad == pytest.approx(-12.5 * 3.141592653589793 / 180)
+        assert v.loop.sup.rls_lambda() == pytest.approx(0.985)
+        v.run(5)
+        assert v.loop.sup.mode == Mode.FAILSAFE
+        assert any("restored" in n for n in v.loop.startup_notes)
+    finally:
+        v.crash()
+    assert json.loads(state.read_text())["mode"] == int(Mode.FAILSAFE)
+
+
+def test_restart_policy_resume_starts_in_the_saved_mode(tmp_path: Path) -> None:
+    state = tmp_path / "params.json"
+    _operate(state, "resume")
+    v = Vehicle(state, "resume")
+    try:
+        assert v.loop.sup.auto_mode == Mode.RS
+        v.run(3)
+        assert v.loop.sup.mode == Mode.RS
+        assert v.loop.sup.rls_lambda() == pytest.approx(0.985)
+    finally:
+        v.crash()
+
+
+def test_an_unusable_saved_file_is_set_aside_and_the_vehicle_starts_in_failsafe(
+    tmp_path: Path,
+) -> None:
+    state = tmp_path / "params.json"
+    state.write_bytes(b"\x00\x01 garbage")
+    v = Vehicle(state, "resume")
+    try:
+        assert v.loop.sup.auto_mode is None
+        v.run(3)
+        assert v.loop.sup.mode == Mode.FAILSAFE
+        assert any("unusable" in n for n in v.loop.startup_notes)
+    finally:
+        v.crash()
+    assert (tmp_path / "params.json.unusable").read_bytes() == b"\x00\x01 garbage"
+    assert persist.load(state) is not None  # a good file again, written by this boot
+
+
+def test_persister_writes_the_latest_state_off_the_callers_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """save() never waits for the disk: while the writer is stuck in its first write,
+    199 more saves return at once, and they cost one more write (the latest), made on
+    the persister's own thread."""
+    path = tmp_path / "p.json"
+    gate = threading.Event()
+    entered = threading.Event()
+    writers: list[str] = []
+    real_write = persist.write_atomic
+
+    def slow_write(target: str | Path, data: bytes, **kw: object) -> None:
+        writers.append(threading.current_thread().name)
+        entered.set()
+        gate.wait(10.0)  # the disk is slow
+        real_write(target, data)
+
+    monkeypatch.setattr(persist, "write_atomic", slow_write)
+    p = Persister(path)
+    p.save(Saved(mode=0, params={"N": 0.0}))
+    assert entered.wait(5.0)  # the writer is now inside the first write
+    for i in range(1, 200):
+        p.save(Saved(mode=i % 4, params={"N": float(i)}))  # none of these may block
+    assert p.writes == 0 and not path.exists()
+    gate.set()
+    assert p.flush()
+    assert persist.load(path) == Saved(mode=199 % 4, params={"N": 199.0})
+    assert p.writes == 2  # the first, then only the latest of the other 199
+    assert writers == ["persist", "persist"]
+    p.close()
+
+
+def test_an_unwritable_persist_folder_stops_start_up_naming_the_field(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    cfg = load(None)
+    cfg = dataclasses.replace(cfg, persist=PersistConfig(path=str(blocker / "params.json")))
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("persist-bad"))
+    try:
+        with pytest.raises(ConfigError, match=r"persist\.path"):
+            build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9")
+    finally:
+        bus.shutdown()
+
+
+def test_a_failed_write_is_reported_and_the_loop_goes_on(tmp_path: Path) -> None:
+    state = tmp_path / "params.json"
+    v = Vehicle(state, "failsafe")
+    try:
+        v.run(2)
+        assert v.loop.persister is not None
+        v.loop.persister.flush()
+        state.unlink()
+        state.mkdir()  # the rename onto it now fails, as on a failing disk (even for root)
+        (state / "x").write_text("")
+        assert v.loop.params.set("PITCH_REF_DEG", -11.0)[0]
+        v.loop.persister.flush()
+        v.run(2)
+        assert v.loop.persister.errors
+        assert sum("state not saved" in e.text for e in v.loop.sup.events) == 1
+        assert v.loop.sup.reference_rad == pytest.approx(-11.0 * 3.141592653589793 / 180)
+        assert not list(tmp_path.glob(".params.json.*.tmp"))  # no debris left behind
+    finally:
+        v.crash()
+
+
+def test_sigkill_right_after_an_operators_param_set_keeps_the_change(tmp_path: Path) -> None:
+    """The real process: PARAM_SET over MAVLink, answered, then SIGKILL at once; the
+    next start has the value (an answered PARAM_SET is on disk before the answer)."""
+    from hil.ground.gcs import GroundStation
+
+    state = tmp_path / "params.json"
+    cfg = tmp_path / "run.toml"
+    gcs = GroundStation.open("udpin:127.0.0.1:0")
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "persist-kill"\n'
+        '[loop]\nperiod_s = 0.1\nclock = "realtime"\n'
+        f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
+        f'[persist]\npath = "{state}"\nrestart_policy = "resume"\n'
+    )
+    cmd = [*HIL, "run", "--config", str(cfg)]
+    try:
+        for boot, value in enumerate((-12.5, -9.0)):
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            try:
+                gcs.heartbeat = None
+                before = gcs.param_get("PITCH_REF_DEG", timeout_s=60.0)
+                assert before == (-17.0 if boot == 0 else -12.5)  # restored on the second boot
+                ok, got, why = gcs.param_set("PITCH_REF_DEG", value, timeout_s=10.0)
+                assert ok and got == value, why
+            finally:
+                proc.send_signal(signal.SIGKILL)  # no chance to flush anything
+                proc.wait(timeout=10)
+                assert proc.stdout is not None
+                proc.stdout.close()
+            assert persist.load(state) is not None
+            assert persist.load(state).params["PITCH_REF_DEG"] == value  # type: ignore[union-attr]
+    finally:
+        gcs.close()
