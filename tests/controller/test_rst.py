@@ -167,7 +167,7 @@ def test_the_bank_fades_in_from_zero_and_out_to_nothing() -> None:
     # the first sample with the bank: its weights are zero, so the command is unchanged
     rst.observe(y)
     u_without = rst.command(THETA0)
-    rst.set_broadband(0.5, coef, a._qfixed)
+    rst.set_broadband(0.5, coef, a.central.qfixed)
     assert rst.command(THETA0) == pytest.approx(u_without, abs=1e-15)
     rst.commit(rst.saturate(u_without))
     for _ in range(10):

@@ -41,7 +41,7 @@ def test_the_shaping_for_a_sea_cuts_its_variance_and_keeps_the_margins(
     a = central_loop(ts_s)
     sea = WaveSpectrum(peak_period_s=peak_s, hs_deg=2.0)
     w_d, phi = 2 * math.pi * sea._f * ts_s, sea._a**2 / 2
-    d = shape_for_spectrum(*_curves(a), ts_s, w_d, phi, 0.0, fixed=a._qfixed)
+    d = shape_for_spectrum(*_curves(a), ts_s, w_d, phi, 0.0, fixed=a.central.qfixed)
     assert d.status == "optimal"
     assert d.j_before == pytest.approx(float(np.sum(phi * np.abs(a.syp(w_d)[1]) ** 2)))
     assert d.j_after < 0.5 * d.j_before  # the sea's RMS down by 30 % or more
@@ -68,7 +68,7 @@ def test_the_broadband_design_against_python_control() -> None:
     a = central_loop(1.0)
     sea = WaveSpectrum(peak_period_s=20.0, hs_deg=2.0)
     d = shape_for_spectrum(
-        *_curves(a), 1.0, 2 * math.pi * sea._f, sea._a**2 / 2, 0.0, fixed=a._qfixed
+        *_curves(a), 1.0, 2 * math.pi * sea._f, sea._a**2 / 2, 0.0, fixed=a.central.qfixed
     )
     a.rst.set_broadband(d.pole, d.coef, d.fixed)
     r, s, _ = a.current_rs()
@@ -78,7 +78,7 @@ def test_the_broadband_design_against_python_control() -> None:
 
 def test_no_disturbance_no_design() -> None:
     a = central_loop(1.0)
-    d = shape_for_spectrum(*_curves(a), 1.0, np.zeros(0), np.zeros(0), 1e-6, fixed=a._qfixed)
+    d = shape_for_spectrum(*_curves(a), 1.0, np.zeros(0), np.zeros(0), 1e-6, fixed=a.central.qfixed)
     assert not d.coef and "no disturbance" in d.status
     for bad in ({"ms": 2.0}, {"tau_samples": 0.5}, {"order": 0}, {"min_gain": 1.0}):
         with pytest.raises(ValueError):
@@ -97,17 +97,17 @@ def test_the_seas_room_for_controller_gain_is_against_the_pole_placement_design(
     w_d, phi = 2 * math.pi * sea._f * 0.1, sea._a**2 / 2
     spec = BroadbandSpec(sup_factor=factor)
     d = shape_for_spectrum(
-        *_curves(a), 0.1, w_d, phi, 0.0, fixed=a._qfixed, spec=spec, sup_ref=a._sup0
+        *_curves(a), 0.1, w_d, phi, 0.0, fixed=a.central.qfixed, spec=spec, sup_ref=a.central.sup0
     )
     assert d.status == "optimal" and d.j_after < d.j_before
     _, _, h1, h2 = _curves(a)
     w = log_grid(8 * spec.grid)
     w = w[w > 2 * math.pi * spec.sup_from_hz * 0.1]
     sup = np.abs(h1(w) + h2(w) * d.at(w))
-    assert np.max(sup / np.abs(a._sup0(w))) <= factor * 1.011
+    assert np.max(sup / np.abs(a.central.sup0(w))) <= factor * 1.011
     if factor == 3.0:  # a tight room binds: the design uses it and rejects less
         loose = shape_for_spectrum(
-            *_curves(a), 0.1, w_d, phi, 0.0, fixed=a._qfixed, sup_ref=a._sup0
+            *_curves(a), 0.1, w_d, phi, 0.0, fixed=a.central.qfixed, sup_ref=a.central.sup0
         )
-        assert np.max(sup / np.abs(a._sup0(w))) > 0.9 * factor
+        assert np.max(sup / np.abs(a.central.sup0(w))) > 0.9 * factor
         assert loose.j_after < d.j_after

@@ -4,6 +4,7 @@ controller tests share."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import scipy.signal
@@ -105,3 +106,15 @@ def loop_noise_gain(a: AdaptiveRS, n: int = 30000) -> float:
     assert not y[:k0].any()  # at rest until the impulse
     assert abs(y[-1000:]).max() < 1e-9 * abs(y).max()
     return math.sqrt(float(np.sum(y * y)))
+
+
+def robust_scheme(ts_s: float = 1.0) -> Any:
+    setup = LoopSetup(GliderParams(), ts_s, THETA0)
+    plant = setup.plant()
+    from controller.adaptive import make_adaptive
+
+    a = make_adaptive(
+        plant, setup.p0(plant), u_min=-0.1, u_max=0.1, hr=setup.hr, method="robust",
+        intersample=setup.intersample(),
+    )  # fmt: skip
+    return a

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from controller.shaping import log_grid, small_gain_delay
-from hil.controllers import make_rs
-from tests.helpers.control import impulse_noise_gain, loop_noise_gain, robust
+from controller.tones import Tone
+from hil.controllers import LoopSetup, make_rs
+from plant_sim.glider import GliderParams
+from tests.helpers.control import THETA0, impulse_noise_gain, loop_noise_gain, robust, robust_scheme
 
 
 @pytest.mark.parametrize("ts_s", [0.1, 0.2, 0.5, 1.0])
@@ -51,7 +53,7 @@ def test_a_noise_bound_no_band_admits_is_dropped_and_said() -> None:
     from controller.shaping import ShapingSpec
 
     a = make_rs(robust(0.5), freq_hz=None, adaptive=False).ctrl
-    from controller.adaptive import _shaped
+    from controller.adaptive import shaped_design as _shaped
 
     sh = _shaped(a.plant, a.r0, a.s0, a.p0, a.hr, ShapingSpec(noise_vs_pid=0.2))
     assert sh.coef and "noise bound" in sh.status and "infeasible" in sh.status
@@ -59,3 +61,38 @@ def test_a_noise_bound_no_band_admits_is_dropped_and_said() -> None:
     assert strict.coef and "noise" not in strict.status
     with pytest.raises(ValueError, match="noise_vs_pid"):
         ShapingSpec(noise_vs_pid=math.nan)
+
+
+def test_a_re_linearisation_is_a_new_snapshot_and_the_old_one_is_untouched() -> None:
+    a = robust_scheme()
+    old = a.central
+    g1 = old.check.g1.copy()
+    dense = old.dense_grid()[2].copy()
+    setup = LoopSetup(GliderParams(), 1.0, THETA0)
+    plant = setup.plant(math.radians(-30.0))
+    a.set_plant(plant, setup.p0(plant), setup.intersample(math.radians(-30.0)))
+    assert a.central is not old and a.central.plant is plant
+    np.testing.assert_array_equal(old.check.g1, g1)  # nothing computed for it changed
+    np.testing.assert_array_equal(old.dense_grid()[2], dense)
+    assert not np.allclose(a.central.dense_grid()[2], dense)  # the new model's own curves
+
+
+def test_the_snapshot_refuses_to_be_changed() -> None:
+    c = robust_scheme().central
+    with pytest.raises(AttributeError):
+        c.p0 = np.ones(3)  # type: ignore[misc]
+
+
+def test_the_check_grids_syp_is_the_running_loops() -> None:
+    """Independent of the grid's closed form: the loop's Syp from the running law's Q
+    (AdaptiveBase.syp) equals g1 - g2f Q on the check grid once a notch is in."""
+    a = robust_scheme()
+    a.install_tones((Tone(2 * math.pi * 0.05, math.radians(1.0), 0.0),))
+    a.changes.apply_all()
+    w = a.central.check.w
+    _, syp = a.syp(w)
+    ws, rho, c = a.rst.resonators  # type: ignore[misc]
+    from controller.design import resonator_basis
+
+    q = resonator_basis(list(ws), rho, np.exp(-1j * w)) @ np.asarray(c)
+    np.testing.assert_allclose(a.central.check.g1 - a.central.check.g2fix * q, syp, atol=1e-9)

@@ -5,9 +5,15 @@ from __future__ import annotations
 
 import math
 
+from controller.adaptive import (
+    SetBroadband,
+    SetQ,
+)
+from controller.adaptive.changes import Staged
 from controller.design import tone_w
+from controller.tones import Tone
 from hil.controllers import make_rs
-from tests.helpers.control import THETA0, robust
+from tests.helpers.control import THETA0, robust, robust_scheme
 
 
 def test_the_command_waits_only_for_the_rst_law_and_decisions_land_a_sample_later() -> None:
@@ -54,11 +60,36 @@ def test_a_staged_fall_back_survives_a_model_switch() -> None:
     a = make_rs(setup, freq_hz=None, adaptive=True).ctrl
     assert a.install_tones((Tone(tone_w(0.05, 0.1), math.radians(0.5), 100.0),))
     assert a.rst.resonators is not None
-    a._staging = True  # as inside learn()
+    a.changes.staging = True  # as inside learn()
     a.fall_back()
-    a._staging = False
+    a.changes.staging = False
     assert a.rst.resonators is not None  # staged
     new = setup.plant(math.radians(-10.0))
     a.set_plant(new, setup.p0(new))
     assert a.rst.resonators is None and a.status.fallback
-    assert not a._staged
+    assert not a.changes.pending
+
+
+def test_staged_changes_land_in_order_at_the_next_sample_only() -> None:
+    a = robust_scheme()
+    st = Staged(a.rst)
+    st.staging = True
+    st.do(SetQ((0.0, 0.1)))
+    st.do(SetQ((0.0, 0.2)))
+    st.do(SetBroadband(0.0, (), ()))
+    assert a.rst.q[0] != (0.0, 0.2) and len(st.pending) == 3
+    st.apply_all()
+    assert a.rst.q[0] == (0.0, 0.2) and st.pending == ()
+    st.staging = False
+    st.do(SetQ((0.0,)))  # not staging: at once
+    assert a.rst.q[0] == (0.0,)
+
+
+def test_a_scheme_learning_stages_and_the_next_act_applies() -> None:
+    a = robust_scheme()
+    a.changes.staging = True
+    a.install_tones((Tone(2 * math.pi * 0.05, math.radians(1.0), 0.0),))
+    a.changes.staging = False
+    assert a.rst.resonators is None and a.changes.pending  # decided, not in force
+    a.act(THETA0, THETA0)
+    assert a.rst.resonators is not None and not a.changes.pending

@@ -9,10 +9,15 @@ import math
 import numpy as np
 import pytest
 
-from controller.design import delay_margin_s
+from controller.adaptive import (
+    SetResonators,
+    rho_of,
+)
+from controller.adaptive.checks import exact_check, robust_check
+from controller.design import delay_margin_s, resonator_q
 from controller.shaping import small_gain_delay
 from hil.controllers import make_rs
-from tests.helpers.control import robust, stability_margins
+from tests.helpers.control import robust, robust_scheme, stability_margins
 
 
 @pytest.mark.parametrize("ts_s", [0.5, 1.0])
@@ -51,11 +56,49 @@ def test_a_notch_the_small_gain_bound_refuses_is_judged_by_its_delay_margin() ->
 
 
 def test_the_exact_check_grid_is_for_the_central_design_in_force() -> None:
-    """The dense grid is tagged with the central design's generation: one the worker built
-    for the model before a re-linearisation is not used after it."""
-    a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
-    w, _, g1, _ = a._dense_grid()
-    stale = (w, np.exp(-1j * w), np.zeros_like(g1), np.zeros_like(g1))
-    a._dense = (a._epoch - 1, stale)
-    _, _, now, _ = a._dense_grid()
-    assert np.allclose(now, g1) and a._dense[0] == a._epoch
+    """The dense grid belongs to the central loop's snapshot: after a re-linearisation
+    the new snapshot has its own, and the old one (which a background job may still
+    hold) is untouched."""
+    setup = robust(1.0)
+    a = make_rs(setup, freq_hz=None, adaptive=True).ctrl
+    old = a.central
+    dense = old.dense_grid()[2].copy()
+    plant = setup.plant(math.radians(-30.0))
+    a.set_plant(plant, setup.p0(plant), setup.intersample(math.radians(-30.0)))
+    assert a.central is not old and a.central.plant is plant
+    np.testing.assert_array_equal(old.dense_grid()[2], dense)
+    assert not np.allclose(a.central.dense_grid()[2], dense)
+
+
+def test_a_check_changes_nothing_and_says_why_with_its_numbers() -> None:
+    a = robust_scheme()
+    c, g = a.central, a.guards
+    w = 2 * math.pi * 0.05
+    rho = rho_of(0.06, 1.0)
+    coef = resonator_q(c.b, c.plant.d, [c.tone_target(w)], [w], hr=c.hr, rho=rho)
+    before = (c.check.g1.copy(), a.status.refusals, a.rst.resonators)
+    v1 = robust_check(c, g, [w], rho, coef)
+    v2 = robust_check(c, g, [w], rho, coef)
+    assert v1 == v2 and v1.ok and v1.why == "" and v1.max_syp <= g.max_syp
+    np.testing.assert_array_equal(c.check.g1, before[0])
+    assert (a.status.refusals, a.rst.resonators) == before[1:]
+    # a coefficient set blown up by 50: refused, with the peak it found
+    bad = robust_check(c, g, [w], rho, tuple(50 * v for v in coef))
+    assert not bad.ok and bad.forget and bad.max_syp > g.max_syp and "max |Syp|" in bad.why
+
+
+def test_the_exact_check_agrees_with_the_expanded_loops_margins() -> None:
+    """The exact check (factored Syp on its dense grid) against the delay and modulus
+    margins of the expanded R and S (controller.design, another computation)."""
+    from controller.design import delay_margin_s, modulus_margin
+
+    a = robust_scheme()
+    c, g = a.central, a.guards
+    w = 2 * math.pi * 0.2
+    rho = rho_of(0.02, 1.0)
+    coef = resonator_q(c.b, c.plant.d, [c.tone_target(w)], [w], hr=c.hr, rho=rho)
+    v = exact_check(c, g, [w], rho, coef)
+    a.changes.do(SetResonators((w,), rho, coef, c.qfixed))
+    r, s, p = a.current_rs()
+    assert v.delay == pytest.approx(delay_margin_s(c.plant, r, s) / c.plant.ts_s, rel=0.02)
+    assert 1.0 / v.max_syp == pytest.approx(modulus_margin(c.plant, r, s, p), rel=0.02)

@@ -38,8 +38,8 @@ def test_a_detuned_notch_takes_a_tone_no_notch_on_it_can() -> None:
     assert ws != (w,)
     from controller.design import resonator_q
 
-    c = resonator_q(a._b, a.plant.d, [a.tone_target(w)], [w], hr=a.hr, rho=rho)
-    a.rst.set_resonators((w,), rho, c, a._qfixed)
+    c = resonator_q(a.central.b, a.plant.d, [a.tone_target(w)], [w], hr=a.hr, rho=rho)
+    a.rst.set_resonators((w,), rho, c, a.central.qfixed)
     _, dm_s = a.margins()
     assert dm_s < a.guards.min_delay_samples * 1.0
     # a tracked tone's small move: the last solution, re-interpolated, no new search

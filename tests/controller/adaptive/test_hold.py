@@ -7,8 +7,12 @@ import math
 
 import pytest
 
-from controller.adaptive import AdaptiveGuards
+from controller.adaptive import (
+    AdaptiveGuards,
+)
+from controller.adaptive.hold import StepHold
 from controller.design import tone_w
+from controller.tones import Tone
 from hil.controllers import make_rs
 from tests.helpers.control import robust
 
@@ -32,27 +36,27 @@ def test_after_a_reference_step_no_tone_is_added_for_a_while() -> None:
     plant = setup.plant(math.radians(17.0))
     a.set_plant(plant, setup.p0(plant), setup.intersample(math.radians(17.0)))
     a.estimator.tones = lambda: (moved, ringing)  # type: ignore[method-assign]
-    a._robust_step()
+    a.follow()
     assert a.status.installed_tones == pytest.approx((moved.w_rad,))  # followed, not added
     # the ringing decays (31 s): never steady while the hold lasts; a steady new tone is
     # taken once it has been shown for hold_steady_s
-    start = a._clock
+    start = a.clock
     steady = Tone(tone_w(0.2, 1.0), math.radians(0.3), 50.0)
 
     def shown():  # type: ignore[no-untyped-def]
-        decay = math.exp(-(a._clock - start) / 31.0)
+        decay = math.exp(-(a.clock - start) / 31.0)
         return (moved, known, Tone(ringing.w_rad, ringing.amplitude * decay, 50.0), steady)
 
     a.estimator.tones = shown  # type: ignore[method-assign]
-    a._robust_step()
+    a.follow()
     assert a.status.installed_tones == pytest.approx(tuple(sorted((moved.w_rad, known.w_rad))))
     for _ in range(round(a.guards.hold_steady_s / 1.0) + 5):
-        a._clock += 1
-        a._robust_step()
+        a.clock += 1
+        a.follow()
     want = tuple(sorted((moved.w_rad, known.w_rad, steady.w_rad)))
     assert a.status.installed_tones == pytest.approx(want)  # the ringing is not in
-    a._clock = a._hold_until  # the hold is over: what the tracker shows is designed for
-    a._robust_step()
+    a.clock = a.hold.until  # the hold is over: what the tracker shows is designed for
+    a.follow()
     assert any(abs(w - ringing.w_rad) < 1e-9 for w in a.status.installed_tones)
     with pytest.raises(ValueError, match="tone_hold_s"):
         AdaptiveGuards(tone_hold_s=-1.0)
@@ -78,3 +82,15 @@ def test_a_wrong_hulls_ringing_after_the_step_is_not_chased() -> None:
     ad = sweep.run_one(spec, "adaptive")
     assert ad["stable"] and ad["es_deg"] < 0.03
     assert "taken out" not in ad["last_refusal"]  # no notch went in that did harm
+
+
+def test_the_hold_admits_known_tones_and_new_ones_only_once_steady() -> None:
+    h = StepHold()
+    h.start(until=100, known=(0.3,))
+    known, new = Tone(0.31, 1e-3, 0.0), Tone(1.0, 1e-3, 0.0)
+    assert h.admit((known, new), (), clock=0, need=20) == (known,)
+    assert h.admit((known, new), (), clock=19, need=20) == (known,)
+    assert h.admit((known, new), (), clock=20, need=20) == (known, new)  # steady 20 samples
+    decayed = Tone(1.0, 0.5e-3, 0.0)  # a ringing decays: below 0.8 of its first amplitude
+    assert h.admit((decayed,), (), clock=40, need=20) == ()
+    assert h.active(99) and not h.active(100)

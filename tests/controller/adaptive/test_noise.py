@@ -8,6 +8,7 @@ import math
 import pytest
 
 from controller.adaptive import AdaptiveRS
+from controller.adaptive.noise import noise_gain_sq
 from controller.design import tone_w
 from hil.controllers import make_rs
 from tests.helpers.control import loop_noise_gain, robust
@@ -15,7 +16,7 @@ from tests.helpers.control import loop_noise_gain, robust
 
 def _with_noise(ts_s: float, noise_deg: float) -> AdaptiveRS:
     a = make_rs(robust(ts_s), freq_hz=None, adaptive=True).ctrl
-    a._noise_var, a._noise_at = math.radians(noise_deg) ** 2, a._clock  # as measured now
+    a.noise.put(math.radians(noise_deg) ** 2, a.clock)  # as measured now
     return a
 
 
@@ -49,8 +50,8 @@ def test_the_noise_the_bar_predicts_is_the_loops() -> None:
     a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
     assert a.install_tones((Tone(tone_w(0.3, 1.0), math.radians(1.0), 20.0),))
     poles, rho, c = a.rst.resonators
-    fixed = a.rst.resonator_fixed or a._qfixed
-    n2, n2c = a._noise_gain_sq(a.status.installed_tones, rho, c, tuple(poles), fixed)
+    fixed = a.rst.resonator_fixed or a.central.qfixed
+    n2, n2c = noise_gain_sq(a.central, a.status.installed_tones, rho, c, tuple(poles), fixed)
     assert math.sqrt(n2) == pytest.approx(loop_noise_gain(a), rel=0.01)
     central = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
     assert math.sqrt(n2c) == pytest.approx(loop_noise_gain(central), rel=0.01)
@@ -76,8 +77,8 @@ def test_a_reference_step_keeps_the_measured_sensor_noise() -> None:
     sensor's, not the trim's: the last measurement stands until the monitor has a new one."""
     setup = robust(1.0)
     a = _with_noise(1.0, 0.05)
-    a._noise_at = a._clock - 10**6  # old: measured again if the monitor can
+    a.noise.put(math.radians(0.05) ** 2, a.clock - 10**6)  # old: measured again if it can
     plant = setup.plant(math.radians(17.0))
     a.set_plant(plant, setup.p0(plant), setup.intersample(math.radians(17.0)))
     assert not a.spectrum.ready
-    assert a._sensor_noise_var() == pytest.approx(math.radians(0.05) ** 2)
+    assert a.bar_noise() == pytest.approx(math.radians(0.05) ** 2)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from controller.adaptive import AdaptiveGuards
+from controller.adaptive.checks import EXACT_DM_FACTOR
 from controller.design import delay_margin_s, tone_w
 from hil.controllers import make_rs
 from tests.helpers.control import robust, stability_margins
@@ -86,9 +87,9 @@ def test_a_tone_no_full_notch_can_take_gets_the_deepest_partial_one() -> None:
     assert res is not None
     ws, rho, c = res
     full = tuple(v / kappa for v in c)
-    a.rst.set_resonators(ws, rho, full, a._qfixed)
+    a.rst.set_resonators(ws, rho, full, a.central.qfixed)
     mm, dm_s = a.margins()
-    assert 1.0 / mm > a.guards.max_syp or dm_s < a.EXACT_DM_FACTOR * a.guards.min_delay_samples
+    assert 1.0 / mm > a.guards.max_syp or dm_s < EXACT_DM_FACTOR * a.guards.min_delay_samples
 
 
 def test_the_partial_notch_beats_the_refusal_in_closed_loop(monkeypatch) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from controller.adaptive import AdaptiveGuards, AdaptiveRS
+from controller.adaptive import AdaptiveGuards, AdaptiveRS, make_adaptive
 from controller.design import PoleSpec, central_poles, output_sensitivity
 from controller.poly import delay, mul
 from tests.helpers.control import setup_at
@@ -31,7 +31,7 @@ def _run_adaptive(ctrl: AdaptiveRS, p: np.ndarray) -> np.ndarray:
 
 def test_adaptive_rs_rejects_an_unknown_tone() -> None:
     plant = setup_at(1.0).plant()
-    ctrl = AdaptiveRS(plant, central_poles(plant, PoleSpec()), u_min=-1, u_max=1)
+    ctrl = make_adaptive(plant, central_poles(plant, PoleSpec()), u_min=-1, u_max=1)
     f = 0.037
     k = np.arange(1500)
     p = math.radians(1.0) * np.cos(2 * math.pi * f * k)
@@ -39,7 +39,7 @@ def test_adaptive_rs_rejects_an_unknown_tone() -> None:
     assert ctrl.status.installed_w_rad == pytest.approx(2 * math.pi * f, rel=1e-3)
     assert np.max(np.abs(y[-200:])) < 1e-3 * np.max(np.abs(p))
     # a non-adaptive (central) loop leaves most of it
-    central = AdaptiveRS(plant, central_poles(plant, PoleSpec()), u_min=-1, u_max=1)
+    central = make_adaptive(plant, central_poles(plant, PoleSpec()), u_min=-1, u_max=1)
     central.adapt = False
     y0 = _run_adaptive(central, p)
     assert np.max(np.abs(y0[-200:])) > 100 * np.max(np.abs(y[-200:]))
@@ -47,7 +47,7 @@ def test_adaptive_rs_rejects_an_unknown_tone() -> None:
 
 def test_redesign_that_would_be_fragile_is_refused_and_the_loop_falls_back() -> None:
     plant = setup_at(1.0).plant()
-    ctrl = AdaptiveRS(
+    ctrl = make_adaptive(
         plant,
         central_poles(plant, PoleSpec()),
         u_min=-1,
@@ -66,7 +66,7 @@ def test_redesign_that_would_be_fragile_is_refused_and_the_loop_falls_back() -> 
 
 def test_tone_outside_the_band_is_not_installed() -> None:
     plant = setup_at(1.0).plant()
-    ctrl = AdaptiveRS(
+    ctrl = make_adaptive(
         plant,
         central_poles(plant, PoleSpec()),
         u_min=-1,
@@ -80,7 +80,7 @@ def test_tone_outside_the_band_is_not_installed() -> None:
 def test_rescheduled_model_keeps_the_identity_and_the_tone() -> None:
     s1, s2 = setup_at(1.0), setup_at(1.0)
     plant = s1.plant()
-    ctrl = AdaptiveRS(plant, s1.p0(plant), u_min=-1, u_max=1, fixed_w_rad=0.3)
+    ctrl = make_adaptive(plant, s1.p0(plant), u_min=-1, u_max=1, fixed_w_rad=0.3)
     new = s2.plant(math.radians(17.0))
     ctrl.set_plant(new, s2.p0(new))
     r, s, p = ctrl.current_rs()

@@ -320,7 +320,7 @@ def test_the_setpoint_goes_out_before_the_controller_learns() -> None:
     rig = Rig(period_s=1.0)
     rig.core.disturbance = lambda t: math.radians(1.0) * math.cos(2 * math.pi * 0.05 * t)
     order: list[str] = []
-    sched = rig.loop.sup._controllers[Mode.ADAPTIVE_RS]
+    sched = rig.loop.sup.controller(Mode.ADAPTIVE_RS)
     send, learn = rig.loop.link.send_setpoint, sched.learn
 
     def sending(*a: object, **kw: object) -> bool:
@@ -357,7 +357,7 @@ def test_onboard_the_sea_shaping_is_solved_off_the_loop_and_lands() -> None:
     rig.core.disturbance = lambda t: float(sea.at(np.array([t]))[0])
     try:
         rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
-        ctrl = rig.loop.sup._controllers[Mode.ADAPTIVE_RS].ctrl  # type: ignore[union-attr]
+        ctrl = rig.loop.sup.controller(Mode.ADAPTIVE_RS).ctrl  # type: ignore[union-attr]
         # lockstep outruns the solve (a few hundred ticks a second of wall time against
         # 0.2-0.5 s of solve): the design lands some ticks after its decision, at most
         # one decision period (120 ticks) later when the machine is idle

@@ -147,7 +147,7 @@ def test_new_poles_redesign_the_rs_modes_bumplessly_or_are_refused() -> None:
     def central() -> list[float]:  # poles_z() also holds the poles of a tone's notch
         from controller.poly import roots
 
-        ctrl = rig.sup._controllers[Mode.ADAPTIVE_RS]
+        ctrl = rig.sup.controller(Mode.ADAPTIVE_RS)
         return [abs(complex(z)) for z in roots(ctrl.ctrl.p0)]  # type: ignore[union-attr]
 
     before = central()
@@ -174,7 +174,7 @@ def test_a_controller_that_fails_while_learning_puts_the_vehicle_in_failsafe() -
     assert ok, why
     rig.run(3)
     assert rig.sup.mode == Mode.ADAPTIVE_RS
-    ctrl = rig.sup._controllers[Mode.ADAPTIVE_RS]
+    ctrl = rig.sup.controller(Mode.ADAPTIVE_RS)
 
     def failing() -> None:
         raise DesignError("singular")
