@@ -373,6 +373,23 @@ def test_the_shipped_scenario_files_parse(name: str) -> None:
         assert len({s.seed for s in specs}) == 12
 
 
+def test_the_counts_the_docs_give_are_the_parsers() -> None:
+    """docs/robustness.md's scenarios and scenario-runs, and README's count of what CI's
+    sweep runs (the file less the hull and Monte Carlo groups), are what the parser makes
+    of configs/sweeps/robustness.toml (they once said 290 where it held 302)."""
+    from hil.commands.sweep import select_groups
+
+    specs = sweep.load(ROOT / "configs" / "sweeps" / "robustness.toml")
+    runs = sum(len(s.runs()) for s in specs)
+    ci = select_groups(specs, only=None, skip=["hull", "monte carlo"])
+
+    def text(name: str) -> str:
+        return " ".join((ROOT / name).read_text().split())
+
+    assert f"({len(specs)} scenarios, {runs} scenario-runs)" in text("docs/robustness.md")
+    assert f'"monte carlo"`: {len(ci)} of {len(specs)} scenarios' in text("README.md")
+
+
 def test_groups_can_be_run_or_left_out_and_a_wrong_name_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
