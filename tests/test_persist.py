@@ -56,48 +56,68 @@ def test_leftover_temporary_files_from_a_killed_writer_are_ignored(tmp_path: Pat
 
 
 WRITER = """
-import sys
+import os, sys
 from hil.onboard import persist
-path, n = sys.argv[1], 0
+path, n = sys.argv[1], int(sys.argv[2])
 while True:
     n += 1
     state = persist.Saved(mode=n % 4, params={f"P{i}": float(n) for i in range(3000)})
+    os.write(1, f"start {n}\\n".encode())  # one write(2) under PIPE_BUF: in the pipe whole
     persist.write_atomic(path, persist.encode(state))
-    print(n, flush=True)  # one whole write done; the next one starts at once
+    os.write(1, f"done {n}\\n".encode())
 """
 
 
+def _reports(text: str) -> list[tuple[str, int]]:
+    return [(kind, int(n)) for kind, n in (line.split() for line in text.splitlines())]
+
+
 def test_sigkill_at_random_moments_never_leaves_a_broken_file(tmp_path: Path) -> None:
-    """A real crash: a writer process rewriting the file as fast as it can is killed
-    15 times, each time after a seeded random number of completed writes, so the kill
-    lands somewhere inside the next write; every time, the file is a whole state, the
-    last one reported complete or the one after it."""
+    """A real crash: a writer process rewriting the file as fast as it can, reporting
+    each write before it starts and after it is done, is killed 15 times, each time once
+    a seeded random number of writes is reported done. Every time, the file is one whole
+    state, and one this writer started: its last finished write, or the next one if it
+    had started it. The writer runs ahead of the reports the test has read (they wait in
+    the pipe), so the whole pipe is read after the kill: it holds every report the
+    writer made, and each write is reported started before it begins."""
     path = tmp_path / "params.json"
     rng = random.Random(7)
-    seen: set[float] = set()
-    for _ in range(15):
+    for round_ in range(15):
+        # each round's writes numbered apart from the last's: the file shows this writer's
+        first = round_ * 1_000_000
         proc = subprocess.Popen(
-            [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
+            [sys.executable, "-c", WRITER, str(path), str(first)],
+            stdout=subprocess.PIPE,
+            text=True,
         )
         assert proc.stdout is not None
-        target = rng.randint(1, 12)
-        done = 0
-        while done < target:
-            line = proc.stdout.readline()
-            assert line, "the writer stopped by itself"
-            done = int(line)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-        proc.stdout.close()
+        target = ("done", first + rng.randint(1, 12))
+        reports: list[tuple[str, int]] = []
+        try:
+            while target not in reports:
+                line = proc.stdout.readline()
+                assert line, "the writer stopped by itself"
+                reports += _reports(line)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=30)
+            reports += _reports(proc.stdout.read())  # all it said before it died
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=30)
+            proc.stdout.close()
+        assert reports == [
+            ("start" if i % 2 == 0 else "done", first + 1 + i // 2) for i in range(len(reports))
+        ]  # start k, done k, start k + 1, ...: each write reported before and after
+        finished = max(n for kind, n in reports if kind == "done")
+        started = reports[-1][1]  # the last finished write, or the one started after it
         saved = persist.load(path)
         assert saved is not None
         values = set(saved.params.values())
         assert len(values) == 1 and len(saved.params) == 3000  # one whole state
         n = values.pop()
-        assert n in (float(done), float(done + 1))  # old or new, nothing in between
+        assert n in (float(finished), float(started)), (n, finished, started)
         assert saved.mode == int(n) % 4
-        seen.add(n)
-    assert len(seen) >= 2  # it did rewrite between kills
 
 
 @pytest.mark.parametrize(
