@@ -300,7 +300,7 @@ class AdaptiveRS:
         self._dt_future: Any = None  # a detuned-notch search in the worker thread
         self._dt_epoch = 0
         self._epoch = 0  # the central design's generation: a design for an older one is void
-        #: solve the broadband shaping (0.1-0.3 s) in a worker thread, applied when done:
+        #: solve the broadband shaping (0.3-0.65 s of CPU) in a worker thread, applied when done:
         #: the real-time loop's setting; offline (the sweep) it is solved in line
         self.design_in_background = False
         self._bb_future: Any = None
@@ -1635,7 +1635,8 @@ def _shaped(
     spec: ShapingSpec | None,
 ) -> Shaped:
     """The shaping of a central design, computed once per design (a bounded cache: the
-    gain schedule visits few trims, and each solve costs tens of milliseconds)."""
+    gain schedule visits few trims, and each costs 0.3-0.95 s of CPU with the PID the noise
+    bound refers to: docs/design.md, section 1)."""
     key = (
         np.asarray(plant.a).tobytes(),
         np.asarray(plant.b).tobytes(),

@@ -33,10 +33,10 @@ in S and ``Hr`` in R. The constraints, on a frequency grid dense in log w:
 and the objective is the mean ``|Syp|^2`` over the band (on the log grid: it
 weighs the low frequencies, where the loop can reject) plus ``mu`` times the
 mean ``|Typ|^2`` above it (the sensor noise that reaches the pitch). It is a
-second-order cone programme (cvxpy, Clarabel), 50-150 ms; the result is checked
-on a grid eight times finer (the frequencies that fail are added and the
-problem solved again), and a solver failure or an infeasible problem leaves the
-pole-placement design (reported in ``status``, never raised).
+second-order cone programme (cvxpy, Clarabel), 0.15-0.3 s of CPU (docs/design.md,
+section 1); the result is checked on a grid eight times finer (the frequencies that
+fail are added and the problem solved again), and a solver failure or an infeasible
+problem leaves the pole-placement design (reported in ``status``, never raised).
 
 References
 ----------

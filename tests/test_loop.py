@@ -522,7 +522,7 @@ def test_onboard_the_sea_shaping_is_solved_off_the_loop_and_lands() -> None:
         rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
         ctrl = rig.loop.sup._controllers[Mode.ADAPTIVE_RS].ctrl  # type: ignore[union-attr]
         # lockstep outruns the solve (a few hundred ticks a second of wall time against
-        # 0.2-0.5 s of solve): the design lands some ticks after its decision, at most
+        # 0.3-0.65 s of solve): the design lands some ticks after its decision, at most
         # one decision period (120 ticks) later when the machine is idle
         rig.loop.run(ticks=560)
         for _ in range(60):

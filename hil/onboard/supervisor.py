@@ -79,7 +79,7 @@ class Supervisor:
     design_errors: dict[Mode, str] = field(default_factory=dict)
     _learner: ScheduledRS | None = None  # a controller whose learning waits for after_command
     #: the adaptive RS solves its broadband (sea) shaping in a worker thread, applied when
-    #: done (0.1-0.3 s of convex solve must not hold a sample)
+    #: done (0.3-0.65 s of convex solve, docs/design.md 4c, must not hold a sample)
     background_design: bool = True
 
     def __post_init__(self) -> None:
