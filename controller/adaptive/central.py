@@ -299,7 +299,8 @@ def shaped_design(
     spec: ShapingSpec | None,
 ) -> Shaped:
     """The shaping of a central design, computed once per design (a bounded cache: the
-    gain schedule visits few trims, and each solve costs tens of milliseconds)."""
+    gain schedule visits few trims, and each costs 0.3-0.95 s of CPU with the PID the noise
+    bound refers to: docs/design.md, section 1)."""
     key = (
         np.asarray(plant.a).tobytes(),
         np.asarray(plant.b).tobytes(),
