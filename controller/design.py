@@ -326,7 +326,7 @@ def resonator_q(
     The tones are ``at`` (default: the resonators' own angles ``ws``). A *detuned* notch
     has its resonator's poles at another angle than the tone it interpolates: the loop's
     pole pair is then free to move off the tone, which keeps the margins where a pair on
-    the tone cannot (0.3 Hz at Ts = 1 s; see ``AdaptiveRS._install_detuned``). ``hr``
+    the tone cannot (0.3 Hz at Ts = 1 s; see ``controller.adaptive.detune``). ``hr``
     holds any further fixed numerator factor.
 
     The same family of Q as the direct form ``B_Q / A_Q`` (a numerator of degree 2k - 1 over

@@ -101,7 +101,7 @@ class AdaptiveGuards:
     detune_every_s: float = 30.0
     #: a tone model is installed only if it takes out of the output at least this many
     #: times the sensor noise's power it lets in (predicted, on the measured noise;
-    #: ``_noise_pays``); 0: no such bar
+    #: ``controller.adaptive.noise.noise_check``); 0: no such bar
     noise_pay_factor: float = 2.0
 
     def __post_init__(self) -> None:
