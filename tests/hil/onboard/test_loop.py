@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import can
+import pytest
 
 from hil.bus import unique_virtual_channel
 from hil.config import load
@@ -346,8 +347,10 @@ def test_the_setpoint_goes_out_before_the_controller_learns() -> None:
 
 def test_onboard_the_sea_shaping_is_solved_off_the_loop_and_lands() -> None:
     """The onboard loop (lockstep, Ts = 1 s) on a 20 s sea in ADAPTIVE_RS: the broadband
-    design is solved in the worker thread (Supervisor.background_design) and installed by
-    a later learn; no tick is missed and nothing raises."""
+    design is solved on the loop's worker thread and installed at the tick it is due
+    (ControlLoop.BACKGROUND_S after its decision; lockstep waits for it there, so the
+    run does not depend on how fast the machine solves); no tick is missed, nothing
+    raises, and the loop's shutdown stops the worker."""
     import numpy as np
 
     from hil.study.scenarios import WaveSpectrum
@@ -357,21 +360,18 @@ def test_onboard_the_sea_shaping_is_solved_off_the_loop_and_lands() -> None:
     rig.core.disturbance = lambda t: float(sea.at(np.array([t]))[0])
     try:
         rig.loop.sup.auto_mode = Mode.ADAPTIVE_RS
-        ctrl = rig.loop.sup.controller(Mode.ADAPTIVE_RS).ctrl  # type: ignore[union-attr]
-        # lockstep outruns the solve (a few hundred ticks a second of wall time against
-        # 0.3-0.65 s of solve): the design lands some ticks after its decision, at most
-        # one decision period (120 ticks) later when the machine is idle
-        rig.loop.run(ticks=560)
-        for _ in range(60):
-            if ctrl.status.broadband:
-                break
-            rig.loop.run(ticks=25)
+        ctrl = rig.loop.sup.adaptive()
+        assert ctrl is not None
+        assert not ctrl.background.inline and ctrl.background.wait
+        assert ctrl.background.delay_ticks == round(rig.loop.BACKGROUND_S / 1.0)
+        rig.loop.run(ticks=700)  # decisions from 512 s on, every 120 s
         assert rig.loop.sup.mode == Mode.ADAPTIVE_RS
-        assert ctrl.design_in_background
         assert ctrl.status.broadband and ctrl.status.broadband_designs >= 1
         assert rig.loop.stats.tick_errors == 0 and rig.loop.stats.missed_ticks == 0
     finally:
         rig.close()
+    with pytest.raises(RuntimeError):  # the loop stopped its worker: it takes no job
+        rig.loop.executor.submit(int)
 
 
 def test_a_bus_that_refuses_frames_is_counted_and_the_loop_goes_on() -> None:

@@ -188,10 +188,11 @@ def test_a_controller_that_fails_while_learning_puts_the_vehicle_in_failsafe() -
 
 def test_controller_is_the_one_built_for_a_mode_and_none_for_a_mode_without_one() -> None:
     from controller.pid import PID
-    from hil.controllers import ScheduledRS
+    from hil.controllers import PIDMode, ScheduledRS
 
     sup = Rig().sup
-    assert isinstance(sup.controller(Mode.PID), PID)
+    pid = sup.controller(Mode.PID)
+    assert isinstance(pid, PIDMode) and isinstance(pid.pid, PID)
     assert isinstance(sup.controller(Mode.RS), ScheduledRS)
     assert isinstance(sup.controller(Mode.ADAPTIVE_RS), ScheduledRS)
     assert sup.controller(Mode.FAILSAFE) is None  # no controller: the slider parks
