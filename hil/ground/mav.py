@@ -213,6 +213,7 @@ class MavLink:
         self.drops: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
+        self.bytes_sent = 0  # packed bytes of every message sent (signature included)
         self.on_message: Any = None  # called with ("in"|"out", message) off the control path
         self._tlog: BinaryIO | None = None
         self.tlog_path = Path(tlog) if tlog is not None else None
@@ -296,6 +297,7 @@ class MavLink:
                 self.save_timestamp()
         self.tx.send(msg)
         self.sent[msg.get_type()] += 1
+        self.bytes_sent += len(msg.get_msgbuf())
         if self.on_message is not None:
             self.on_message("out", msg)
 

@@ -7,6 +7,12 @@ MAV_CMD_DO_SET_MODE (param2 = custom mode) and go to the supervisor's
 also with a STATUSTEXT saying why. Parameters are range-checked: an
 out-of-range PARAM_SET changes nothing and is answered with the unchanged
 PARAM_VALUE and a STATUSTEXT.
+
+Nothing a stranger sends makes the state grow with the number of strangers: one
+parameter list per link (a request from anyone joins the one in progress), answers
+and STATUSTEXTs through token buckets, at most :attr:`GroundLink.CAN_CLIENTS_MAX`
+CAN-forwarding clients, each with its own filter that lapses when its client falls
+silent. Everything queued to send is bounded (:meth:`GroundLink.queued`).
 """
 
 from __future__ import annotations
@@ -114,9 +120,50 @@ COUNT_CATEGORIES = (
     "unsupported_command",
     "refused_value",  # NaN, inf, out of range, wrong flag
     "handler_error",  # an exception in a handler: counted, reported once, the link goes on
-    "param_list_in_flight",  # a PARAM_REQUEST_LIST while that requester's list is streaming
+    "param_list_in_flight",  # a PARAM_REQUEST_LIST joined the list already streaming
     "can_forward_dropped",  # CAN frames not forwarded: the rate limit or a full queue
+    "param_answer_coalesced",  # a PARAM_VALUE answer folded into the paced stream
+    "statustext_suppressed",  # a STATUSTEXT the rate limit held back (summarised later)
+    "statustext_dropped",  # a queued STATUSTEXT pushed out of the full queue
+    "can_clients_full",  # a CAN forward or filter request from a client beyond the limit
+    "can_filter_expired",  # a CAN client's filter lapsed: the client fell silent
 )
+
+
+class TokenBucket:
+    """``rate_hz`` tokens a second, at most ``burst`` saved; time from the caller."""
+
+    __slots__ = ("_at", "burst", "rate_hz", "tokens")
+
+    def __init__(self, rate_hz: float, burst: float, now: float) -> None:
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self.tokens = burst
+        self._at = now
+
+    def take(self, now: float) -> bool:
+        """One token if there is one (True), else False."""
+        self.tokens = min(self.burst, self.tokens + max(0.0, now - self._at) * self.rate_hz)
+        self._at = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+@dataclass(slots=True)
+class CanClient:
+    """One ground station watching the bus: its filter, its frames, when it was heard."""
+
+    #: arbitration ids forwarded to it (empty: every id)
+    filter: set[int] = field(default_factory=set)
+    #: forwarding lasts until then (clock s); -inf: not forwarding
+    until: float = -math.inf
+    #: when any message from it last arrived (clock s)
+    heard: float = 0.0
+    #: frames waiting for it (bounded)
+    queue: deque[tuple[int, bytes]] = field(default_factory=lambda: deque(maxlen=64))
+
 
 #: A mode as AVAILABLE_MODES describes it: (custom_mode number, name, user-selectable).
 ModeInfo = tuple[int, str, bool]
@@ -152,9 +199,24 @@ class GroundLink:
 
     #: PARAM_VALUEs sent per second while lists are streaming (telemetry goes first).
     PARAM_RATE_HZ = 50.0
+    #: PARAM_VALUE answers (PARAM_SET, PARAM_REQUEST_READ) sent at once: this many a
+    #: second, bursts of :attr:`ANSWER_BURST`; past that an answer is coalesced into the
+    #: paced stream (one PARAM_VALUE per parameter however often it was asked).
+    ANSWER_RATE_HZ = 10.0
+    ANSWER_BURST = 20.0
+    #: STATUSTEXTs sent a second, bursts of :attr:`TEXT_BURST`; past that they are
+    #: counted and summarised in one line when the bucket refills (critical ones pass).
+    TEXT_RATE_HZ = 2.0
+    TEXT_BURST = 10.0
+    #: STATUSTEXTs waiting to be sent (from other threads) at most: the oldest goes.
+    TEXT_QUEUE = 32
     #: CAN_FRAMEs forwarded per second at most, and how long one MAV_CMD_CAN_FORWARD lasts.
     CAN_FORWARD_RATE_HZ = 100.0
     CAN_FORWARD_KEEPALIVE_S = 5.0
+    #: ground stations that may forward or filter CAN at once; a client silent this long
+    #: loses its filter and its place
+    CAN_CLIENTS_MAX = 4
+    CAN_CLIENT_EXPIRE_S = 10.0
 
     def __init__(
         self,
@@ -166,14 +228,14 @@ class GroundLink:
         attitude_rate_hz: float = 10.0,
         modes: Callable[[], list[ModeInfo]] = all_modes,
         can_forward: bool = False,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.link = link
         self.modes = modes
+        self.clock = clock
         self.can_forward_allowed = can_forward
-        self._can_until = -math.inf  # forwarding runs this long after each MAV_CMD_CAN_FORWARD
-        self._can_to: tuple[int, int] = (0, 0)
-        self._can_filter: set[int] = set()
-        self._can_queue: deque[tuple[int, bytes]] = deque(maxlen=256)
+        #: CAN clients by (system, component), at most CAN_CLIENTS_MAX (insertion order)
+        self._can_clients: dict[tuple[int, int], CanClient] = {}
         self._can_credit = 0.0
         self._last_mode_sent: int | None = None
         self._modes_seen: list[ModeInfo] | None = None
@@ -191,18 +253,45 @@ class GroundLink:
         self.counts: Counter[str] = Counter()
         self.handled: Counter[str] = Counter()  # by message type (bounded: one key a type)
         self.errors_reported: set[str] = set()
-        self._texts: deque[tuple[str, str]] = deque(maxlen=64)  # sent first, in order
-        self._lists: dict[tuple[int, int], deque[int]] = {}  # requester -> indexes to send
+        self._texts: deque[tuple[str, str]] = deque(maxlen=self.TEXT_QUEUE)  # sent in order
+        #: the one parameter stream of the link: which indexes are still to be sent, and
+        #: where the stream is (a request joining it resets every index to pending)
+        self._param_pending = bytearray()
+        self._param_cursor = 0
         self._param_credit = 0.0
-        self._last_service = time.monotonic()
-        self.last_rx = time.monotonic()
+        now = clock()
+        self._answers = TokenBucket(self.ANSWER_RATE_HZ, self.ANSWER_BURST, now)
+        self._text_bucket = TokenBucket(self.TEXT_RATE_HZ, self.TEXT_BURST, now)
+        self._texts_held = 0  # suppressed since the last summary
+        self._last_service = now
+        self.last_rx = now
 
     def statustext(self, severity: str, text: str) -> None:
         """Queue a STATUSTEXT (from any thread); :meth:`service` sends it before anything
-        else but the HEARTBEAT. A full queue drops the oldest."""
+        else but the HEARTBEAT. A full queue drops the oldest (counted)."""
+        if len(self._texts) == self._texts.maxlen:
+            self.counts["statustext_dropped"] += 1
         self._texts.append((severity, text))
 
+    def queued(self) -> int:
+        """Messages waiting to be sent: at most TEXT_QUEUE + the parameters +
+        CAN_CLIENTS_MAX * 64 frames, whatever arrives."""
+        frames = sum(len(c.queue) for c in self._can_clients.values())
+        return len(self._texts) + sum(self._param_pending) + frames
+
     def _send_text(self, severity: str, text: str) -> None:
+        """Send a STATUSTEXT now if the rate limit allows (critical ones always)."""
+        now = self.clock()
+        if not self._text_bucket.take(now) and severity != "critical":
+            self.counts["statustext_suppressed"] += 1
+            self._texts_held += 1
+            return
+        if self._texts_held and self._text_bucket.take(now):
+            held, self._texts_held = self._texts_held, 0
+            self._emit_text("notice", f"{held} messages suppressed (rate limit)")
+        self._emit_text(severity, text)
+
+    def _emit_text(self, severity: str, text: str) -> None:
         self.link.send(
             mavlink.MAVLink_statustext_message(
                 SEVERITY.get(severity, mavlink.MAV_SEVERITY_INFO), text[:50].encode(), 0, 0
@@ -240,6 +329,9 @@ class GroundLink:
             self._next_hb = now + 1.0
         while self._texts:
             self._send_text(*self._texts.popleft())
+        if self._texts_held and self._text_bucket.take(self.clock()):
+            held, self._texts_held = self._texts_held, 0
+            self._emit_text("notice", f"{held} messages suppressed (rate limit)")
         self._tlog_health()
         if now >= self._next_att:
             self.link.send(
@@ -323,6 +415,25 @@ class GroundLink:
             self._ack(msg, cmd, mavlink.MAV_RESULT_UNSUPPORTED)
 
     # --- CAN over MAVLink (MAV_CMD_CAN_FORWARD, CAN_FRAME, CAN_FILTER_MODIFY)
+    def _can_client(self, who: tuple[int, int]) -> CanClient | None:
+        """The client ``who`` (made if there is room; a silent one's place is reused)."""
+        client = self._can_clients.get(who)
+        if client is not None:
+            return client
+        self._expire_can_clients(self.clock())
+        if len(self._can_clients) >= self.CAN_CLIENTS_MAX:
+            self.counts["can_clients_full"] += 1
+            return None
+        client = self._can_clients[who] = CanClient(heard=self.clock())
+        return client
+
+    def _expire_can_clients(self, now: float) -> None:
+        for who, c in list(self._can_clients.items()):
+            if now - c.heard > self.CAN_CLIENT_EXPIRE_S:
+                del self._can_clients[who]
+                if c.filter:
+                    self.counts["can_filter_expired"] += 1
+
     def _can_forward(self, msg: Any) -> None:
         cmd, bus = int(msg.command), float(msg.param1)
         if not self.can_forward_allowed:
@@ -333,56 +444,85 @@ class GroundLink:
         if not math.isfinite(bus) or bus not in (0.0, 1.0):
             self._refuse(msg, cmd, mavlink.MAV_RESULT_DENIED, "CAN forward: bus must be 0 or 1")
             return
+        who = (msg.get_srcSystem(), msg.get_srcComponent())
         if bus == 0.0:
-            self._can_until = -math.inf
-            self._can_queue.clear()
-        else:
-            self._can_until = time.monotonic() + self.CAN_FORWARD_KEEPALIVE_S
-            self._can_to = (msg.get_srcSystem(), msg.get_srcComponent())
+            client = self._can_clients.get(who)
+            if client is not None:
+                client.until = -math.inf
+                client.queue.clear()
+            self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
+            return
+        client = self._can_client(who)
+        if client is None:
+            self._refuse(
+                msg, cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "CAN forward: too many clients"
+            )
+            return
+        client.until = self.clock() + self.CAN_FORWARD_KEEPALIVE_S
         self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
 
     def _can_filter_modify(self, msg: Any) -> None:
+        """The sender's own filter (other clients' are untouched)."""
         n = int(msg.num_ids)
         ids = {int(i) for i in list(msg.ids)[: max(0, min(n, 16))]}
         op = int(msg.operation)
-        if op == mavlink.CAN_FILTER_REPLACE:
-            self._can_filter = ids
-        elif op == mavlink.CAN_FILTER_ADD:
-            self._can_filter |= ids
-        elif op == mavlink.CAN_FILTER_REMOVE:
-            self._can_filter -= ids
-        else:
+        if op not in (
+            mavlink.CAN_FILTER_REPLACE,
+            mavlink.CAN_FILTER_ADD,
+            mavlink.CAN_FILTER_REMOVE,
+        ):
             self.counts["refused_value"] += 1
-        if self._can_filter:
-            kept = [f for f in self._can_queue if f[0] in self._can_filter]
-            self._can_queue.clear()
-            self._can_queue.extend(kept)
+            return
+        client = self._can_client((msg.get_srcSystem(), msg.get_srcComponent()))
+        if client is None:
+            return
+        if op == mavlink.CAN_FILTER_REPLACE:
+            client.filter = ids
+        elif op == mavlink.CAN_FILTER_ADD:
+            client.filter = set(list(client.filter | ids)[:16])
+        else:
+            client.filter -= ids
+        if client.filter:
+            kept = [f for f in client.queue if f[0] in client.filter]
+            client.queue.clear()
+            client.queue.extend(kept)
 
     def forward_can(self, arbitration_id: int, data: bytes) -> None:
         """A frame seen on the vehicle's bus (called from the control loop: never blocks).
-        Queued for forwarding while a ground station asked for it and its id passes the
-        filter (an empty filter passes every id)."""
-        if time.monotonic() > self._can_until:
-            return
-        if self._can_filter and arbitration_id not in self._can_filter:
-            return
-        if len(self._can_queue) == self._can_queue.maxlen:
-            self.counts["can_forward_dropped"] += 1
-        self._can_queue.append((arbitration_id, bytes(data[:8])))
+        Queued for each client that asked for forwarding and whose filter passes the id
+        (an empty filter passes every id)."""
+        now = self.clock()
+        for client in list(self._can_clients.values()):
+            if now > client.until:
+                continue
+            if client.filter and arbitration_id not in client.filter:
+                continue
+            if len(client.queue) == client.queue.maxlen:
+                self.counts["can_forward_dropped"] += 1
+            client.queue.append((arbitration_id, bytes(data[:8])))
 
     def _stream_can(self, dt_s: float) -> None:
-        if not self._can_queue:
+        """Forwarded frames at CAN_FORWARD_RATE_HZ in all, round robin over the clients,
+        each CAN_FRAME addressed to its client (target system and component)."""
+        clients = [(w, c) for w, c in list(self._can_clients.items()) if c.queue]
+        if not clients:
             self._can_credit = 0.0
             return
         self._can_credit = min(self._can_credit + dt_s * self.CAN_FORWARD_RATE_HZ, 20.0)
-        while self._can_queue and self._can_credit >= 1.0:
-            arb, data = self._can_queue.popleft()
-            self.link.send(
-                mavlink.MAVLink_can_frame_message(
-                    *self._can_to, 0, len(data), arb, list(data.ljust(8, b"\x00"))
+        while clients and self._can_credit >= 1.0:
+            for who, c in list(clients):
+                if not c.queue:
+                    clients.remove((who, c))
+                    continue
+                arb, data = c.queue.popleft()
+                self.link.send(
+                    mavlink.MAVLink_can_frame_message(
+                        *who, 0, len(data), arb, list(data.ljust(8, b"\x00"))
+                    )
                 )
-            )
-            self._can_credit -= 1.0
+                self._can_credit -= 1.0
+                if self._can_credit < 1.0:
+                    break
 
     def _param_value(self, index: int) -> None:
         p = self.params.params[index]
@@ -396,22 +536,46 @@ class GroundLink:
             )
         )
 
+    def _request_list(self) -> None:
+        """PARAM_REQUEST_LIST, from anyone: the link has one list. A request while it
+        streams joins it: every index is pending again and the stream goes on from where
+        it is, so each requester hears every value (PARAM_VALUE is broadcast) and the
+        state is one flag per parameter, whoever and however many ask."""
+        n = len(self.params.params)
+        if any(self._param_pending):
+            self.counts["param_list_in_flight"] += 1
+        else:
+            self._param_cursor = 0
+        self._param_pending = bytearray(b"\x01" * n)
+
+    def _answer(self, index: int) -> None:
+        """A PARAM_VALUE answer: now while the answer bucket allows, else one pending
+        flag in the paced stream (coalesced: asked a thousand times, sent once)."""
+        if self._answers.take(self.clock()):
+            self._param_value(index)
+            return
+        self.counts["param_answer_coalesced"] += 1
+        if len(self._param_pending) != len(self.params.params):
+            self._param_pending = bytearray(len(self.params.params))
+        self._param_pending[index] = 1
+
     def _stream_params(self, dt_s: float) -> None:
-        """Send queued PARAM_VALUEs at :attr:`PARAM_RATE_HZ`, round robin over requesters."""
-        if not self._lists:
+        """Send pending PARAM_VALUEs at :attr:`PARAM_RATE_HZ`, in index order from the
+        stream's cursor (telemetry goes first)."""
+        pending = self._param_pending
+        if not any(pending):
             self._param_credit = 0.0
             return
         self._param_credit = min(self._param_credit + dt_s * self.PARAM_RATE_HZ, 10.0)
-        while self._param_credit >= 1.0 and self._lists:
-            for who in list(self._lists):
-                queue = self._lists[who]
-                if queue:
-                    self._param_value(queue.popleft())
-                    self._param_credit -= 1.0
-                if not queue:
-                    del self._lists[who]
-                if self._param_credit < 1.0:
-                    break
+        n = len(pending)
+        while self._param_credit >= 1.0 and any(pending):
+            i = self._param_cursor % n
+            self._param_cursor = (i + 1) % n
+            if pending[i]:
+                pending[i] = 0
+                if i < len(self.params.params):
+                    self._param_value(i)
+                self._param_credit -= 1.0
 
     def _ack(self, msg: Any, command: int, result: int) -> None:
         self.link.send(
@@ -434,6 +598,12 @@ class GroundLink:
             self.counts["not_for_us"] += 1
             return False
         return True
+
+    def _heard(self, msg: Any) -> None:
+        """Keep a CAN client's place while it talks (only known clients: bounded)."""
+        client = self._can_clients.get((msg.get_srcSystem(), msg.get_srcComponent()))
+        if client is not None:
+            client.heard = self.clock()
 
     def _refuse(self, msg: Any, command: int, result: int, text: str) -> None:
         self.counts["refused_value"] += 1
@@ -465,6 +635,7 @@ class GroundLink:
         """Act on one message (routing and value checks first)."""
         if not self._for_us(msg):
             return
+        self._heard(msg)
         kind = msg.get_type()
         self.handled[kind] += 1
         self.counts["handled"] += 1
@@ -499,11 +670,7 @@ class GroundLink:
         elif kind == "CAN_FILTER_MODIFY":
             self._can_filter_modify(msg)
         elif kind == "PARAM_REQUEST_LIST":
-            who = (msg.get_srcSystem(), msg.get_srcComponent())
-            if who in self._lists:
-                self.counts["param_list_in_flight"] += 1  # one list in flight per requester
-            else:
-                self._lists[who] = deque(range(len(self.params.params)))
+            self._request_list()
         elif kind == "PARAM_REQUEST_READ":
             name = _text(msg.param_id)
             idx = int(msg.param_index)
@@ -511,7 +678,7 @@ class GroundLink:
                 p = self.params.get(name)
                 idx = self.params.params.index(p) if p is not None else -1
             if 0 <= idx < len(self.params.params):
-                self._param_value(idx)
+                self._answer(idx)
         elif kind == "PARAM_SET":
             name = _text(msg.param_id)
             p = self.params.get(name)
@@ -521,7 +688,7 @@ class GroundLink:
                 self.counts["refused_value"] += 1
                 self._send_text("warning", f"refused {why}")
             if p is not None:
-                self._param_value(self.params.params.index(p))
+                self._answer(self.params.params.index(p))
 
     def _handler_failed(self, where: str, exc: Exception) -> None:
         self.counts["handler_error"] += 1
@@ -538,16 +705,17 @@ class GroundLink:
             msgs = []
             self._handler_failed("receive", exc)
         for msg in msgs:
-            self.last_rx = time.monotonic()
+            self.last_rx = self.clock()
             try:
                 self.handle(msg)
             except Exception as exc:
                 self._handler_failed(msg.get_type(), exc)
         try:
             self._periodic(now)
-            mono = time.monotonic()
+            mono = self.clock()
             self._stream_params(mono - self._last_service)
             self._stream_can(mono - self._last_service)
+            self._expire_can_clients(mono)
             self._last_service = mono
         except Exception as exc:
             self._handler_failed("send", exc)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -20,13 +21,25 @@ CUSTOM = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
 class Vehicle:
     """A GroundLink whose mode requests and parameters are recorded."""
 
-    def __init__(self, url: str, key: bytes | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        key: bytes | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        can_forward: bool = False,
+    ) -> None:
         self.link = MavLink(url, key=key)
         self.requests: list[int] = []
         self.applied: list[float] = []
         self.store = ParamStore([Param("PITCH_REF_DEG", -17.0, -45.0, 45.0, self.applied.append)])
         self.gl = GroundLink(
-            self.link, request_mode=self._req, params=self.store, telemetry=Telemetry
+            self.link,
+            request_mode=self._req,
+            params=self.store,
+            telemetry=Telemetry,
+            clock=clock,
+            can_forward=can_forward,
         )
 
     def _req(self, mode: int) -> tuple[bool, str]:
@@ -87,3 +100,27 @@ def packed(
         mav.signing.timestamp = timestamp
     mav.send(msg)
     return Sink.data
+
+
+class SimClock:
+    """Simulated seconds, advanced by the test (``clock()`` reads it)."""
+
+    def __init__(self, t_s: float = 1000.0) -> None:
+        self.t_s = t_s
+
+    def __call__(self) -> float:
+        return self.t_s
+
+
+def offline(clock: SimClock, **kw: Any) -> tuple[Vehicle, list[Any]]:
+    """A vehicle on simulated time that nobody listens to, and the list of what it sends."""
+    veh = Vehicle("udpin:127.0.0.1:0", clock=clock, **kw)
+    out: list[Any] = []
+    veh.link.on_message = lambda way, m: out.append(m) if way == "out" else None
+    return veh, out
+
+
+def inject(veh: Vehicle, msg: Any, src: tuple[int, int]) -> None:
+    """``msg`` as if it came over the wire from ``src`` (system, component)."""
+    for m in veh.link.receive_datagram(packed(msg, src=src)):
+        veh.gl.handle(m)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 import time
+import tracemalloc
+from collections import Counter
 from typing import Any
 
 import pytest
@@ -14,8 +16,23 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil.ground.mav import MAV_DROP_CATEGORIES, MavLink
-from hil.onboard.groundlink import COUNT_CATEGORIES
-from tests.helpers.mav import CUSTOM, Vehicle, do_set_mode, drain, gather, packed, pair
+from hil.onboard.groundlink import COUNT_CATEGORIES, GroundLink, Param
+from tests.helpers.mav import (
+    CUSTOM,
+    SimClock,
+    Vehicle,
+    do_set_mode,
+    drain,
+    gather,
+    inject,
+    offline,
+    packed,
+    pair,
+)
+
+#: the largest PARAM_VALUE and STATUSTEXT on the wire, unsigned (MAVLink 2: 12 + payload)
+PARAM_VALUE_MAX_B = 12 + 25
+STATUSTEXT_MAX_B = 12 + 54
 
 
 @pytest.mark.parametrize(
@@ -275,3 +292,165 @@ def test_parameters_are_range_checked() -> None:
     finally:
         veh.link.close()
         gcs.close()
+
+
+# --- strangers: bounded state, bounded answers ----------------------------------------------
+
+
+def test_param_lists_from_20000_spoofed_sources_cost_no_memory_and_stay_one_list() -> None:
+    clock = SimClock()
+    veh = Vehicle("udpin:127.0.0.1:0", clock=clock)
+    veh.store.params.extend(Param(f"P{i:02d}", 0.0, -1.0, 1.0) for i in range(40))
+    n_params = len(veh.store.params)
+    sent: Counter[str] = Counter()
+    veh.link.on_message = lambda way, m: sent.update([m.get_type()]) if way == "out" else None
+    sources = [(1 + i % 250, i // 250) for i in range(20_000)]  # (sysid, compid), no 1
+    sources = [(s if s != 1 else 251, c) for s, c in sources]
+    datagrams = [packed(mavlink.MAVLink_param_request_list_message(1, 1), src=w) for w in sources]
+    bound = GroundLink.TEXT_QUEUE + n_params + GroundLink.CAN_CLIENTS_MAX * 64
+    try:
+        for d in datagrams[:500]:  # warm the parser and the counters up
+            for m in veh.link.receive_datagram(d):
+                veh.gl.handle(m)
+        tracemalloc.start()
+        before, _ = tracemalloc.get_traced_memory()
+        worst_queue = 0
+        for i, d in enumerate(datagrams):
+            for m in veh.link.receive_datagram(d):
+                veh.gl.handle(m)
+            clock.t_s += 0.001  # 1,000 requests a second of simulated time: 20 s
+            if i % 10 == 0:
+                veh.gl.service(clock())
+            worst_queue = max(worst_queue, veh.gl.queued())
+        after, _ = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        grown_mb = (after - before) / 1e6
+        print(f"20,000 sources: +{grown_mb:.3f} MB traced, queue <= {worst_queue}")
+        assert grown_mb < 5.0
+        assert worst_queue <= n_params <= bound  # one list, whoever asks
+        # PARAM_VALUE at the list's pace, not one list per source: 20 s at 50 a second
+        assert sent["PARAM_VALUE"] <= GroundLink.PARAM_RATE_HZ * 20.0 + 10
+        assert veh.gl.counts["param_list_in_flight"] >= 19_000
+        for _ in range(100):  # and the list finishes once the requests stop
+            clock.t_s += 0.1
+            veh.gl.service(clock())
+        assert veh.gl.queued() == 0
+    finally:
+        veh.link.close()
+
+
+def test_a_refused_param_set_flood_is_answered_within_a_stated_byte_bound() -> None:
+    """10,000 out-of-range PARAM_SETs in 10 s of simulated time: over what the link sends
+    anyway, at most (ANSWER_BURST + (ANSWER_RATE + PARAM_RATE) T) PARAM_VALUEs and
+    (TEXT_BURST + TEXT_RATE T) STATUSTEXTs (the summaries included) go out."""
+    duration_s, n = 10.0, 10_000
+
+    def run(flood: bool) -> tuple[int, Counter[str], int]:
+        clock = SimClock()
+        veh, out = offline(clock)
+        bad = mavlink.MAVLink_param_set_message(1, 1, b"PITCH_REF_DEG", 80.0, 9)
+        datagram = packed(bad)
+        try:
+            for i in range(n):
+                if flood:
+                    for m in veh.link.receive_datagram(datagram):
+                        veh.gl.handle(m)
+                clock.t_s += duration_s / n
+                if i % 10 == 0:
+                    veh.gl.service(clock())
+            return veh.link.bytes_sent, Counter(m.get_type() for m in out), len(datagram)
+        finally:
+            veh.link.close()
+
+    quiet_b, quiet, _ = run(False)
+    flood_b, kinds, in_b = run(True)
+    gl = GroundLink
+    values = gl.ANSWER_BURST + (gl.ANSWER_RATE_HZ + gl.PARAM_RATE_HZ) * duration_s
+    texts = gl.TEXT_BURST + gl.TEXT_RATE_HZ * duration_s
+    bound_b = values * PARAM_VALUE_MAX_B + texts * STATUSTEXT_MAX_B
+    extra = flood_b - quiet_b
+    print(f"refused flood: in {n * in_b} B, out +{extra} B (bound {bound_b:.0f} B), {kinds}")
+    assert extra <= bound_b
+    assert extra < 0.1 * n * in_b  # a tenth of what came in, where it was twice
+    assert kinds["PARAM_VALUE"] - quiet["PARAM_VALUE"] <= values
+    assert kinds["STATUSTEXT"] - quiet["STATUSTEXT"] <= texts
+    assert kinds["STATUSTEXT"] >= 2  # refusals are still said, and the rest summarised
+
+
+def test_statustexts_past_the_rate_limit_are_counted_and_summarised() -> None:
+    clock = SimClock()
+    veh, out = offline(clock)
+    try:
+        for i in range(100):
+            veh.gl.statustext("warning", f"note {i}")
+            veh.gl.service(clock())
+        texts = [m.text for m in out if m.get_type() == "STATUSTEXT"]
+        assert len(texts) == GroundLink.TEXT_BURST
+        held = veh.gl.counts["statustext_suppressed"]
+        assert held == 100 - GroundLink.TEXT_BURST
+        veh.gl.statustext("critical", "FAILSAFE: pitch sensor stale")  # always goes out
+        veh.gl.service(clock())
+        clock.t_s += 5.0
+        veh.gl.service(clock())
+        texts = [m.text for m in out if m.get_type() == "STATUSTEXT"]
+        assert "FAILSAFE: pitch sensor stale" in texts
+        assert f"{held} messages suppressed (rate limit)" in texts
+    finally:
+        veh.link.close()
+
+
+def _filter(ids: list[int], op: int = mavlink.CAN_FILTER_REPLACE) -> Any:
+    return mavlink.MAVLink_can_filter_modify_message(1, 1, 0, op, len(ids), (ids + [0] * 16)[:16])
+
+
+def _forward(on: bool) -> Any:
+    return mavlink.MAVLink_command_long_message(
+        1, 1, mavlink.MAV_CMD_CAN_FORWARD, 0, 1.0 if on else 0.0, 0, 0, 0, 0, 0, 0
+    )
+
+
+def test_each_can_client_has_its_own_filter_which_lapses_when_it_falls_silent() -> None:
+    clock = SimClock()
+    veh, out = offline(clock, can_forward=True)
+    a, b = (255, 190), (254, 1)
+    gl = veh.gl
+
+    def frames_to(who: tuple[int, int]) -> set[int]:
+        got = {
+            int(m.id)
+            for m in out
+            if m.get_type() == "CAN_FRAME" and (m.target_system, m.target_component) == who
+        }
+        return got
+
+    try:
+        inject(veh, _filter([0x10]), a)
+        inject(veh, _forward(True), a)
+        inject(veh, _forward(True), b)  # no filter: every id
+        gl.forward_can(0x10, b"\x01")
+        gl.forward_can(0x20, b"\x02")
+        clock.t_s += 0.1
+        gl.service(clock())
+        assert frames_to(a) == {0x10} and frames_to(b) == {0x10, 0x20}  # A's filter is A's
+        for _ in range(12):  # B keeps talking, A falls silent
+            clock.t_s += 1.0
+            inject(veh, _forward(True), b)
+            gl.service(clock())
+        assert gl.counts["can_filter_expired"] == 1
+        out.clear()
+        inject(veh, _forward(True), a)  # back: a new client, with no filter
+        gl.forward_can(0x20, b"\x03")
+        clock.t_s += 0.1
+        gl.service(clock())
+        assert frames_to(a) == {0x20}
+        for i in range(2, 2 + GroundLink.CAN_CLIENTS_MAX):  # room for four clients, no more
+            inject(veh, _forward(True), (100 + i, 1))
+        acks = [m for m in out if m.get_type() == "COMMAND_ACK"]
+        assert acks[-1].result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        assert gl.counts["can_clients_full"] == 2
+        for i in range(10_000):  # filters from strangers beyond the limit cost nothing
+            inject(veh, _filter([i % 2048]), (2 + i % 250, i // 250))
+        assert len(gl._can_clients) <= GroundLink.CAN_CLIENTS_MAX
+        assert gl.queued() <= GroundLink.TEXT_QUEUE + 1 + GroundLink.CAN_CLIENTS_MAX * 64
+    finally:
+        veh.link.close()
