@@ -278,6 +278,9 @@ def restore(loop: ControlLoop, path: str, policy: str) -> Mode | None:
             Path(path).replace(aside)
         notes.append(f"saved state unusable, set aside: {exc}")
         return None
+    gone = persist.lost(saved, persist.load_pending(path))
+    if gone:  # the last run applied these and could not save them
+        loop.startup_warnings.append(f"lost at restart (not saved): {', '.join(gone)}")
     if saved is None:
         return None
     applied = 0

@@ -53,6 +53,8 @@ class Param:
     hi: float
     apply: Callable[[float], None] = lambda v: None
     doc: str = ""
+    #: set by the vehicle only (a status shown in the list); a PARAM_SET is refused
+    readonly: bool = False
 
     def __post_init__(self) -> None:
         if len(self.name) > 16:
@@ -78,6 +80,8 @@ class ParamStore:
         p = self.get(name)
         if p is None:
             return False, f"no parameter {name}"
+        if p.readonly:
+            return False, f"{name} is read-only"
         if not math.isfinite(value) or not p.lo <= value <= p.hi:
             return False, f"{name} {value:g} outside [{p.lo:g}, {p.hi:g}]"
         with self.lock if self.lock is not None else contextlib.nullcontext():

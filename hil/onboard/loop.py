@@ -139,8 +139,10 @@ class ControlLoop:
         self.persister = persister
         self._persisted_mode: int | None = None
         self.startup_notes: list[str] = []  # reported once the loop runs
+        self.startup_warnings: list[str] = []  # the same, as warnings (state lost)
         self._next_can_heartbeat = 0.0
-        self._persist_errors_seen = 0
+        self._persist_failing = False
+        self._persist_failures_at_start = 0
         self._dead_reported = False
         self.ground_errors = 0
         self._recv_errors_seen = 0
@@ -170,7 +172,7 @@ class ControlLoop:
             return self.sup.request_mode(mode, self.t_s, announce=False)
 
     # --- persistence (the write itself happens on the persister's thread)
-    NOT_PERSISTED = ("SIM_FAULT",)  # a simulator action, not a setting
+    NOT_PERSISTED = ("SIM_FAULT", "PARAM_UNSAVED")  # an action; a status
 
     def _mode_to_persist(self) -> int:
         """The mode it is in, or the one it enters at the first fresh sample."""
@@ -271,6 +273,16 @@ class ControlLoop:
                 "forgetting",
             )
         )
+        store.add(
+            Param(
+                "PARAM_UNSAVED",
+                0.0,
+                0.0,
+                0.0,
+                doc="settings applied but not yet on disk (read-only; 0: all saved)",
+                readonly=True,
+            )
+        )
         return store
 
     # --- the loop
@@ -316,13 +328,7 @@ class ControlLoop:
                 (est[0], math.degrees(est[1])) if est else (math.nan, math.nan)
             )
         if self.persister is not None:
-            if self._mode_to_persist() != self._persisted_mode:
-                self.persist()
-            if self.persister.error_count > self._persist_errors_seen:  # said once each
-                self._persist_errors_seen = self.persister.error_count
-                self.sup.report(
-                    self.t_s, "warning", f"state not saved: {self.persister.errors[-1]}"
-                )
+            self._persist_health(self.persister)
         self._report_bus_errors(ps is not None)
         seq = ps.seq if ps is not None else 0
         self.link.mode = int(res.mode)
@@ -342,6 +348,27 @@ class ControlLoop:
         if not self.notifier.ready_sent:
             self.notifier.ready(f"{self.clock} loop, mode {res.mode.name}")
         self._feed_watchdog()
+
+    def _persist_health(self, persister: Persister) -> None:
+        """Save a mode change; say once when saving starts failing (the persister
+        retries) and once when a write succeeds again; PARAM_UNSAVED counts what is
+        not on disk."""
+        if self._mode_to_persist() != self._persisted_mode:
+            self.persist()
+        failing = persister.failing
+        if failing and not self._persist_failing:
+            self._persist_failures_at_start = persister.error_count
+            what = ", ".join(persister.unsaved()) or "state"
+            self.sup.report(
+                self.t_s, "warning", f"state not saved: {persister.errors[-1]}; retrying ({what})"
+            )
+        elif self._persist_failing and not failing:
+            n = persister.error_count - self._persist_failures_at_start + 1
+            self.sup.report(self.t_s, "notice", f"state saved again after {n} failed writes")
+        self._persist_failing = failing
+        unsaved = self.params.get("PARAM_UNSAVED")
+        if unsaved is not None:
+            unsaved.value = float(len(persister.unsaved()))
 
     def _report_bus_errors(self, sampled: bool) -> None:
         """A failing bus is said once when it starts failing, once when it is back."""
@@ -415,6 +442,8 @@ class ControlLoop:
             self._t0_ns = time.monotonic_ns()
             for note in self.startup_notes:
                 self.sup.report(self.t_s, "notice", note)
+            for warning in self.startup_warnings:
+                self.sup.report(self.t_s, "warning", warning)
         period = self.sup.setup.ts_s
         period_ns = int(period * 1e9)
         next_due = time.monotonic_ns() + period_ns

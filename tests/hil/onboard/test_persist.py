@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
+import math
 import random
 import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import can
@@ -270,7 +273,7 @@ def test_persister_writes_the_latest_state_off_the_callers_thread(
     assert p.writes == 0 and not path.exists()
     gate.set()
     assert p.flush()
-    assert persist.load(path) == Saved(mode=199 % 4, params={"N": 199.0})
+    assert persist.load(path) == Saved(mode=199 % 4, params={"N": 199.0}, generation=200)
     assert p.writes == 2  # the first, then only the latest of the other 199
     assert writers == ["persist", "persist"]
     p.close()
@@ -343,3 +346,80 @@ def test_sigkill_right_after_an_operators_param_set_keeps_the_change(tmp_path: P
             assert persist.load(state).params["PITCH_REF_DEG"] == value  # type: ignore[union-attr]
     finally:
         gcs.close()
+
+
+def _disk_full(target: str | Path, data: bytes, **kw: object) -> None:
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_a_full_disk_is_said_retried_shown_and_at_restart_the_loss_is_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    state = tmp_path / "params.json"
+    v = Vehicle(state, "failsafe")
+    try:
+        v.run(2)
+        p = v.loop.persister
+        assert p is not None
+        p.retry_s = (0.01, 0.04)  # the back-off, short for the test (default 0.5 .. 30 s)
+        assert v.loop.params.set("PITCH_REF_DEG", -12.0)[0] and p.wait_durable()
+        monkeypatch.setattr(persist, "write_atomic", _disk_full)
+        assert v.loop.params.set("PITCH_REF_DEG", -8.0)[0]  # applied live, not on disk
+        v.run(3)
+        said = [e.text for e in v.loop.sup.events if "not saved" in e.text]
+        assert len(said) == 1 and said[0].startswith("state not saved: No space left on device")
+        assert v.loop.params.values()["PARAM_UNSAVED"] == 1.0
+        assert v.loop.params.set("PARAM_UNSAVED", 0.0) == (False, "PARAM_UNSAVED is read-only")
+        t0 = time.monotonic()
+        while p.error_count < 4 and time.monotonic() - t0 < 5.0:  # the worker retries
+            v.run(1)
+        assert p.error_count >= 4 and p.failing
+        assert persist.load(state).params["PITCH_REF_DEG"] == -12.0  # the durable one
+        assert sum("not saved" in e.text for e in v.loop.sup.events) == 1  # said once
+    finally:
+        v.crash()  # the process dies with the disk still full
+        assert v.loop.persister is not None
+        v.loop.persister.close()  # its writer too, before the disk has room again
+    monkeypatch.undo()
+    v = Vehicle(state, "failsafe")  # the next start: the last durable value, and a warning
+    try:
+        assert v.loop.sup.reference_rad == pytest.approx(math.radians(-12.0))
+        assert v.loop.startup_warnings == ["lost at restart (not saved): PITCH_REF_DEG -8"]
+        v.loop.run(ticks=2)
+        assert any(
+            e.severity == "warning" and "PITCH_REF_DEG -8" in e.text for e in v.loop.sup.events
+        )
+    finally:
+        v.crash()
+    v = Vehicle(state, "failsafe")  # said once: the journal was cleared by a good write
+    try:
+        assert v.loop.startup_warnings == []
+    finally:
+        v.crash()
+
+
+def test_a_disk_that_frees_up_gets_the_state_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    state = tmp_path / "params.json"
+    v = Vehicle(state, "failsafe")
+    try:
+        v.run(2)
+        p = v.loop.persister
+        assert p is not None
+        p.retry_s = (0.01, 0.04)
+        monkeypatch.setattr(persist, "write_atomic", _disk_full)
+        assert v.loop.params.set("RLS_LAMBDA", 0.98)[0]
+        v.run(2)
+        t0 = time.monotonic()
+        while p.error_count < 2 and time.monotonic() - t0 < 5.0:
+            v.run(1)
+        monkeypatch.undo()  # room again: the next retry saves it, nobody asks
+        assert p.wait_durable(timeout_s=5.0)
+        v.run(2)
+        assert any("state saved again after" in e.text for e in v.loop.sup.events)
+        assert v.loop.params.values()["PARAM_UNSAVED"] == 0.0
+        assert persist.load(state).params["RLS_LAMBDA"] == 0.98
+        assert persist.load_pending(state) is None
+    finally:
+        v.crash()
