@@ -510,3 +510,94 @@ def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> Non
     assert max(b - a for a, b in itertools.pairwise(before)) < 0.2
     assert set(senders) == {"control-loop"}
     assert ground_alive == [True]  # the MAVLink thread went on; it does not feed the watchdog
+
+
+class _StallingBoard:
+    """A board on simulated time seen through the loop's ``receive_sample``: a PITCH_STATE
+    every period until ``dies_at_s``; while the process 'stalls' they queue up."""
+
+    def __init__(self, period_s: float, dies_at_s: float) -> None:
+        self.now_ns = 10**12
+        self.period_ns = int(period_s * 1e9)
+        self.next_send_ns = self.now_ns
+        self.dies_ns = self.now_ns + int(dies_at_s * 1e9)
+        self.queue: list[int] = []  # send times of the samples waiting to be read
+        self.seq = 0
+
+    def time_ns(self) -> int:
+        return self.now_ns
+
+    def _sent_until(self, t_ns: int) -> None:
+        while self.next_send_ns <= min(t_ns, self.dies_ns):
+            self.queue.append(self.next_send_ns)
+            self.next_send_ns += self.period_ns
+
+    def stall(self, seconds: float) -> None:
+        self.now_ns += int(seconds * 1e9)
+        self._sent_until(self.now_ns)
+
+    def receive_sample(self, timeout_s: float) -> object:
+        from protocols.codec import PitchState
+
+        end = self.now_ns + int(timeout_s * 1e9)
+        self._sent_until(self.now_ns)
+        if not self.queue and self.next_send_ns <= min(end, self.dies_ns):
+            self.now_ns = self.next_send_ns  # wait for it
+            self._sent_until(self.now_ns)
+        if not self.queue:
+            self.now_ns = max(self.now_ns, end)
+            return None
+        self.queue.pop(0)
+        self.now_ns += 20_000  # 20 us to read and tick
+        self.seq = (self.seq + 1) % 256
+        return PitchState(pitch_rad=THETA0, rate_rad_s=0.0, seq=self.seq, sample_time_ms=0), (
+            self.now_ns
+        )
+
+
+def test_after_a_stall_and_a_burst_the_schedule_follows_the_clock_and_failsafe_is_on_time() -> None:
+    """The process stalls 5 s while the board goes on (50 samples queue), then the board
+    dies. The loop must not tick through the backlog ahead of the clock: the schedule
+    stays within a period of real time and the failsafe follows the board's last sample
+    by the staleness threshold, measured in real (here simulated) time."""
+    cfg = load(None)
+    period_s = 0.1
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, period_s=period_s))
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("stall"))
+    loop = build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9")
+    board = _StallingBoard(period_s, dies_at_s=8.0)
+    loop.time_ns = board.time_ns
+    loop.link.receive_sample = board.receive_sample  # type: ignore[method-assign]
+    loop.sup.auto_mode = Mode.PID
+    lead_s: list[float] = []
+    failsafe_at: list[float] = []
+    stalled = False
+
+    def on_tick(t_s: float, sample: object, result: object) -> None:
+        nonlocal stalled
+        lead_s.append(loop._t0_ns / 1e9 + t_s - board.now_ns / 1e9)
+        if loop.sup.mode == Mode.FAILSAFE and loop.stats.ticks > 20 and not failsafe_at:
+            failsafe_at.append(board.now_ns / 1e9)
+        if loop.stats.ticks == 30 and not stalled:
+            stalled = True
+            board.stall(5.0)  # the process is not scheduled for 5 s; the board goes on
+
+    loop.on_tick = on_tick
+    try:
+        loop.run(duration_s=12.0)
+        assert loop.stats.ticks > 30
+        worst = max(lead_s)
+        last_sample_s = board.dies_ns / 1e9
+        delay_s = failsafe_at[0] - last_sample_s
+        stale_s = cfg.supervisor.stale_periods * period_s
+        print(f"lead max {worst:.3f} s, failsafe {delay_s:.2f} s after the last sample, "
+              f"stale {loop.stats.stale_samples}, missed {loop.stats.missed_ticks}, "
+              f"reanchors {loop.stats.reanchors}")  # fmt: skip
+        assert worst <= period_s + 1e-6  # never more than a period ahead of the clock
+        assert loop.stats.stale_samples >= 45 and loop.stats.missed_ticks >= 45
+        assert stale_s < delay_s <= stale_s + 2 * period_s  # on time, by the real clock
+    finally:
+        loop.shutdown()
+        if loop.ground is not None:
+            loop.ground.link.close()
+        bus.shutdown()
