@@ -8,7 +8,9 @@ Incoming datagrams are split into packets here, and when signing is on each
 packet is verified *before* pymavlink sees it: the signature first, then the
 timestamp against the stream's last one, and only a packet that passes both
 updates any state. (pymavlink 2.4.50 records a packet's timestamp before it
-checks the signature, so a forged packet could advance a stream's clock.)
+checks the signature, so a forged packet could advance a stream's clock.) The
+timestamps' rules, own and incoming, are :mod:`hil.ground.signing`'s; this module
+keeps their state in ``timestamp_file``.
 
 Malformed input is counted by category and dropped; nothing raises into the
 caller.
@@ -33,17 +35,26 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import all as mavlink
 
 from hil.atomic import write_atomic
+from hil.ground import signing
+from hil.ground.signing import SIGNING_EPOCH_S, SavedState, SigningClock
 from hil.mavurl import BAUD_RATES, URL_FORMS, MavError, parse_url
 
-__all__ = ["BAUD_RATES", "URL_FORMS", "MavError", "MavLink", "load_key", "parse_url"]
+__all__ = [
+    "BAUD_RATES",
+    "SIGNING_EPOCH_S",
+    "URL_FORMS",
+    "MavError",
+    "MavLink",
+    "check_key_private",
+    "load_key",
+    "parse_url",
+]
 
 STX_V2, STX_V1 = 0xFD, 0xFE
 SIGNED_FLAG = 0x01
 SIGNATURE_LEN = 13
-#: 2015-01-01T00:00:00Z, MAVLink's signing epoch.
-SIGNING_EPOCH_S = 1420070400
-#: How often the signing timestamp is persisted while packets are sent (s of the clock).
-TIMESTAMP_SAVE_PERIOD_S = 10.0
+#: How often the signing state is persisted while packets are sent (s, monotonic).
+TIMESTAMP_SAVE_PERIOD_S = signing.SAVE_PERIOD_S
 
 MAV_DROP_CATEGORIES = (
     "garbage",
@@ -54,6 +65,7 @@ MAV_DROP_CATEGORIES = (
     "unsigned",
     "bad_signature",
     "replay",
+    "stale_stream",  # a stream never seen, more than a minute behind the newest accepted
 )
 
 
@@ -95,10 +107,24 @@ def load_key(path: str | Path) -> bytes:
     return key
 
 
+def check_key_private(path: str | Path) -> None:
+    """Raise MavError unless the key file at ``path`` is readable by its owner alone
+    (no group or other permission bits), naming the mode and the chmod that fixes it."""
+    try:
+        mode = Path(path).stat().st_mode & 0o777
+    except OSError as exc:
+        raise MavError(f"signing key {path}: {exc.strerror}") from exc
+    if mode & 0o077:
+        raise MavError(
+            f"signing key {path} has mode {mode:04o}: group or others can read it;"
+            f" fix it with: chmod 600 {path}"
+        )
+
+
 def signing_timestamp(now_s: float | None = None) -> int:
-    """MAVLink 2 signing time: 10 us units since 2015-01-01."""
-    t = time.time() if now_s is None else now_s
-    return int(max(0.0, t - SIGNING_EPOCH_S) * 100_000)
+    """MAVLink 2 signing time: 10 us units since 2015-01-01 (``now_s``: Unix time,
+    default the wall clock's)."""
+    return signing.signing_timestamp(time.time() if now_s is None else now_s)
 
 
 def split_packets(buf: bytes) -> tuple[list[bytes], Counter[str]]:
@@ -156,7 +182,13 @@ class MavLink:
     ``udpout:HOST:PORT`` sends to the ground station there (and hears its
     replies on the same socket); ``udpin:HOST:PORT`` listens there and replies
     to whoever spoke last. ``key`` turns signing on: outgoing packets are
-    signed and unsigned or badly signed incoming packets are refused.
+    signed and unsigned, badly signed or replayed incoming packets are refused.
+
+    ``clock`` (the wall clock) is read once, for the first signing timestamp when
+    ``timestamp_file`` holds none; ``monotonic`` moves the timestamps on.
+    ``follow_incoming`` takes over a correctly signed incoming timestamp ahead of
+    the own one (the vehicle; see :mod:`hil.ground.signing`). What was found in
+    the state file at start is said in :attr:`notes`.
     """
 
     def __init__(
@@ -169,12 +201,17 @@ class MavLink:
         link_id: int = 0,
         tlog: str | Path | None = None,
         clock: Callable[[], float] = time.time,
+        monotonic: Callable[[], float] = time.monotonic,
         timestamp_file: str | Path | None = None,
+        follow_incoming: bool = False,
     ) -> None:
         self.clock = clock
+        self.monotonic = monotonic
         self.timestamp_file = Path(timestamp_file) if timestamp_file is not None else None
         self._timestamp_saved_at = -math.inf
         self.timestamp_errors = 0
+        #: What the start found worth saying (a corrupt or future state file).
+        self.notes: list[str] = []
         self.tlog_errors = 0
         kind, host, port = parse_url(url)
         self.kind = kind
@@ -202,14 +239,19 @@ class MavLink:
         self.rx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.rx.robust_parsing = True
         self.key = key
+        self.signing: SigningClock | None = None
         if key is not None:
+            self.signing = SigningClock(
+                key,
+                wall_s=self.clock(),
+                mono_s=self.monotonic(),
+                saved=self._saved_state(),
+                follow_incoming=follow_incoming,
+            )
             self.tx.signing.secret_key = key
             self.tx.signing.sign_outgoing = True
             self.tx.signing.link_id = link_id
-            self.tx.signing.timestamp = max(
-                signing_timestamp(self.clock()), self._saved_timestamp() + 1
-            )
-        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+            self.tx.signing.timestamp = self.signing.now(self.monotonic())
         self.drops: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
@@ -262,39 +304,64 @@ class MavLink:
             return
         self._log(buf)
 
-    def _saved_timestamp(self) -> int:
-        """The last signing timestamp persisted (0: none, or unreadable)."""
-        if self.timestamp_file is None:
-            return 0
-        try:
-            return max(0, int(self.timestamp_file.read_text().strip()))
-        except (OSError, ValueError):
-            return 0
+    @property
+    def stream_timestamps(self) -> dict[tuple[int, int, int], int]:
+        """The incoming streams (link id, system, component) and their last timestamps."""
+        return self.signing.streams if self.signing is not None else {}
 
-    def save_timestamp(self) -> None:
-        """Persist the signing timestamp, so a restart never goes back in time (the
-        MAVLink 2 signing specification). Failures are counted, never raised."""
-        if self.timestamp_file is None or self.key is None:
-            return
-        self._timestamp_saved_at = self.clock()
+    def _saved_state(self) -> SavedState | None:
+        """The persisted signing state; None when there is none or it cannot be used
+        (said in :attr:`notes`: the timestamps then start from the wall clock)."""
+        path = self.timestamp_file
+        if path is None:
+            return None
         try:
-            write_atomic(self.timestamp_file, f"{int(self.tx.signing.timestamp)}\n".encode())
+            text = path.read_text()
+        except FileNotFoundError:
+            return None
+        except (OSError, UnicodeDecodeError) as exc:
+            why = getattr(exc, "strerror", None) or str(exc)
+            self.notes.append(f"signing state {path} unreadable ({why}): starting from the clock")
+            return None
+        try:
+            saved = signing.parse_state(text)
+        except ValueError as exc:
+            self.notes.append(f"signing state {path} corrupt ({exc}): starting from the clock")
+            return None
+        ahead_s = (saved.timestamp - signing.signing_timestamp(self.clock())) / signing.TS_PER_S
+        if ahead_s > 60:
+            self.notes.append(
+                f"signing timestamp continues from {path}, {ahead_s / 3600:.1f} h ahead of"
+                " the wall clock (it never goes back)"
+            )
+        return saved
+
+    def save_timestamp(self, *, clean: bool = False) -> None:
+        """Persist the signing state (the own timestamp, reserved ahead unless ``clean``,
+        and the incoming streams), so a restart never sends an old timestamp nor accepts
+        an old packet again. Failures are counted, never raised."""
+        if self.timestamp_file is None or self.signing is None:
+            return
+        self._timestamp_saved_at = self.monotonic()
+        state = self.signing.snapshot(self.monotonic(), clean=clean)
+        try:
+            write_atomic(self.timestamp_file, signing.format_state(state).encode())
         except OSError:
             self.timestamp_errors += 1
 
     def send(self, msg: Any) -> None:
         """Pack (and sign) ``msg`` and send it.
 
-        Signed packets carry the clock's time (10 us units since 2015-01-01), strictly
-        increasing: pymavlink adds one per packet, and the clock takes over whenever it
-        is ahead, so the stream never falls behind real time."""
-        if self.key is not None:
-            now = self.clock()
-            sg = self.tx.signing
-            sg.timestamp = max(sg.timestamp, signing_timestamp(now) - 1)
-            if now - self._timestamp_saved_at >= TIMESTAMP_SAVE_PERIOD_S:
+        Signed packets carry the own signing timestamp (:mod:`hil.ground.signing`):
+        strictly increasing, moved on by the monotonic clock from the persisted one."""
+        if self.signing is not None:
+            mono = self.monotonic()
+            self.tx.signing.timestamp = self.signing.next_timestamp(mono)
+            if self.signing.needs_save(mono, self._timestamp_saved_at):
                 self.save_timestamp()
         self.tx.send(msg)
+        if self.signing is not None:
+            self.signing.note_sent(int(self.tx.signing.timestamp) - 1)
         self.sent[msg.get_type()] += 1
         if self.on_message is not None:
             self.on_message("out", msg)
@@ -339,7 +406,7 @@ class MavLink:
     # --- in
     def _verify(self, pkt: bytes) -> bool:
         """The signing gate: True if the packet may be handed to the parser."""
-        if self.key is None:
+        if self.key is None or self.signing is None:
             return True
         if pkt[0] != STX_V2 or not pkt[2] & SIGNED_FLAG:
             self.drops["unsigned"] += 1
@@ -351,15 +418,10 @@ class MavLink:
         link_id = pkt[-13]
         tlow, thigh = struct.unpack("<IH", pkt[-12:-6])
         ts = tlow + (thigh << 32)
-        stream = (link_id, pkt[5], pkt[6])
-        last = self.stream_timestamps.get(stream)
-        if last is not None and ts <= last:
-            self.drops["replay"] += 1
+        refused = self.signing.check((link_id, pkt[5], pkt[6]), ts, self.monotonic())
+        if refused is not None:
+            self.drops[refused] += 1
             return False
-        if last is None and ts + 6_000_000 < signing_timestamp(self.clock()):
-            self.drops["replay"] += 1  # a new stream more than a minute in the past
-            return False
-        self.stream_timestamps[stream] = ts
         return True
 
     def _parse(self, pkt: bytes) -> Any | None:
@@ -471,8 +533,8 @@ class MavLink:
         return bool(r)
 
     def close(self) -> None:
-        if getattr(self, "key", None) is not None:
-            self.save_timestamp()
+        if getattr(self, "signing", None) is not None:
+            self.save_timestamp(clean=True)
         if self.serial_fd is not None:
             os.close(self.serial_fd)
             self.serial_fd = None

@@ -133,7 +133,9 @@ def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> Groun
         key=mav.key,
         tlog=mav.tlog,
         timestamp_file=mav.timestamp_file,
+        follow_incoming=True,  # a ground station's clock carries the vehicle's forward
     )
+    loop.startup_notes.extend(link.notes)
     return GroundLink(
         link,
         request_mode=loop.request_mode,

@@ -20,8 +20,8 @@ CUSTOM = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
 class Vehicle:
     """A GroundLink whose mode requests and parameters are recorded."""
 
-    def __init__(self, url: str, key: bytes | None = None) -> None:
-        self.link = MavLink(url, key=key)
+    def __init__(self, url: str, key: bytes | None = None, **link: Any) -> None:
+        self.link = MavLink(url, key=key, **link)
         self.requests: list[int] = []
         self.applied: list[float] = []
         self.store = ParamStore([Param("PITCH_REF_DEG", -17.0, -45.0, 45.0, self.applied.append)])
@@ -39,9 +39,44 @@ class Vehicle:
             self.gl.service(time.monotonic())
 
 
-def pair(key: bytes | None = None, gcs_key: bytes | None = None) -> tuple[Vehicle, MavLink]:
-    gcs = MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190, key=gcs_key, link_id=1)
-    veh = Vehicle(f"udpout:127.0.0.1:{gcs.local_port}", key=key)
+class Clocks:
+    """A wall clock and a monotonic clock a test moves by hand (``wall`` may be set
+    wrong on purpose: a vehicle without an RTC)."""
+
+    def __init__(self, wall_s: float = 1.8e9, mono_s: float = 1000.0) -> None:
+        self.wall_s, self.mono_s = wall_s, mono_s
+
+    def wall(self) -> float:
+        return self.wall_s
+
+    def mono(self) -> float:
+        return self.mono_s
+
+    def advance(self, dt_s: float) -> None:
+        self.wall_s += dt_s
+        self.mono_s += dt_s
+
+    def link(self) -> dict[str, Any]:
+        """The keyword arguments that give a MavLink these clocks."""
+        return {"clock": self.wall, "monotonic": self.mono}
+
+
+def pair(
+    key: bytes | None = None,
+    gcs_key: bytes | None = None,
+    *,
+    gcs_link: dict[str, Any] | None = None,
+    **vehicle_link: Any,
+) -> tuple[Vehicle, MavLink]:
+    gcs = MavLink(
+        "udpin:127.0.0.1:0",
+        system_id=255,
+        component_id=190,
+        key=gcs_key,
+        link_id=1,
+        **(gcs_link or {}),
+    )
+    veh = Vehicle(f"udpout:127.0.0.1:{gcs.local_port}", key=key, **vehicle_link)
     veh.gl.service(time.monotonic())  # heartbeat: the gcs learns the vehicle's address
     gcs.wait(1.0)
     return veh, gcs

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import itertools
+import json
 import os
 import socket
 import struct
@@ -16,7 +17,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil.ground.mav import MavLink, signing_timestamp, split_packets
-from tests.helpers.mav import CUSTOM, KEY, Vehicle, do_set_mode, drain, packed, pair
+from tests.helpers.mav import CUSTOM, KEY, Clocks, Vehicle, do_set_mode, drain, packed, pair
 
 
 def _raw_send(port: int, data: bytes) -> None:
@@ -167,18 +168,13 @@ def test_unknown_ids_and_incompat_flags_are_counted_apart() -> None:
 
 # --- signing on the clock -----------------------------------------------------------------
 
-
-class Clock:
-    def __init__(self, t: float) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
+REAL_S = 1.8e9  # the true time in these tests
 
 
 def _strict_receiver(now_s: float) -> Any:
-    """pymavlink as a strict ground station would run it: signing on, unsigned refused,
-    its own clock at ``now_s`` (so the one-minute rule applies to a new stream)."""
+    """pymavlink as a strict ground station would run it (MAVProxy's signing): unsigned
+    refused, its own clock at ``now_s``, so a new stream more than a minute behind it
+    is refused."""
     rx = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     rx.signing.secret_key = KEY
     rx.signing.sign_outgoing = False
@@ -188,23 +184,33 @@ def _strict_receiver(now_s: float) -> Any:
     return rx
 
 
-def test_a_vehicle_up_for_two_minutes_is_accepted_by_a_strict_receiver(tmp_path: Path) -> None:
+def _sink() -> socket.socket:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     sink.settimeout(2.0)
-    clock = Clock(1.8e9)
-    veh = MavLink(f"udpout:127.0.0.1:{sink.getsockname()[1]}", key=KEY, clock=clock)
+    return sink
+
+
+def _heartbeat_to(link: MavLink, sink: socket.socket) -> bytes:
+    """One heartbeat from ``link`` as the bytes ``sink`` receives."""
+    link.remote = sink.getsockname()
+    link.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
+    return sink.recv(512)
+
+
+def test_a_vehicle_up_for_two_minutes_is_accepted_by_a_strict_receiver() -> None:
+    sink = _sink()
+    clock = Clocks(REAL_S)
+    veh = MavLink(f"udpout:127.0.0.1:{sink.getsockname()[1]}", key=KEY, **clock.link())
     try:
         stamps = []
         for _ in range(120):  # two minutes of the vehicle's clock, a heartbeat a second
-            clock.t += 1.0
-            veh.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
-            stamps.append(_timestamp(sink.recv(512)))
+            clock.advance(1.0)
+            stamps.append(_timestamp(_heartbeat_to(veh, sink)))
         assert all(b > a for a, b in itertools.pairwise(stamps))  # strictly increasing
-        assert abs(stamps[-1] - signing_timestamp(clock.t)) <= 2  # on the clock, not behind
-        rx = _strict_receiver(clock.t)  # a ground station that starts listening now
-        veh.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
-        msg = rx.parse_char(bytearray(sink.recv(512)))
+        assert abs(stamps[-1] - signing_timestamp(clock.wall_s)) <= 2  # on the clock, not behind
+        rx = _strict_receiver(clock.wall_s)  # a ground station that starts listening now
+        msg = rx.parse_char(bytearray(_heartbeat_to(veh, sink)))
         assert msg is not None and msg.get_type() == "HEARTBEAT"
     finally:
         veh.close()
@@ -213,22 +219,147 @@ def test_a_vehicle_up_for_two_minutes_is_accepted_by_a_strict_receiver(tmp_path:
 
 def test_the_signing_timestamp_never_goes_back_across_a_restart(tmp_path: Path) -> None:
     stamp = tmp_path / "signing.timestamp"
-    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sink.bind(("127.0.0.1", 0))
-    sink.settimeout(2.0)
+    sink = _sink()
     url = f"udpout:127.0.0.1:{sink.getsockname()[1]}"
     try:
-        first = MavLink(url, key=KEY, clock=Clock(1.8e9), timestamp_file=stamp)
-        first.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
-        last = _timestamp(sink.recv(512))
+        first = MavLink(url, key=KEY, timestamp_file=stamp, **Clocks(REAL_S).link())
+        last = _timestamp(_heartbeat_to(first, sink))
         first.close()
-        assert int(stamp.read_text()) >= last
+        assert json.loads(stamp.read_text())["timestamp"] > last
         # the clock went back an hour (no RTC, NTP not yet in): the stream still moves on
-        second = MavLink(url, key=KEY, clock=Clock(1.8e9 - 3600), timestamp_file=stamp)
-        second.send(mavlink.MAVLink_heartbeat_message(12, 0, 1, 0, 4, 3))
-        assert _timestamp(sink.recv(512)) > last
+        second = MavLink(url, key=KEY, timestamp_file=stamp, **Clocks(REAL_S - 3600).link())
+        assert _timestamp(_heartbeat_to(second, sink)) > last
         second.close()
+        # a crash (no final save) after the periodic save: still after everything sent
+        third = MavLink(url, key=KEY, timestamp_file=stamp, **Clocks(REAL_S - 7200).link())
+        sent = [_timestamp(_heartbeat_to(third, sink)) for _ in range(50)]
+        assert third.sock is not None
+        third.sock.close()  # gone without close(): only the periodic save is on disk
+        fourth = MavLink(url, key=KEY, timestamp_file=stamp, **Clocks(REAL_S).link())
+        assert _timestamp(_heartbeat_to(fourth, sink)) > max(sent)
+        fourth.close()
     finally:
+        sink.close()
+
+
+def _ran_yesterday(stamp: Path) -> None:
+    """A vehicle that ran with a right clock a day ago, and stopped cleanly."""
+    clocks = Clocks(REAL_S - 86400)
+    veh, gcs = pair(
+        key=KEY, gcs_key=KEY, gcs_link=clocks.link(), timestamp_file=stamp, **clocks.link()
+    )
+    veh.link.close()
+    gcs.close()
+
+
+@pytest.mark.parametrize("saved", [True, False], ids=["saved state", "first boot"])
+@pytest.mark.parametrize("wall_error_s", [3600.0, -3600.0, 86400.0, -86400.0])
+def test_a_vehicle_booted_with_a_wrong_clock_obeys_and_is_heard(
+    tmp_path: Path, wall_error_s: float, saved: bool
+) -> None:
+    stamp = tmp_path / "signing.state"
+    if saved:
+        _ran_yesterday(stamp)
+    ground = Clocks(REAL_S, mono_s=50.0)  # the operator's clock is right
+    vehicle = Clocks(REAL_S + wall_error_s, mono_s=7.0)
+    veh, gcs = pair(
+        key=KEY,
+        gcs_key=KEY,
+        gcs_link=ground.link(),
+        timestamp_file=stamp,
+        follow_incoming=True,
+        **vehicle.link(),
+    )
+    sink = _sink()
+    try:
+        assert gcs.received["HEARTBEAT"] >= 1  # the operator hears it at once
+        captured: list[bytes] = []
+        gcs.on_message = lambda d, m: captured.append(bytes(m.get_msgbuf())) if d == "out" else None
+        gcs.send(do_set_mode(CUSTOM, 1.0))
+        acks = [m for m in drain(veh, gcs) if m.get_type() == "COMMAND_ACK"]
+        assert acks and acks[0].result == mavlink.MAV_RESULT_ACCEPTED and veh.requests == [1]
+        for _ in range(3):  # minutes go by on both clocks: still heard, still obeyed
+            vehicle.advance(90.0)
+            ground.advance(90.0)
+            gcs.send(do_set_mode(CUSTOM, 3.0))
+            assert [m for m in drain(veh, gcs) if m.get_type() == "COMMAND_ACK"]
+            # a strict ground station (pymavlink, MAVProxy) that starts listening now
+            rx = _strict_receiver(ground.wall_s)
+            msg = rx.parse_char(bytearray(_heartbeat_to(veh.link, sink)))
+            assert msg is not None and msg.get_type() == "HEARTBEAT"
+            veh.link.remote = ("127.0.0.1", gcs.local_port)
+        assert veh.requests == [1, 3, 3, 3]
+        # the captured command sent again is refused, and changes nothing
+        _raw_send(veh.link.local_port, captured[0])
+        veh.service(2)
+        assert veh.requests == [1, 3, 3, 3] and veh.link.drops["replay"] == 1
+    finally:
+        veh.link.close()
+        gcs.close()
+        sink.close()
+
+
+def test_a_captured_command_is_refused_after_a_restart_clean_or_not(tmp_path: Path) -> None:
+    stamp = tmp_path / "signing.state"
+    clocks = Clocks(REAL_S)
+    veh, gcs = pair(key=KEY, gcs_key=KEY, timestamp_file=stamp, follow_incoming=True)
+    captured = packed(do_set_mode(CUSTOM, 1.0), key=KEY, timestamp=signing_timestamp(REAL_S))
+    try:
+        _raw_send(veh.link.local_port, captured)
+        veh.service(2)
+        assert veh.requests == [1]
+        assert veh.link.sock is not None
+        veh.link.sock.close()  # a crash: the stream was saved when first seen, no final save
+        for clean in (False, True):
+            again = Vehicle(
+                f"udpout:127.0.0.1:{gcs.local_port}",
+                key=KEY,
+                timestamp_file=stamp,
+                **clocks.link(),
+            )
+            _raw_send(again.link.local_port, captured)
+            again.service(2)
+            assert again.requests == [] and again.link.drops["replay"] == 1, clean
+            if clean:
+                again.link.close()
+            else:
+                assert again.link.sock is not None
+                again.link.sock.close()
+    finally:
+        gcs.close()
+
+
+@pytest.mark.parametrize(
+    "content", ["not a timestamp\n", '{"timestamp": 281474976710655}\n', "\x00\xff"]
+)
+def test_a_corrupt_state_file_is_said_and_the_link_starts_from_the_clock(
+    tmp_path: Path, content: str
+) -> None:
+    stamp = tmp_path / "signing.state"
+    stamp.write_text(content)
+    sink = _sink()
+    clocks = Clocks(REAL_S)
+    link = MavLink("udpout:127.0.0.1:9", key=KEY, timestamp_file=stamp, **clocks.link())
+    try:
+        assert link.notes and "corrupt" in link.notes[0] and str(stamp) in link.notes[0]
+        assert _timestamp(_heartbeat_to(link, sink)) == signing_timestamp(REAL_S)
+    finally:
+        link.close()
+        sink.close()
+    assert json.loads(stamp.read_text())["timestamp"] > signing_timestamp(REAL_S)  # rewritten
+
+
+def test_a_state_file_from_the_future_is_continued_from_and_said(tmp_path: Path) -> None:
+    stamp = tmp_path / "signing.state"
+    ahead = signing_timestamp(REAL_S + 86400)
+    stamp.write_text(json.dumps({"timestamp": ahead}))
+    sink = _sink()
+    link = MavLink("udpout:127.0.0.1:9", key=KEY, timestamp_file=stamp, **Clocks(REAL_S).link())
+    try:
+        assert "24.0 h ahead" in link.notes[0]
+        assert _timestamp(_heartbeat_to(link, sink)) == ahead  # never back
+    finally:
+        link.close()
         sink.close()
 
 
