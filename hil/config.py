@@ -199,6 +199,9 @@ class MavlinkConfig:
     system_id: int = 1
     component_id: int = 1
     key_file: str | None = None
+    #: "on" (the default): ``hil run`` needs ``key_file``; "off": the link is unsigned
+    #: on purpose (a simulator on loopback), said at start and every minute over MAVLink
+    signing: str = "on"
     tlog: str | None = None
     attitude_rate_hz: float = 10.0
     #: where the outgoing signing timestamp is kept across restarts (default: beside
@@ -216,6 +219,12 @@ class MavlinkConfig:
             raise ConfigError("mavlink.system_id must be 1..255 and mavlink.component_id 0..255")
         if not 0 < self.attitude_rate_hz <= 50:
             raise ConfigError("mavlink.attitude_rate_hz must lie in (0, 50]")
+        if self.signing not in ("on", "off"):
+            raise ConfigError("mavlink.signing must be 'on' or 'off'")
+        if self.signing == "off" and self.key_file:
+            raise ConfigError(
+                "mavlink.signing = 'off' with a mavlink.key_file: remove one of the two"
+            )
 
 
 @dataclass(frozen=True, slots=True)

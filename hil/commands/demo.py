@@ -14,6 +14,8 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
+import secrets
 import threading
 import time
 from pathlib import Path
@@ -28,7 +30,7 @@ from hil.bus import unique_virtual_channel
 from hil.commands.common import RunError, check_output_dir, console, fmt, jsonable
 from hil.config import Config, ConfigError, load
 from hil.ground.gcs import GroundStation
-from hil.ground.mav import MavLink
+from hil.ground.mav import MavError, MavLink, load_key
 from hil.onboard.build import build_loop
 from hil.onboard.supervisor import Mode
 from hil.record import Recorder
@@ -141,6 +143,27 @@ def main(args: argparse.Namespace) -> int:
         raise
 
 
+def _demo_key(out: Path, cfg: Config) -> tuple[bytes | None, Config]:
+    """The demo signs its link as a vehicle does: with the configuration's key, or with
+    a random one made in the run folder (``mavlink.key``, mode 0600); unsigned only
+    when the configuration says ``mavlink.signing = "off"``."""
+    if cfg.mavlink.signing == "off":
+        return None, cfg
+    if cfg.mavlink.key_file:
+        try:
+            return load_key(cfg.mavlink.key_file), cfg
+        except MavError as exc:
+            raise ConfigError(f"mavlink.key_file: {exc}") from exc
+    path = out / "mavlink.key"
+    key = secrets.token_bytes(32)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+    return key, dataclasses.replace(
+        cfg, mavlink=dataclasses.replace(cfg.mavlink, key_file=str(path))
+    )
+
+
 def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -> int:
     t_wall = time.perf_counter()
     cfg = dataclasses.replace(
@@ -166,7 +189,10 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
         node = BoardNode(
             board_bus, core, clock="lockstep", lockstep_timeout_s=10.0, listeners=[can_log]
         )
-        gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
+        key, cfg = _demo_key(out, cfg)
+        gcs = GroundStation(
+            MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190, key=key, link_id=1)
+        )
         stack.callback(gcs.close)
         recorder = Recorder("rrd", str(out / "recording.rrd"), block_s=1.0)
         stack.callback(recorder.close)

@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 
 from hil.commands.common import RunError
 from hil.config import ConfigError
 from hil.ground.gcs import GcsError, GroundStation
-from hil.ground.mav import MavError
+from hil.ground.mav import MavError, check_key_private
 from protocols.modes import parse_mode
 
 USAGE = "hil gcs status | mode NAME | param get NAME | param set NAME VALUE | watch | can-monitor"
@@ -58,6 +59,11 @@ def main(args: argparse.Namespace) -> int:
     except MavError as exc:
         flag = "--key-file" if "signing key" in str(exc) else "--url"
         raise ConfigError(f"{flag}: {exc}") from exc
+    if args.key_file:
+        try:
+            check_key_private(args.key_file)
+        except MavError as exc:  # hil run refuses such a key; an operator's client warns
+            print(f"hil gcs: warning: {exc}", file=sys.stderr)
     try:
         return _act(gs, args)
     except GcsError as exc:

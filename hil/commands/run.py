@@ -23,7 +23,7 @@ import numpy as np
 from hil.bus import bus_kwargs, open_bus
 from hil.commands.common import RunError, check_output_file, console, jsonable
 from hil.config import Config, load
-from hil.onboard.build import build_loop
+from hil.onboard.build import build_loop, require_signing
 from hil.onboard.loop import ControlLoop, try_realtime
 from hil.onboard.sdnotify import Notifier
 from hil.record import Recorder
@@ -164,6 +164,7 @@ def _summary(loop: ControlLoop, notifier: Notifier, wall_s: float) -> dict[str, 
 def main(args: argparse.Namespace) -> int:
     check_output_file(args.summary, "--summary")
     cfg = load(args.config)
+    unsigned = require_signing(cfg)
     summary_file = _summary_path(args, cfg)
     channel = str(bus_kwargs(args, cfg.can).get("channel"))
     bus = open_bus(args, cfg.can)
@@ -198,6 +199,8 @@ def main(args: argparse.Namespace) -> int:
         + (f", watchdog {notifier.watchdog_s:g} s" if notifier.watchdog_s else ""),
         flush=True,
     )
+    if unsigned is not None:
+        print(f"hil run: {unsigned}", flush=True)
     for note in loop.startup_notes:
         print(f"hil run: {note}", flush=True)
 

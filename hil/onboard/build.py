@@ -22,7 +22,7 @@ import can
 
 from hil.config import Config, ConfigError
 from hil.controllers import LoopSetup
-from hil.ground.mav import MavError, MavLink, load_key
+from hil.ground.mav import MavError, MavLink, check_key_private, load_key
 from hil.onboard import persist
 from hil.onboard.groundlink import GroundLink
 from hil.onboard.loop import ControlLoop
@@ -108,7 +108,10 @@ class _MavlinkSetup:
         With a key and a persisted state but no timestamp file, the timestamp is kept
         beside the state. Raises ConfigError for a key file that cannot be used."""
         try:
-            key = load_key(cfg.mavlink.key_file) if cfg.mavlink.key_file else None
+            key = None
+            if cfg.mavlink.key_file:
+                check_key_private(cfg.mavlink.key_file)
+                key = load_key(cfg.mavlink.key_file)
         except (OSError, MavError) as exc:
             raise ConfigError(f"mavlink.key_file: {exc}") from exc
         stamp_file = cfg.mavlink.signing_timestamp_file
@@ -120,6 +123,30 @@ class _MavlinkSetup:
             timestamp_file=stamp_file,
             tlog=tlog or cfg.mavlink.tlog,
         )
+
+
+#: How often an unsigned vehicle says so over MAVLink (s).
+UNSIGNED_WARNING_PERIOD_S = 60.0
+#: What it says (a STATUSTEXT holds 50 characters).
+UNSIGNED_WARNING = "MAVLink signing off: commands not authenticated"
+
+
+def require_signing(cfg: Config) -> str | None:
+    """The vehicle's rule (``hil run``): a key file, or ``mavlink.signing = "off"`` said
+    explicitly. Returns the warning to give when unsigned (None: signed); raises
+    ConfigError when neither is configured."""
+    if cfg.mavlink.key_file:
+        return None
+    if cfg.mavlink.signing == "off":
+        return (
+            'WARNING: MAVLink signing is off (mavlink.signing = "off"): anyone who can'
+            " reach the link can command the vehicle"
+        )
+    raise ConfigError(
+        "mavlink.key_file is not set: hil run signs its MAVLink link unless told"
+        " otherwise; give the key deploy/install.sh made (key_file ="
+        ' "/etc/petrel-hil/mavlink.key") or say mavlink.signing = "off"'
+    )
 
 
 def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> GroundLink:
@@ -144,6 +171,11 @@ def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> Groun
         attitude_rate_hz=min(cfg.mavlink.attitude_rate_hz, 1.0 / cfg.loop.period_s),
         modes=loop.available_modes,
         can_forward=cfg.mavlink.can_forward,
+        unsigned_warning=(
+            (UNSIGNED_WARNING, UNSIGNED_WARNING_PERIOD_S)
+            if mav.key is None and cfg.mavlink.signing == "off"
+            else None
+        ),
     )
 
 

@@ -166,8 +166,12 @@ class GroundLink:
         attitude_rate_hz: float = 10.0,
         modes: Callable[[], list[ModeInfo]] = all_modes,
         can_forward: bool = False,
+        unsigned_warning: tuple[str, float] | None = None,
     ) -> None:
         self.link = link
+        #: (text, period in s): a STATUSTEXT warning repeated while the link is unsigned
+        self.unsigned_warning = unsigned_warning
+        self._next_warning = 0.0
         self.modes = modes
         self.can_forward_allowed = can_forward
         self._can_until = -math.inf  # forwarding runs this long after each MAV_CMD_CAN_FORWARD
@@ -238,6 +242,9 @@ class GroundLink:
         if now >= self._next_hb:
             self._heartbeat(tm)
             self._next_hb = now + 1.0
+        if self.unsigned_warning is not None and now >= self._next_warning:
+            self._send_text("warning", self.unsigned_warning[0])
+            self._next_warning = now + self.unsigned_warning[1]
         while self._texts:
             self._send_text(*self._texts.popleft())
         self._tlog_health()

@@ -6,17 +6,22 @@ from __future__ import annotations
 import configparser
 import json
 import os
+import pwd
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from hil.config import load
+from hil.ground.mav import MavLink, check_key_private, load_key
 from tests.helpers import ROOT
+from tests.helpers.mav import CUSTOM, do_set_mode, drain, pair
 from tests.helpers.procs import HIL
 from tests.helpers.systemd import FakeSystemd
 
@@ -31,7 +36,7 @@ def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) ->
     cfg.write_text(
         '[can]\ninterface = "virtual"\nchannel = "sd-notify-test"\n'
         '[loop]\nperiod_s = 0.05\nclock = "realtime"\n'
-        '[mavlink]\nurl = "udpout:127.0.0.1:9"\n'
+        '[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:9"\n'
     )
     env = {"NOTIFY_SOCKET": sd.path, "WATCHDOG_USEC": "400000", "PATH": "/usr/bin:/bin"}
     proc = subprocess.Popen(
@@ -117,6 +122,55 @@ def test_systemd_itself_accepts_the_units(tmp_path: Path) -> None:
     assert res.returncode == 0 and noise == [], res.stderr
 
 
+def _install(root: Path) -> subprocess.CompletedProcess[str]:
+    """install.sh staged into ``root``, the key owned by the user running the test."""
+    user = pwd.getpwuid(os.getuid()).pw_name
+    return subprocess.run(
+        ["bash", str(ROOT / "deploy" / "install.sh"), "--root", str(root), "--no-venv",
+         "--user", user],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+
+
+def test_install_makes_a_private_signing_key_that_the_configuration_uses(tmp_path: Path) -> None:
+    res = _install(tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    cfg = load(tmp_path / "etc/petrel-hil/vehicle.toml")
+    assert cfg.mavlink.key_file == "/etc/petrel-hil/mavlink.key" and cfg.mavlink.signing == "on"
+    key = tmp_path / cfg.mavlink.key_file.lstrip("/")
+    st = key.stat()
+    assert stat.S_IMODE(st.st_mode) == 0o600 and st.st_uid == os.getuid()
+    assert len(load_key(key)) == 32
+    check_key_private(key)
+    first = key.read_bytes()
+    again = _install(tmp_path)  # a second install keeps the key
+    assert again.returncode == 0 and "keeping the existing signing key" in again.stdout
+    assert key.read_bytes() == first
+    other = tmp_path / "other"
+    assert _install(other).returncode == 0
+    assert (other / "etc/petrel-hil/mavlink.key").read_bytes() != first  # random
+
+
+def test_with_the_installed_key_unsigned_commands_are_ignored_and_signed_obeyed(
+    tmp_path: Path,
+) -> None:
+    assert _install(tmp_path).returncode == 0
+    key = load_key(tmp_path / "etc/petrel-hil/mavlink.key")
+    veh, operator = pair(key=key, gcs_key=key)
+    stranger = MavLink(f"udpout:127.0.0.1:{veh.link.local_port}", system_id=255, component_id=190)
+    try:
+        stranger.send(do_set_mode(CUSTOM, 1.0))
+        veh.service(3)
+        assert veh.requests == [] and veh.link.drops["unsigned"] == 1
+        operator.send(do_set_mode(CUSTOM, 1.0))
+        acks = [m for m in drain(veh, operator) if m.get_type() == "COMMAND_ACK"]
+        assert acks and acks[0].result == mavlink.MAV_RESULT_ACCEPTED and veh.requests == [1]
+    finally:
+        stranger.close()
+        veh.link.close()
+        operator.close()
+
+
 def test_install_script_stages_the_service(tmp_path: Path) -> None:
     res = subprocess.run(
         ["bash", str(ROOT / "deploy" / "install.sh"), "--root", str(tmp_path), "--no-venv"],
@@ -159,7 +213,7 @@ def test_hil_run_on_a_full_disk_keeps_its_loop_and_exits_with_its_summary(tmp_pa
     cfg.write_text(
         '[can]\ninterface = "virtual"\nchannel = "full-disk"\n'
         '[loop]\nperiod_s = 0.05\nclock = "realtime"\n'
-        f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
+        f'[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
         f'tlog = "{tlog_dir}/telemetry.tlog"\n'
         f'[record]\nsink = "rrd"\npath = "{rec_dir}/recording.rrd"\n'
     )

@@ -83,7 +83,8 @@ def _config(tmp: Path, port: int) -> Path:
     cfg.write_text(
         '[can]\ninterface = "udp_multicast"\nchannel = "239.74.163.2"\n'
         '[loop]\nperiod_s = 0.1\nclock = "realtime"\n'
-        f'[mavlink]\nurl = "udpout:127.0.0.1:{port}"\ntlog = "{tmp / "run.tlog"}"\n'
+        f'[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:{port}"\n'
+        f'tlog = "{tmp / "run.tlog"}"\n'
     )
     return cfg
 

@@ -159,7 +159,7 @@ def test_lockstep_rs_on_vcan_mode_switch_over_mavlink_and_watchdog(tmp_path: Pat
     cfg.write_text(
         f'[can]\ninterface = "socketcan"\nchannel = "{CHANNEL}"\n'
         '[loop]\nperiod_s = 1.0\nclock = "lockstep"\ninitial_mode = "PID"\n'
-        f'[mavlink]\nurl = "udpout:127.0.0.1:{port}"\n'
+        f'[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:{port}"\n'
         "[supervisor]\nrs_disturbance_hz = 0.05\n"
         # the paper's scheme: the robust one's start-up solve (cvxpy) dies with SIGSEGV in
         # numpy's sort under the CI guest's software-emulated CPU (qemu 7.2 TCG), which

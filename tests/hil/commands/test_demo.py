@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import json
+import stat
 from pathlib import Path
 
 import can
@@ -24,6 +25,8 @@ def test_demo_writes_its_run_folder(tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["switch"]["accepted"]
+    # signed as a vehicle is, with a key of its own made in the run folder
+    assert stat.S_IMODE((out / "mavlink.key").stat().st_mode) == 0o600
     assert [p["controller"] for p in summary["phases"]] == ["PID", "ADAPTIVE_RS"]
     assert set(summary["modes_seen"]) >= {"PID", "ADAPTIVE_RS"}
     # the raw CAN log decodes with the project's DBC, frame by frame

@@ -24,7 +24,7 @@ def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> No
     cfg.write_text(
         '[can]\ninterface = "virtual"\nchannel = "nobody-here"\n'
         '[loop]\nperiod_s = 0.1\nclock = "lockstep"\n'
-        '[mavlink]\nurl = "udpout:127.0.0.1:9"\n'
+        '[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:9"\n'
     )
     summary = tmp_path / "out" / "summary.json"
     summary.parent.mkdir()
@@ -66,7 +66,7 @@ def test_the_real_process_survives_a_nan_packet_and_ignores_foreign_targets(
     cfg.write_text(
         '[can]\ninterface = "virtual"\nchannel = "nan-test"\n'
         '[loop]\nperiod_s = 0.1\nclock = "realtime"\n'
-        f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
+        f'[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
     )
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--quiet"],
@@ -93,3 +93,46 @@ def test_the_real_process_survives_a_nan_packet_and_ignores_foreign_targets(
         out, _ = proc.communicate(timeout=30)
         gcs.close()
     assert "Traceback" not in out
+
+
+def _run_config(tmp_path: Path, mavlink_table: str) -> str:
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        '[can]\ninterface = "virtual"\nchannel = "nobody-here"\n'
+        '[loop]\nperiod_s = 0.1\nclock = "lockstep"\n'
+        f'[mavlink]\nurl = "udpout:127.0.0.1:9"\n{mavlink_table}'
+    )
+    return str(cfg)
+
+
+def test_a_key_that_others_can_read_is_refused_naming_the_file_mode_and_fix(
+    tmp_path: Path, capsys: Any
+) -> None:
+    key = tmp_path / "mavlink.key"
+    key.write_text(bytes(range(32)).hex() + "\n")
+    key.chmod(0o644)
+    cfg = _run_config(tmp_path, f'key_file = "{key}"\n')
+    assert main(["run", "--config", cfg, "--duration-s", "0.2", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert str(key) in err[0] and "0644" in err[0] and f"chmod 600 {key}" in err[0]
+    key.chmod(0o640)  # group-readable is refused too
+    assert main(["run", "--config", cfg, "--duration-s", "0.2", "--quiet"]) == 2
+    assert "0640" in capsys.readouterr().err
+
+
+def test_unsigned_runs_only_when_the_configuration_says_so_and_warns(
+    tmp_path: Path, capsys: Any
+) -> None:
+    cfg = _run_config(tmp_path, "")
+    assert main(["run", "--config", cfg, "--duration-s", "0.2", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "mavlink.key_file is not set" in err and 'mavlink.signing = "off"' in err
+    assert main(["run", "--duration-s", "0.2", "--quiet"]) == 2  # no configuration at all
+    capsys.readouterr()
+    cfg = _run_config(tmp_path, 'signing = "off"\n')
+    assert main(["run", "--config", cfg, "--duration-s", "0.2", "--quiet"]) == 1  # no board
+    assert "WARNING: MAVLink signing is off" in capsys.readouterr().out
+    both = _run_config(tmp_path, 'signing = "off"\nkey_file = "/k"\n')
+    assert main(["run", "--config", both, "--duration-s", "0.2", "--quiet"]) == 2
+    assert "remove one of the two" in capsys.readouterr().err

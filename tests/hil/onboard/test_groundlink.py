@@ -275,3 +275,20 @@ def test_parameters_are_range_checked() -> None:
     finally:
         veh.link.close()
         gcs.close()
+
+
+def test_an_unsigned_vehicle_says_so_in_a_statustext_every_period() -> None:
+    veh, gcs = pair()
+    veh.gl.unsigned_warning = ("MAVLink signing off: commands not authenticated", 60.0)
+    try:
+        texts = []
+        for now in (100.0, 100.5, 159.0, 160.0):  # the link's own times, not slept
+            veh.gl.service(now)
+            got = gcs.wait(0.2) + gcs.poll()
+            texts += [m for m in got if m.get_type() == "STATUSTEXT"]
+        warned = [t for t in texts if "signing off" in t.text]
+        assert len(warned) == 2  # at 100 s and at 160 s
+        assert warned[0].severity == mavlink.MAV_SEVERITY_WARNING
+    finally:
+        veh.link.close()
+        gcs.close()

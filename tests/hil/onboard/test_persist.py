@@ -321,7 +321,7 @@ def test_sigkill_right_after_an_operators_param_set_keeps_the_change(tmp_path: P
     cfg.write_text(
         '[can]\ninterface = "virtual"\nchannel = "persist-kill"\n'
         '[loop]\nperiod_s = 0.1\nclock = "realtime"\n'
-        f'[mavlink]\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
+        f'[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:{gcs.link.local_port}"\n'
         f'[persist]\npath = "{state}"\nrestart_policy = "resume"\n'
     )
     cmd = [*HIL, "run", "--config", str(cfg)]
