@@ -29,6 +29,7 @@ from typing import Any
 from pymavlink.dialects.v20 import all as mavlink
 
 from hil.ground.mav import MavLink
+from hil.onboard.canforward import CanForwarding
 from protocols.modes import MODE_NAMES, Mode
 
 SEVERITY = {
@@ -155,20 +156,6 @@ class TokenBucket:
         return False
 
 
-@dataclass(slots=True)
-class CanClient:
-    """One ground station watching the bus: its filter, its frames, when it was heard."""
-
-    #: arbitration ids forwarded to it (empty: every id)
-    filter: set[int] = field(default_factory=set)
-    #: forwarding lasts until then (clock s); -inf: not forwarding
-    until: float = -math.inf
-    #: when any message from it last arrived (clock s)
-    heard: float = 0.0
-    #: frames waiting for it (bounded)
-    queue: deque[tuple[int, bytes]] = field(default_factory=lambda: deque(maxlen=64))
-
-
 #: A mode as AVAILABLE_MODES describes it: (custom_mode number, name, user-selectable).
 ModeInfo = tuple[int, str, bool]
 
@@ -214,13 +201,11 @@ class GroundLink:
     TEXT_BURST = 10.0
     #: STATUSTEXTs waiting to be sent (from other threads) at most: the oldest goes.
     TEXT_QUEUE = 32
-    #: CAN_FRAMEs forwarded per second at most, and how long one MAV_CMD_CAN_FORWARD lasts.
-    CAN_FORWARD_RATE_HZ = 100.0
-    CAN_FORWARD_KEEPALIVE_S = 5.0
-    #: ground stations that may forward or filter CAN at once; a client silent this long
-    #: loses its filter and its place
-    CAN_CLIENTS_MAX = 4
-    CAN_CLIENT_EXPIRE_S = 10.0
+    #: CAN forwarding's limits (hil.onboard.canforward.CanForwarding)
+    CAN_FORWARD_RATE_HZ = CanForwarding.RATE_HZ
+    CAN_FORWARD_KEEPALIVE_S = CanForwarding.KEEPALIVE_S
+    CAN_CLIENTS_MAX = CanForwarding.CLIENTS_MAX
+    CAN_CLIENT_EXPIRE_S = CanForwarding.CLIENT_EXPIRE_S
 
     def __init__(
         self,
@@ -241,10 +226,9 @@ class GroundLink:
         self._next_warning = 0.0
         self.modes = modes
         self.clock = clock
-        self.can_forward_allowed = can_forward
-        #: CAN clients by (system, component), at most CAN_CLIENTS_MAX (insertion order)
-        self._can_clients: dict[tuple[int, int], CanClient] = {}
-        self._can_credit = 0.0
+        self.counts: Counter[str] = Counter()
+        #: CAN over MAVLink: its clients, their filters and frames
+        self.can = CanForwarding(self.link.send, self.counts, clock, allowed=can_forward)
         self._last_mode_sent: int | None = None
         self._modes_seen: list[ModeInfo] | None = None
         self.modes_seq = 0
@@ -258,7 +242,6 @@ class GroundLink:
         self._next_hb = 0.0
         self._next_att = 0.0
         self._next_nv = 0.0
-        self.counts: Counter[str] = Counter()
         self.handled: Counter[str] = Counter()  # by message type (bounded: one key a type)
         self.errors_reported: set[str] = set()
         self._texts: deque[tuple[str, str]] = deque(maxlen=self.TEXT_QUEUE)  # sent in order
@@ -284,8 +267,7 @@ class GroundLink:
     def queued(self) -> int:
         """Messages waiting to be sent: at most TEXT_QUEUE + the parameters +
         CAN_CLIENTS_MAX * 64 frames, whatever arrives."""
-        frames = sum(len(c.queue) for c in self._can_clients.values())
-        return len(self._texts) + sum(self._param_pending) + frames
+        return len(self._texts) + sum(self._param_pending) + self.can.queued()
 
     def _send_text(self, severity: str, text: str) -> None:
         """Send a STATUSTEXT now if the rate limit allows (critical ones always)."""
@@ -426,114 +408,17 @@ class GroundLink:
             self._ack(msg, cmd, mavlink.MAV_RESULT_UNSUPPORTED)
 
     # --- CAN over MAVLink (MAV_CMD_CAN_FORWARD, CAN_FRAME, CAN_FILTER_MODIFY)
-    def _can_client(self, who: tuple[int, int]) -> CanClient | None:
-        """The client ``who`` (made if there is room; a silent one's place is reused)."""
-        client = self._can_clients.get(who)
-        if client is not None:
-            return client
-        self._expire_can_clients(self.clock())
-        if len(self._can_clients) >= self.CAN_CLIENTS_MAX:
-            self.counts["can_clients_full"] += 1
-            return None
-        client = self._can_clients[who] = CanClient(heard=self.clock())
-        return client
-
-    def _expire_can_clients(self, now: float) -> None:
-        for who, c in list(self._can_clients.items()):
-            if now - c.heard > self.CAN_CLIENT_EXPIRE_S:
-                del self._can_clients[who]
-                if c.filter:
-                    self.counts["can_filter_expired"] += 1
-
     def _can_forward(self, msg: Any) -> None:
-        cmd, bus = int(msg.command), float(msg.param1)
-        if not self.can_forward_allowed:
-            self._refuse(
-                msg, cmd, mavlink.MAV_RESULT_DENIED, "CAN forward off (mavlink.can_forward)"
-            )
-            return
-        if not math.isfinite(bus) or bus not in (0.0, 1.0):
-            self._refuse(msg, cmd, mavlink.MAV_RESULT_DENIED, "CAN forward: bus must be 0 or 1")
-            return
-        who = (msg.get_srcSystem(), msg.get_srcComponent())
-        if bus == 0.0:
-            client = self._can_clients.get(who)
-            if client is not None:
-                client.until = -math.inf
-                client.queue.clear()
-            self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
-            return
-        client = self._can_client(who)
-        if client is None:
-            self._refuse(
-                msg, cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "CAN forward: too many clients"
-            )
-            return
-        client.until = self.clock() + self.CAN_FORWARD_KEEPALIVE_S
-        self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
-
-    def _can_filter_modify(self, msg: Any) -> None:
-        """The sender's own filter (other clients' are untouched)."""
-        n = int(msg.num_ids)
-        ids = {int(i) for i in list(msg.ids)[: max(0, min(n, 16))]}
-        op = int(msg.operation)
-        if op not in (
-            mavlink.CAN_FILTER_REPLACE,
-            mavlink.CAN_FILTER_ADD,
-            mavlink.CAN_FILTER_REMOVE,
-        ):
-            self.counts["refused_value"] += 1
-            return
-        client = self._can_client((msg.get_srcSystem(), msg.get_srcComponent()))
-        if client is None:
-            return
-        if op == mavlink.CAN_FILTER_REPLACE:
-            client.filter = ids
-        elif op == mavlink.CAN_FILTER_ADD:
-            client.filter = set(list(client.filter | ids)[:16])
+        result, why = self.can.command(msg)
+        if why:
+            self._refuse(msg, int(msg.command), result, why)
         else:
-            client.filter -= ids
-        if client.filter:
-            kept = [f for f in client.queue if f[0] in client.filter]
-            client.queue.clear()
-            client.queue.extend(kept)
+            self._ack(msg, int(msg.command), result)
 
     def forward_can(self, arbitration_id: int, data: bytes) -> None:
-        """A frame seen on the vehicle's bus (called from the control loop: never blocks).
-        Queued for each client that asked for forwarding and whose filter passes the id
-        (an empty filter passes every id)."""
-        now = self.clock()
-        for client in list(self._can_clients.values()):
-            if now > client.until:
-                continue
-            if client.filter and arbitration_id not in client.filter:
-                continue
-            if len(client.queue) == client.queue.maxlen:
-                self.counts["can_forward_dropped"] += 1
-            client.queue.append((arbitration_id, bytes(data[:8])))
-
-    def _stream_can(self, dt_s: float) -> None:
-        """Forwarded frames at CAN_FORWARD_RATE_HZ in all, round robin over the clients,
-        each CAN_FRAME addressed to its client (target system and component)."""
-        clients = [(w, c) for w, c in list(self._can_clients.items()) if c.queue]
-        if not clients:
-            self._can_credit = 0.0
-            return
-        self._can_credit = min(self._can_credit + dt_s * self.CAN_FORWARD_RATE_HZ, 20.0)
-        while clients and self._can_credit >= 1.0:
-            for who, c in list(clients):
-                if not c.queue:
-                    clients.remove((who, c))
-                    continue
-                arb, data = c.queue.popleft()
-                self.link.send(
-                    mavlink.MAVLink_can_frame_message(
-                        *who, 0, len(data), arb, list(data.ljust(8, b"\x00"))
-                    )
-                )
-                self._can_credit -= 1.0
-                if self._can_credit < 1.0:
-                    break
+        """A frame seen on the vehicle's bus (called from the control loop: never blocks);
+        see :meth:`CanForwarding.forward`."""
+        self.can.forward(arbitration_id, data)
 
     def _param_value(self, index: int) -> None:
         p = self.params.params[index]
@@ -612,9 +497,7 @@ class GroundLink:
 
     def _heard(self, msg: Any) -> None:
         """Keep a CAN client's place while it talks (only known clients: bounded)."""
-        client = self._can_clients.get((msg.get_srcSystem(), msg.get_srcComponent()))
-        if client is not None:
-            client.heard = self.clock()
+        self.can.heard((msg.get_srcSystem(), msg.get_srcComponent()), self.clock())
 
     def _refuse(self, msg: Any, command: int, result: int, text: str) -> None:
         self.counts["refused_value"] += 1
@@ -679,7 +562,7 @@ class GroundLink:
                 )
             )
         elif kind == "CAN_FILTER_MODIFY":
-            self._can_filter_modify(msg)
+            self.can.filter_modify(msg)
         elif kind == "PARAM_REQUEST_LIST":
             self._request_list()
         elif kind == "PARAM_REQUEST_READ":
@@ -725,8 +608,8 @@ class GroundLink:
             self._periodic(now)
             mono = self.clock()
             self._stream_params(mono - self._last_service)
-            self._stream_can(mono - self._last_service)
-            self._expire_can_clients(mono)
+            self.can.stream(mono - self._last_service)
+            self.can.expire(mono)
             self._last_service = mono
         except Exception as exc:
             self._handler_failed("send", exc)

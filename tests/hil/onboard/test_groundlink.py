@@ -450,7 +450,7 @@ def test_each_can_client_has_its_own_filter_which_lapses_when_it_falls_silent() 
         assert gl.counts["can_clients_full"] == 2
         for i in range(10_000):  # filters from strangers beyond the limit cost nothing
             inject(veh, _filter([i % 2048]), (2 + i % 250, i // 250))
-        assert len(gl._can_clients) <= GroundLink.CAN_CLIENTS_MAX
+        assert len(gl.can.clients) <= GroundLink.CAN_CLIENTS_MAX
         assert gl.queued() <= GroundLink.TEXT_QUEUE + 1 + GroundLink.CAN_CLIENTS_MAX * 64
     finally:
         veh.link.close()
