@@ -57,11 +57,6 @@ class LoopStats:
     realtime: str = "not requested"
     send_errors: int = 0
     tick_errors: int = 0
-    #: times the schedule was found ahead of the clock (a burst of early samples) and
-    #: put back on the clock's grid
-    reanchors: int = 0
-    #: queued samples passed over after a stall (only the newest is used)
-    stale_samples: int = 0
 
 
 def try_realtime(priority: int) -> str:
@@ -109,15 +104,11 @@ class ControlLoop:
         notifier: Notifier | None = None,
         persister: Persister | None = None,
         reopen_bus: Callable[[], can.BusABC] | None = None,
-        time_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ValueError("loop.clock must be 'realtime' or 'lockstep'")
         self.sup = supervisor
         self.clock = clock
-        #: the real-time schedule's clock (ns; tests inject a simulated one)
-        self.time_ns = time_ns
-        self._stalled = False  # the last real-time tick ended a period or more late
         #: the worker thread of the controllers' background designs (started on first use)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
         ts = supervisor.setup.ts_s
@@ -326,7 +317,7 @@ class ControlLoop:
             pending = self.sup.pending if self.sup.pending is not None else self.sup.auto_mode
             tm.intended_mode = int(pending) if pending is not None else tm.mode
             tm.failsafe = res.mode == Mode.FAILSAFE
-            tm.boot_ms = int((self.time_ns() - self._t0_ns) / 1e6)
+            tm.boot_ms = int((time.monotonic_ns() - self._t0_ns) / 1e6)
             if ps is not None:
                 tm.pitch_rad, tm.pitch_rate_rad_s = ps.pitch_rad, ps.rate_rad_s
             tm.reference_rad = self.sup.reference_rad
@@ -412,7 +403,7 @@ class ControlLoop:
         self.notifier.watchdog()
 
     def _can_heartbeat(self, mode: int) -> None:
-        uptime = min((self.time_ns() - self._t0_ns) / 1e9, 4294967.0)
+        uptime = min((time.monotonic_ns() - self._t0_ns) / 1e9, 4294967.0)
         arb, data = self.tool.encode(ControllerHeartbeat(state=mode, uptime_s=uptime))
         try:
             self.link.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
@@ -448,14 +439,14 @@ class ControlLoop:
         """Run until ``ticks`` ticks, ``duration_s`` of loop time, or :attr:`stop_requested`."""
         self.start_ground()
         if self.stats.ticks == 0:
-            self._t0_ns = self.time_ns()
+            self._t0_ns = time.monotonic_ns()
             for note in self.startup_notes:
                 self.sup.report(self.t_s, "notice", note)
             for warning in self.startup_warnings:
                 self.sup.report(self.t_s, "warning", warning)
         period = self.sup.setup.ts_s
         period_ns = int(period * 1e9)
-        next_due = self.time_ns() + period_ns
+        next_due = time.monotonic_ns() + period_ns
         start_ticks = self.stats.ticks
         try:
             while not self.stop_requested:
@@ -472,50 +463,29 @@ class ControlLoop:
                         self._safe_tick(got[0], got[1])
                     self.t_s += period
                     continue
-                next_due = self._realtime_tick(next_due, period_ns)
+                # real time: wait for the sample of this tick until its deadline
+                deadline = next_due + period_ns // 2
+                got = self.link.receive_sample(
+                    timeout_s=max(0.0, (deadline - time.monotonic_ns()) / 1e9)
+                )
+                woke = time.monotonic_ns()
+                if got is None:
+                    self.stats.lateness_us.append(max(0.0, (woke - deadline) / 1e3))
+                    self._safe_tick(None, woke)
+                else:
+                    self._safe_tick(got[0], got[1])
+                done = time.monotonic_ns()
+                if done - woke > period_ns:
+                    self.stats.overruns += 1
+                next_due += period_ns
+                if done > next_due + period_ns:  # woke a whole period late: skip, do not burst
+                    missed = (done - next_due) // period_ns
+                    self.stats.missed_ticks += int(missed)
+                    next_due += missed * period_ns
+                self.t_s = (next_due - period_ns - self._t0_ns) / 1e9
         except KeyboardInterrupt:
             self.stop_requested = True
         return self.stats
-
-    def _realtime_tick(self, next_due: int, period_ns: int) -> int:
-        """One real-time tick due at ``next_due`` (ns); returns the next one's due time.
-
-        The schedule follows the clock, never leads it: after a stall only the newest
-        of the queued samples is used (the rest are counted), a wake-up more than a
-        period late skips the missed ticks, and a schedule found more than a period
-        ahead of the clock (samples that came early, back to back) is put back on the
-        clock's grid ``t0 + k * period``. So ``t_s``, from which the supervisor measures
-        staleness, is never more than a period ahead of real time, and a lost board
-        fails safe on time."""
-        now = self.time_ns
-        deadline = next_due + period_ns // 2
-        got = self.link.receive_sample(timeout_s=max(0.0, (deadline - now()) / 1e9))
-        woke = now()
-        # after a stall (this wake-up or the last tick's end late) samples have queued up
-        if got is not None and (self._stalled or woke > next_due + period_ns):
-            while (newer := self.link.receive_sample(timeout_s=0.0)) is not None:
-                got = newer
-                self.stats.stale_samples += 1
-        self._stalled = False
-        if got is None:
-            self.stats.lateness_us.append(max(0.0, (woke - deadline) / 1e3))
-            self._safe_tick(None, woke)
-        else:
-            self._safe_tick(got[0], got[1])
-        done = now()
-        if done - woke > period_ns:
-            self.stats.overruns += 1
-        next_due += period_ns
-        if done > next_due + period_ns:  # woke a whole period late: skip, do not burst
-            missed = (done - next_due) // period_ns
-            self.stats.missed_ticks += int(missed)
-            next_due += missed * period_ns
-            self._stalled = True
-        elif next_due > done + period_ns:  # ahead of the clock: back on its grid
-            self.stats.reanchors += 1
-            next_due = self._t0_ns + -(-(done - self._t0_ns) // period_ns) * period_ns
-        self.t_s = (next_due - period_ns - self._t0_ns) / 1e9
-        return next_due
 
     def shutdown(self) -> None:
         """Stop the loop, the ground link's thread and the design worker."""
