@@ -23,7 +23,7 @@ import numpy as np
 import scipy.optimize
 import scipy.signal
 
-from controller.design import Plant, output_sensitivity
+from controller.design import Plant, delay_margin_s, output_sensitivity
 from controller.poly import FloatArray, delay, integrator, mul, roots
 from controller.poly import add as padd
 
@@ -127,6 +127,50 @@ def pid_noise_gain(plant: Plant, gains: PIDGains | None = None, *, n: int = 3200
     w = uniform_grid(n)
     pcl = _closed_loop(plant, r, s)
     return noise_gain(output_sensitivity(plant, r, s, pcl, w))
+
+
+@dataclass(frozen=True, slots=True)
+class LoopMargins:
+    """How far one linear loop is from instability."""
+
+    #: the largest modulus of the closed-loop poles (roots of ``A S + q^-d B R``)
+    spectral_radius: float
+    #: ``1 / max |Syp|`` over ``[0, pi]`` (0 for an unstable loop)
+    modulus_margin: float
+    #: the smallest extra loop delay (samples) that destabilises it (0 for an unstable loop)
+    delay_margin_samples: float
+
+    @property
+    def stable(self) -> bool:
+        """Every closed-loop pole strictly inside the unit circle."""
+        return self.spectral_radius < 1.0
+
+
+def pid_margins(plant: Plant, gains: PIDGains, *, n: int = 4096) -> LoopMargins:
+    """The stability, modulus margin and delay margin of the unsaturated :class:`PID` of
+    ``gains`` on ``plant``.
+
+    The closed loop's characteristic polynomial is ``P = A S + q^-d B R`` with the
+    PID's (R, S) of :func:`pid_as_rst`; the loop is stable when every root of P lies
+    inside the unit circle. The margins are those the designs keep: ``1 / max |Syp|``
+    (``Syp = A S / P``) on ``n`` frequencies in ``[0, pi]`` and the delay margin of
+    :func:`controller.design.delay_margin_s`, in samples. An unstable loop has no
+    margins (both 0).
+
+    References
+    ----------
+    Landau, I. D., Zito, G. (2006). *Digital Control Systems*, Sec. 2.6 and 3.2.
+    """
+    r, s, _ = pid_as_rst(gains, plant.ts_s)
+    pcl = _closed_loop(plant, r, s)
+    z = roots(pcl)
+    rho = float(np.max(np.abs(z))) if z.size else 0.0
+    if not rho < 1.0:
+        return LoopMargins(rho, 0.0, 0.0)
+    w = np.linspace(0.0, math.pi, n)
+    mm = 1.0 / float(np.max(np.abs(output_sensitivity(plant, r, s, pcl, w))))
+    dm = delay_margin_s(plant, r, s, n=n) / plant.ts_s
+    return LoopMargins(rho, mm, dm)
 
 
 def _closed_loop(plant: Plant, r: FloatArray, s: FloatArray) -> FloatArray:

@@ -26,7 +26,7 @@ from controller.design import (
     resonator_polynomials,
 )
 from controller.intersample import Intersample
-from controller.poly import FloatArray, delay, evaluate, mul
+from controller.poly import FloatArray, delay, evaluate, mul, roots
 from controller.rls import ToneEstimator
 from controller.rst import YoulaRST
 from controller.shaping import ShapingSpec, laguerre, laguerre_at, log_grid
@@ -68,6 +68,7 @@ class AdaptiveRS(Protocol):
     def current_rst(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]: ...
     def syp(self, w: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]: ...
     def margins(self) -> tuple[float, float]: ...
+    def spectral_radius(self) -> float: ...
     def required_rate(self, w_rad: float, amplitude: float) -> float: ...
     @property
     def tones_installed(self) -> tuple[Tone, ...]: ...
@@ -223,6 +224,23 @@ class AdaptiveBase:
         w, syp = self.syp(np.linspace(1e-6, math.pi, 8192))
         mm, dm = margins_of_syp(w, syp)
         return mm, dm * self.plant.ts_s
+
+    def spectral_radius(self) -> float:
+        """The largest modulus of the closed-loop poles of the loop now running, from the
+        factors of ``P = A_Q P0`` (the central poles, the Youla filter's, the resonators',
+        the Laguerre poles of the shaping and broadband models): the expanded P is
+        ill-conditioned at fast rates (see :meth:`current_rst`). Not on the real-time path."""
+        factors = [np.asarray(self.p0, dtype=float), np.asarray(self.rst.q[1], dtype=float)]
+        res = self.rst.resonators
+        if res is not None:
+            factors.append(resonator_polynomials(list(res[0]), res[1], res[2])[1])
+        radii = [float(np.max(np.abs(z))) for f in factors if (z := roots(f)).size]
+        sh = self._central.shaped
+        if sh is not None and sh.coef:
+            radii.append(abs(sh.pole))
+        if self.rst.broadband is not None:
+            radii.append(abs(self.rst.broadband[0]))
+        return max(radii, default=0.0)
 
     def current_rs(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(R, S, P) of the controller now running (P = A_Q P0; with the robust scheme's

@@ -236,8 +236,8 @@ class ControlLoop:
                 math.degrees(sup.reference_rad),
                 -45.0,
                 45.0,
-                lambda v: sup.set_reference(math.radians(v)),
-                "pitch reference",
+                lambda v: sup.set_operator_reference(math.radians(v)),
+                "pitch reference (refused where no trim is or the PID fails a margin)",
             )
         )
         store.add(

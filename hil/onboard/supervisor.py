@@ -24,6 +24,7 @@ from controller.pid import PID
 from controller.poly import DesignError
 from hil.config import SupervisorConfig
 from hil.controllers import LoopSetup, ModeController, PIDMode, ScheduledRS, make_pid, make_rs
+from hil.onboard.paramcheck import Verdict, check_pid, check_reference, check_rs
 from protocols.codec import PitchState, SliderStatus
 from protocols.modes import MODE_BY_NAME, Mode
 
@@ -298,11 +299,17 @@ class Supervisor:
     def set_poles(self, **changes: float) -> None:
         """New central poles (continuous-time wn, zeta, aux rate): the RS modes are
         redesigned; the active one restarts bumplessly. Refused (ValueError) if the
-        new design cannot be made."""
+        new design cannot be made, or if its central loop on the model at the
+        reference's trim fails a margin (:func:`hil.onboard.paramcheck.check_rs`)."""
         old_setup = self.setup
         try:
             poles = dataclasses.replace(self.setup.poles, **changes)  # type: ignore[arg-type]
-            self.setup = dataclasses.replace(self.setup, poles=poles)
+            new_setup = dataclasses.replace(self.setup, poles=poles)
+        except (DesignError, ValueError) as exc:
+            raise ValueError(f"no valid design with those poles: {exc}") from exc
+        _refuse(check_rs(new_setup, self.reference_rad, freq_hz=None))
+        try:
+            self.setup = new_setup
             rs, adaptive = self._make_rs(self.cfg.rs_disturbance_hz), self._make_adaptive()
         except (DesignError, ValueError) as exc:
             self.setup = old_setup
@@ -418,10 +425,12 @@ class Supervisor:
     # --- tunables (the ground station's parameters); all bumpless
     def set_rs_tone(self, freq_hz: float) -> None:
         """A new known tone for mode RS (redesigned; bumpless if RS is active).
-        Refused (ValueError) at or above Nyquist, or if no design can be made."""
+        Refused (ValueError) at or above Nyquist, if no design can be made, or if the
+        loop with the tone on the model at the reference's trim fails a margin."""
         ny = 0.5 / self.setup.ts_s
         if not (math.isfinite(freq_hz) and 0 < freq_hz < ny):
             raise ValueError(f"{freq_hz:g} Hz >= Nyquist {ny:g} Hz")
+        _refuse(check_rs(self.setup, self.reference_rad, freq_hz=freq_hz))
         try:
             ctrl = self._make_rs(freq_hz)
         except (DesignError, ValueError) as exc:
@@ -445,8 +454,25 @@ class Supervisor:
         return float(getattr(self._pid().gains, _PID_FIELDS[name]))
 
     def set_pid_gain(self, name: str, value: float) -> None:
+        """A new PID gain (``PID_KP``, ``PID_KI``, ``PID_KD``), in force when PID is next
+        engaged (at once if it is active). Refused (ValueError, the margin named) if the
+        PID loop it makes on the model at the reference's trim fails a margin, in any mode."""
         pid = self._pid()
-        pid.gains = dataclasses.replace(pid.gains, **{_PID_FIELDS[name]: value})
+        gains = dataclasses.replace(pid.gains, **{_PID_FIELDS[name]: value})
+        _refuse(check_pid(self.setup, self.reference_rad, gains))
+        pid.gains = gains
+
+    def set_operator_reference(self, theta_rad: float) -> None:
+        """The operator's reference (PITCH_REF_DEG): :meth:`set_reference` once
+        :meth:`check_reference` passes; refused (ValueError, the reason) otherwise."""
+        _refuse(self.check_reference(theta_rad))
+        self.set_reference(theta_rad)
+
+    def check_reference(self, theta_rad: float) -> Verdict:
+        """Whether the operator may set the reference ``theta_rad``
+        (:func:`hil.onboard.paramcheck.check_reference`). Not on the real-time path."""
+        gains = None if self._pid_mode is None else self._pid_mode.pid.gains
+        return check_reference(self.setup, theta_rad, gains)
 
     def _adaptive(self) -> AdaptiveRS:
         if self._adaptive_mode is None:
@@ -464,3 +490,9 @@ class Supervisor:
 
 
 _PID_FIELDS = {"PID_KP": "kp", "PID_KI": "ki", "PID_KD": "kd"}
+
+
+def _refuse(verdict: Verdict) -> None:
+    """Raise the verdict's reason (ValueError: the parameter store refuses the value)."""
+    if not verdict.ok:
+        raise ValueError(verdict.text)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.pid import PAPER_EQ65, PID, PIDGains, pid_as_rst, tune_pid
+from controller.pid import PAPER_EQ65, PID, PIDGains, pid_as_rst, pid_margins, tune_pid
 from controller.poly import add as padd
 from controller.poly import delay, mul
 from tests.helpers.control import closed_loop_linear, setup_at
@@ -64,3 +64,44 @@ def test_paper_eq65_gains_do_not_stabilise_this_plant() -> None:
     r, s, _ = pid_as_rst(PIDGains(tf_s=1.0, **PAPER_EQ65), 1.0)
     pcl = padd(mul(plant.a, s), mul(delay(plant.d), plant.b, r))
     assert np.max(np.abs(roots(pcl))) > 1.0
+
+
+def _oracle(control, plant, gains):  # type: ignore[no-untyped-def]
+    """python-control's view of the PID loop: (largest |closed-loop pole|, modulus margin,
+    delay margin in samples), from the loop q^-d B R / (A S) in negative feedback."""
+    r, s, _ = pid_as_rst(gains, plant.ts_s)
+    num = np.convolve(np.concatenate([np.zeros(plant.d), plant.b]), r)
+    den = np.convolve(plant.a, s)
+    n = max(num.size, den.size)
+    num, den = np.pad(num, (0, n - num.size)), np.pad(den, (0, n - den.size))
+    loop = control.tf(num, den, plant.ts_s)
+    rho = float(np.max(np.abs(control.feedback(loop, 1).poles())))
+    _, pm, sm, _, wpc, _ = control.stability_margins(loop, returnall=True)
+    pm, wpc = np.atleast_1d(pm), np.atleast_1d(wpc)
+    keep = np.isfinite(pm) & (wpc > 0)
+    dm = np.mod(np.radians(pm[keep]), 2 * np.pi) / (wpc[keep] * plant.ts_s)
+    return rho, float(np.min(sm)), float(np.min(dm)) if dm.size else math.inf
+
+
+@pytest.mark.parametrize(
+    "gains",
+    [
+        PIDGains(kp=-0.01, ki=-0.004, kd=-0.01, tf_s=2.0),
+        PIDGains(kp=-0.05, ki=-0.01, kd=-0.05, tf_s=1.0),
+        PIDGains(kp=-0.05, ki=-0.01, kd=-1.0, tf_s=1.0),  # the issue's PID_KD = -1
+        PIDGains(kp=-0.05, ki=-0.01, kd=-0.67, tf_s=1.0),
+        PIDGains(kp=0.0, ki=-1.0, kd=0.0, tf_s=1.0),
+    ],
+)
+def test_pid_margins_agree_with_python_control(gains: PIDGains) -> None:
+    control = pytest.importorskip("control")
+    plant = setup_at(1.0).plant()
+    got = pid_margins(plant, gains)
+    rho, sm, dm = _oracle(control, plant, gains)
+    assert got.spectral_radius == pytest.approx(rho, rel=1e-6)
+    assert got.stable == (rho < 1.0)
+    if got.stable:
+        assert got.modulus_margin == pytest.approx(sm, rel=2e-2)
+        assert got.delay_margin_samples == pytest.approx(dm, rel=2e-2, abs=2e-2)
+    else:
+        assert got.modulus_margin == 0.0 and got.delay_margin_samples == 0.0

@@ -601,3 +601,99 @@ def test_after_a_stall_and_a_burst_the_schedule_follows_the_clock_and_failsafe_i
         if loop.ground is not None:
             loop.ground.link.close()
         bus.shutdown()
+
+
+#: every settable controller parameter at its range limits (and the issue's PID_KD values)
+_LIMITS = [
+    ("PID_KP", -1.0),
+    ("PID_KP", 0.0),
+    ("PID_KI", -1.0),
+    ("PID_KI", 0.0),
+    ("PID_KD", -1.0),
+    ("PID_KD", -0.67),
+    ("PID_KD", 0.0),
+    ("POLE_WN", 0.05),
+    ("POLE_WN", 5.0),
+    ("POLE_ZETA", 0.1),
+    ("POLE_ZETA", 2.0),
+    ("POLE_AUX_RATE", 0.1),
+    ("POLE_AUX_RATE", 10.0),
+    ("PITCH_REF_DEG", -45.0),
+    ("PITCH_REF_DEG", 45.0),
+    ("RS_TONE_HZ", 1e-4),
+    ("RS_TONE_HZ", 0.4),
+]
+
+_MARGIN_WORDS = ("unstable", "modulus margin", "delay margin", "no trim", "no valid design")
+
+
+def _model_margins(loop: object, name: str) -> tuple[float, float, float]:
+    """(largest |pole|, modulus margin, delay margin samples) of the loop ``name`` governs,
+    recomputed on the model at the reference's trim."""
+    from controller.pid import pid_margins
+    from hil.controllers import make_rs
+    from hil.onboard.paramcheck import rs_margins
+
+    sup = loop.sup  # type: ignore[attr-defined]
+    if name.startswith("PID_") or name == "PITCH_REF_DEG":
+        m = pid_margins(sup.setup.plant(sup.reference_rad), sup.controller(Mode.PID).pid.gains)
+    else:
+        here = dataclasses.replace(sup.setup, theta0_rad=sup.reference_rad)
+        tone = sup.cfg.rs_disturbance_hz if name == "RS_TONE_HZ" else None
+        m = rs_margins(make_rs(here, freq_hz=tone, adaptive=False))
+    return m.spectral_radius, m.modulus_margin, m.delay_margin_samples
+
+
+def test_each_controller_parameter_at_its_limits_is_refused_or_keeps_the_margins() -> None:
+    """In FAILSAFE (no mode engaged): a value is either refused with the margin named, the
+    value in force unchanged, or accepted and the loop it makes keeps the margins."""
+    from hil.controllers import LoopSetup
+    from hil.onboard.loop import ControlLoop
+    from hil.onboard.supervisor import Supervisor
+    from plant_sim.glider import GliderParams
+
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("params"))
+    loop = ControlLoop(bus, Supervisor(LoopSetup(GliderParams(), 1.0, THETA0)))
+    try:
+        refused = []
+        for name, value in _LIMITS:
+            before = loop.params.values()
+            ok, why = loop.params.set(name, value)
+            if ok and name == "PITCH_REF_DEG":  # the PID stays stable at the new trim
+                assert _model_margins(loop, name)[0] < 1.0
+                assert loop.params.set(name, before[name])[0]
+            elif ok:
+                rho, mm, dm = _model_margins(loop, name)
+                assert rho < 1.0 and mm >= 0.499 and dm >= 0.999, (name, value, rho, mm, dm)
+                assert loop.params.set(name, before[name])[0]  # back, for the next limit
+            else:
+                refused.append((name, value, why))
+                assert any(w in why for w in _MARGIN_WORDS) or "Nyquist" in why, why
+                assert loop.params.values() == before  # the value in force is kept
+        assert ("PID_KD", -1.0) in [(n, v) for n, v, _ in refused]
+        assert ("PID_KD", -0.67) in [(n, v) for n, v, _ in refused]
+    finally:
+        loop.shutdown()
+        bus.shutdown()
+
+
+def test_a_refused_gain_is_answered_with_the_value_in_force_and_the_margin() -> None:
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=4)
+        kd = rig.loop.params.values()["PID_KD"]
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["kd"] = rig.gcs.param_set("PID_KD", -1.0)
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=2)
+        ok, got, why = result["kd"]  # type: ignore[misc]
+        assert not ok and math.isclose(got, kd, rel_tol=1e-6, abs_tol=1e-9)
+        assert "refused PID_KD" in why and any(w in why for w in _MARGIN_WORDS), why
+        assert rig.loop.sup.pid_gain("PID_KD") == kd
+    finally:
+        rig.close()
