@@ -140,10 +140,14 @@ class LoopMargins:
     #: the smallest extra loop delay (samples) that destabilises it (0 for an unstable loop)
     delay_margin_samples: float
 
+    #: a pole this close to the unit circle counts as on it: a cancelled integrator
+    #: (ki = 0 leaves 1 - q^-1 in both R and S) has its root at 1 only to rounding
+    UNIT_CIRCLE_TOL = 1e-6
+
     @property
     def stable(self) -> bool:
         """Every closed-loop pole strictly inside the unit circle."""
-        return self.spectral_radius < 1.0
+        return self.spectral_radius < 1.0 - self.UNIT_CIRCLE_TOL
 
 
 def pid_margins(plant: Plant, gains: PIDGains, *, n: int = 4096) -> LoopMargins:
@@ -165,7 +169,7 @@ def pid_margins(plant: Plant, gains: PIDGains, *, n: int = 4096) -> LoopMargins:
     pcl = _closed_loop(plant, r, s)
     z = roots(pcl)
     rho = float(np.max(np.abs(z))) if z.size else 0.0
-    if not rho < 1.0:
+    if not LoopMargins(rho, 0.0, 0.0).stable:
         return LoopMargins(rho, 0.0, 0.0)
     w = np.linspace(0.0, math.pi, n)
     mm = 1.0 / float(np.max(np.abs(output_sensitivity(plant, r, s, pcl, w))))

@@ -8,7 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from controller.pid import PAPER_EQ65, PID, PIDGains, pid_as_rst, pid_margins, tune_pid
+from controller.pid import (
+    PAPER_EQ65,
+    PID,
+    LoopMargins,
+    PIDGains,
+    pid_as_rst,
+    pid_margins,
+    tune_pid,
+)
 from controller.poly import add as padd
 from controller.poly import delay, mul
 from tests.helpers.control import closed_loop_linear, setup_at
@@ -99,7 +107,7 @@ def test_pid_margins_agree_with_python_control(gains: PIDGains) -> None:
     got = pid_margins(plant, gains)
     rho, sm, dm = _oracle(control, plant, gains)
     assert got.spectral_radius == pytest.approx(rho, rel=1e-6)
-    assert got.stable == (rho < 1.0)
+    assert got.stable == (rho < 1.0 - LoopMargins.UNIT_CIRCLE_TOL)
     if got.stable:
         assert got.modulus_margin == pytest.approx(sm, rel=2e-2)
         assert got.delay_margin_samples == pytest.approx(dm, rel=2e-2, abs=2e-2)

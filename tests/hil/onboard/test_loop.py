@@ -664,7 +664,7 @@ def test_each_controller_parameter_at_its_limits_is_refused_or_keeps_the_margins
                 assert loop.params.set(name, before[name])[0]
             elif ok:
                 rho, mm, dm = _model_margins(loop, name)
-                assert rho < 1.0 and mm >= 0.499 and dm >= 0.999, (name, value, rho, mm, dm)
+                assert rho < 1.0 - 1e-6 and mm >= 0.499 and dm >= 0.999, (name, value, rho, mm, dm)
                 assert loop.params.set(name, before[name])[0]  # back, for the next limit
             else:
                 refused.append((name, value, why))
@@ -672,6 +672,7 @@ def test_each_controller_parameter_at_its_limits_is_refused_or_keeps_the_margins
                 assert loop.params.values() == before  # the value in force is kept
         assert ("PID_KD", -1.0) in [(n, v) for n, v, _ in refused]
         assert ("PID_KD", -0.67) in [(n, v) for n, v, _ in refused]
+        assert ("PID_KI", 0.0) in [(n, v) for n, v, _ in refused]  # no integral action
     finally:
         loop.shutdown()
         bus.shutdown()
