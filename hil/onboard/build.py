@@ -320,7 +320,11 @@ def restore(loop: ControlLoop, path: str, policy: str) -> Mode | None:
     applied = 0
     on_change, loop.params.on_change = loop.params.on_change, None  # no rewrite while restoring
     try:
-        for name, value in saved.params.items():
+        # the reference last: the gains and poles are checked at the start trim, where they
+        # were accepted unless the reference moved first, and the reference needs only a
+        # trim and a stable PID (hil.onboard.paramcheck.check_reference)
+        order = sorted(saved.params.items(), key=lambda kv: kv[0] == "PITCH_REF_DEG")
+        for name, value in order:
             if name in ControlLoop.NOT_PERSISTED:
                 continue
             ok, why = loop.params.set(name, value)

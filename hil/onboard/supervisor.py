@@ -456,9 +456,12 @@ class Supervisor:
     def set_pid_gain(self, name: str, value: float) -> None:
         """A new PID gain (``PID_KP``, ``PID_KI``, ``PID_KD``), in force when PID is next
         engaged (at once if it is active). Refused (ValueError, the margin named) if the
-        PID loop it makes on the model at the reference's trim fails a margin, in any mode."""
+        PID loop it makes on the model at the reference's trim fails a margin, in any mode;
+        the value in force is always accepted (it changes nothing)."""
         pid = self._pid()
         gains = dataclasses.replace(pid.gains, **{_PID_FIELDS[name]: value})
+        if gains == pid.gains:  # nothing changes (a restore, a repeated PARAM_SET)
+            return
         _refuse(check_pid(self.setup, self.reference_rad, gains))
         pid.gains = gains
 

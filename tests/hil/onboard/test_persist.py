@@ -423,3 +423,32 @@ def test_a_disk_that_frees_up_gets_the_state_and_says_so(
         assert persist.load_pending(state) is None
     finally:
         v.crash()
+
+
+def test_restore_checks_the_gains_before_moving_the_reference(tmp_path: Path) -> None:
+    """Live, PID_KD -0.001 (modulus margin 0.53 at -17 deg, 0.49 at -10) was accepted at
+    the start trim and the reference moved after it: restore reaches the same state, and
+    the tuned gains in force restore as they are."""
+    from hil.controllers import LoopSetup
+    from hil.onboard.build import restore
+    from hil.onboard.loop import ControlLoop
+    from hil.onboard.supervisor import Supervisor
+    from plant_sim.glider import GliderParams
+    from tests.helpers.control import THETA0
+
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("restore"))
+    loop = ControlLoop(bus, Supervisor(LoopSetup(GliderParams(), 1.0, THETA0)))
+    try:
+        params = loop.params.values()
+        params.update({"PITCH_REF_DEG": -10.0, "PID_KD": -0.001})
+        path = tmp_path / "state.json"
+        path.write_bytes(persist.encode(Saved(mode=0, params=params)))
+        restore(loop, str(path), "failsafe")
+        assert not [n for n in loop.startup_notes if "not applied" in n], loop.startup_notes
+        assert loop.params.values()["PID_KD"] == -0.001
+        assert loop.params.values()["PITCH_REF_DEG"] == -10.0
+        ok, why = loop.params.set("PID_KD", -0.0011)  # a new gain: checked at -10 deg
+        assert not ok and "modulus margin" in why, why
+    finally:
+        loop.shutdown()
+        bus.shutdown()
