@@ -510,3 +510,59 @@ def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> Non
     assert max(b - a for a, b in itertools.pairwise(before)) < 0.2
     assert set(senders) == {"control-loop"}
     assert ground_alive == [True]  # the MAVLink thread went on; it does not feed the watchdog
+
+
+def test_each_controller_parameter_at_its_limits_is_refused_or_keeps_the_margins() -> None:
+    """In FAILSAFE (no mode engaged): a value is either refused with the margin named, the
+    value in force unchanged, or accepted and the loop it makes keeps the margins."""
+    from hil.controllers import LoopSetup
+    from hil.onboard.loop import ControlLoop
+    from hil.onboard.supervisor import Supervisor
+    from plant_sim.glider import GliderParams
+
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("params"))
+    loop = ControlLoop(bus, Supervisor(LoopSetup(GliderParams(), 1.0, THETA0)))
+    try:
+        refused = []
+        for name, value in _LIMITS:
+            before = loop.params.values()
+            ok, why = loop.params.set(name, value)
+            if ok and name == "PITCH_REF_DEG":  # the PID stays stable at the new trim
+                assert _model_margins(loop, name)[0] < 1.0
+                assert loop.params.set(name, before[name])[0]
+            elif ok:
+                rho, mm, dm = _model_margins(loop, name)
+                assert rho < 1.0 - 1e-6 and mm >= 0.499 and dm >= 0.999, (name, value, rho, mm, dm)
+                assert loop.params.set(name, before[name])[0]  # back, for the next limit
+            else:
+                refused.append((name, value, why))
+                assert any(w in why for w in _MARGIN_WORDS) or "Nyquist" in why, why
+                assert loop.params.values() == before  # the value in force is kept
+        assert ("PID_KD", -1.0) in [(n, v) for n, v, _ in refused]
+        assert ("PID_KD", -0.67) in [(n, v) for n, v, _ in refused]
+        assert ("PID_KI", 0.0) in [(n, v) for n, v, _ in refused]  # no integral action
+    finally:
+        loop.shutdown()
+        bus.shutdown()
+
+
+def test_a_refused_gain_is_answered_with_the_value_in_force_and_the_margin() -> None:
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=4)
+        kd = rig.loop.params.values()["PID_KD"]
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["kd"] = rig.gcs.param_set("PID_KD", -1.0)
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=2)
+        ok, got, why = result["kd"]  # type: ignore[misc]
+        assert not ok and math.isclose(got, kd, rel_tol=1e-6, abs_tol=1e-9)
+        assert "refused PID_KD" in why and any(w in why for w in _MARGIN_WORDS), why
+        assert rig.loop.sup.pid_gain("PID_KD") == kd
+    finally:
+        rig.close()
