@@ -66,17 +66,26 @@ class SupervisorConfig:
         failsafe. None (default): a glider is out of contact for hours at a time,
         and that is normal.
     health_window_s, health_error_deg, health_error_frac, health_stop_frac,
-    health_rate_frac, health_fallback : the controller health monitor. Over the last
-        ``health_window_s`` in RS or ADAPTIVE_RS (after as long again since the mode
-        or the reference changed), if ``|pitch - reference|`` exceeded
-        ``health_error_deg`` for more than ``health_error_frac`` of the samples, or the
-        command sat at a slider stop more than ``health_stop_frac`` of them, or moved
-        at the slider's rate limit more than ``health_rate_frac`` of them, the
-        supervisor leaves for ``health_fallback`` (PID or FAILSAFE), says why, and
-        stays there until an operator chooses again. The defaults are the robustness
-        sweep's own line between bounded and unstable (docs/robustness.md): every
-        stable run there keeps its error under 10 deg once settled; every limit cycle
-        sits at the stops more than 20 % or at the rate limit more than 50 % of the
+    health_rate_frac, health_fallback, health_step_tau_s, health_stop_error_deg : the
+        controller health monitor, in every controller mode (PID included). Over the
+        last ``health_window_s`` (after as long again since the mode started), if
+        ``|pitch - reference|`` exceeded its allowance (``health_error_deg`` plus the
+        last reference step, decaying with ``health_step_tau_s``: the transient a step
+        of that size is allowed) for more than ``health_error_frac`` of the samples, or
+        the command sat at a slider stop with more than ``health_stop_error_deg`` of
+        error more than ``health_stop_frac`` of them, or moved at the slider's rate
+        limit more than ``health_rate_frac`` of them, the supervisor leaves the mode,
+        says why in one STATUSTEXT, and stays out until an operator chooses again: RS
+        and ADAPTIVE_RS for ``health_fallback`` (PID or FAILSAFE), PID for FAILSAFE
+        (the fixed law a failing adaptive one falls back to; when it fails too the
+        model is wrong and the slider's safe position is the safe choice). Detection
+        bound: an error that stays over its allowance trips within
+        ``health_error_frac * health_window_s`` plus one period (30 s by default), and
+        never sooner than ``2 * health_window_s`` after the mode started. The defaults
+        are the robustness sweep's own line between bounded and unstable
+        (docs/robustness.md): every stable run there keeps its error under 10 deg once
+        settled; every limit cycle sits at the stops more than 20 % or at the rate limit
+        more than 50 % of the
         time. ``health_window_s = 0`` turns the monitor off.
     """
 
@@ -91,6 +100,8 @@ class SupervisorConfig:
     health_stop_frac: float = 0.2
     health_rate_frac: float = 0.5
     health_fallback: str = "PID"
+    health_step_tau_s: float = 20.0
+    health_stop_error_deg: float = 3.0
 
     def __post_init__(self) -> None:
         if not self.health_window_s >= 0:
@@ -100,6 +111,10 @@ class SupervisorConfig:
         for name in ("health_error_frac", "health_stop_frac", "health_rate_frac"):
             if not 0 < getattr(self, name) <= 1:
                 raise ConfigError(f"supervisor.{name} must lie in (0, 1]")
+        if not self.health_step_tau_s > 0:
+            raise ConfigError("supervisor.health_step_tau_s must be > 0")
+        if not self.health_stop_error_deg >= 0:
+            raise ConfigError("supervisor.health_stop_error_deg must be >= 0")
         if self.health_fallback not in ("PID", "FAILSAFE"):
             raise ConfigError("supervisor.health_fallback must be PID or FAILSAFE")
         if not self.stale_periods >= 1.0:

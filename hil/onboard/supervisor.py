@@ -72,6 +72,9 @@ class Supervisor:
     _bus_resume: Mode | None = None
     _health: deque[tuple[bool, bool, bool]] = field(default_factory=lambda: deque(maxlen=2))
     _health_last_u: float = 0.0
+    _step_rad: float = 0.0  # the last reference step's error allowance (rad)
+    _step_t_s: float = math.nan  # when it was made (nan: at the next tick)
+    _health_failsafe_reason: str = ""
     health_trips: int = 0
     _last_bus_notice_t: float = -math.inf
     on_event: Callable[[Event], None] | None = None
@@ -185,26 +188,59 @@ class Supervisor:
         return ""
 
     def set_reference(self, theta_rad: float) -> None:
-        if theta_rad != self.reference_rad:
-            self._health_restart()  # a new reference: a new transient, not ill health
+        """A new pitch reference; its step widens the health monitor's error envelope."""
+        if theta_rad != self.reference_rad and math.isfinite(self.reference_rad):
+            # a new transient, not ill health: the monitor judges the error against
+            # what a step of this size allows (stamped at the next tick, which has a time)
+            step = abs(theta_rad - self.reference_rad) + self._envelope_now()
+            self._step_rad, self._step_t_s = step, math.nan
         self.reference_rad = theta_rad
 
     # --- the controller health monitor
     def _health_restart(self) -> None:
         self._health.clear()
 
+    def _envelope_now(self, t_s: float | None = None) -> float:
+        """What is left of the last reference step's allowance (rad)."""
+        if self._step_rad <= 0 or t_s is None or not math.isfinite(self._step_t_s):
+            return self._step_rad
+        return self._step_rad * math.exp(-(t_s - self._step_t_s) / self.cfg.health_step_tau_s)
+
+    def health_limit_rad(self, t_s: float) -> float:
+        """The error the monitor allows at ``t_s``: ``health_error_deg`` plus what remains
+        of the last reference step, decaying with ``health_step_tau_s`` (a reference
+        model of the step's transient: a large reference is not a fault, only an error
+        large for what the loop was asked to do)."""
+        if self._step_rad > 0 and not math.isfinite(self._step_t_s):
+            self._step_t_s = t_s
+        return math.radians(self.cfg.health_error_deg) + self._envelope_now(t_s)
+
     def _health_check(self, t_s: float, u: float, y: float) -> None:
-        """Watch RS and ADAPTIVE_RS; leave them for the fallback when they misbehave."""
+        """Watch every controller mode (PID included); leave a misbehaving one for its
+        fallback, said in one STATUSTEXT. RS and ADAPTIVE_RS fall back to
+        ``health_fallback``; PID, the most conservative law there is, to FAILSAFE.
+
+        Over the judged window (the last ``health_window_s``, after as long again since
+        the mode started) a sample counts as *in error* when ``|e|`` exceeds
+        :meth:`health_limit_rad`, as *at a stop* only when the slider is at a travel
+        stop and ``|e|`` is also over ``health_stop_error_deg`` (a large reference may
+        need the slider near its stop: that is authority used, not lost), and as *rate
+        limited* when the command moved at the slider's speed limit. Bound: an error
+        that stays over the limit trips at most ``health_error_frac * health_window_s``
+        plus one period after it started, and no sooner than ``2 * health_window_s``
+        after the mode was entered."""
         cfg = self.cfg
-        if cfg.health_window_s <= 0 or self.mode not in (Mode.RS, Mode.ADAPTIVE_RS):
+        if cfg.health_window_s <= 0 or self.mode == Mode.FAILSAFE:
             return
         ts = self.setup.ts_s
         n = max(2, round(cfg.health_window_s / ts))
         if self._health.maxlen != 2 * n:
             self._health = deque(self._health, maxlen=2 * n)
         lim = self.setup.params.slider
-        err = abs(y - self.reference_rad) > math.radians(cfg.health_error_deg)
-        stop = u <= lim.travel_min_m + 1e-6 or u >= lim.travel_max_m - 1e-6
+        e = abs(y - self.reference_rad)
+        err = e > self.health_limit_rad(t_s)
+        at_stop = u <= lim.travel_min_m + 1e-6 or u >= lim.travel_max_m - 1e-6
+        stop = at_stop and e > math.radians(cfg.health_stop_error_deg)
         rate = abs(u - self._health_last_u) >= 0.999 * lim.speed_max_m_s * ts
         self._health_last_u = u
         self._health.append((err, stop, rate))
@@ -213,23 +249,21 @@ class Supervisor:
         window = list(self._health)[n:]
         fracs = [sum(w[i] for w in window) / n for i in range(3)]
         limits = (cfg.health_error_frac, cfg.health_stop_frac, cfg.health_rate_frac)
-        whys = (
-            f"error over {cfg.health_error_deg:g} deg",
-            "slider at its stops",
-            "slider at its rate limit",
-        )
+        whys = (f"error > {cfg.health_error_deg:g} deg", "at stops", "at rate limit")
         for frac, limit, why in zip(fracs, limits, whys, strict=True):
             if frac > limit:
-                target = Mode[cfg.health_fallback]
-                self._emit(
-                    t_s,
-                    "critical",
-                    f"{self.mode.name} unhealthy: {why} {100 * frac:.0f}%; -> {target.name}",
-                )
-                self.health_trips += 1
-                self.pending = target
-                self._health_restart()
+                self._health_trip(t_s, f"{why} {100 * frac:.0f}%")
                 return
+
+    def _health_trip(self, t_s: float, why: str) -> None:
+        target = Mode.FAILSAFE if self.mode == Mode.PID else Mode[self.cfg.health_fallback]
+        text = f"{self.mode.name} unhealthy: {why}; -> {target.name}"
+        self._emit(t_s, "critical", text)
+        self.health_trips += 1
+        self.pending = target
+        if target == Mode.FAILSAFE:
+            self._health_failsafe_reason = text
+        self._health_restart()
 
     def _board_fault(self) -> str:
         st = self.last_status
@@ -339,6 +373,9 @@ class Supervisor:
         self.mode = target
         if target != Mode.FAILSAFE:
             self.failsafe_reason = ""
+        elif self._health_failsafe_reason:
+            self.failsafe_reason = self._health_failsafe_reason
+        self._health_failsafe_reason = ""
 
     def tick(
         self, t_s: float, sample: PitchState | None, *, learn_later: bool = False

@@ -4,12 +4,14 @@ the recovery, its notices summarised)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import can
 import numpy as np
+import pytest
 
-from hil.controllers import LoopSetup
+from hil.controllers import LoopSetup, PIDMode
 from hil.onboard.supervisor import Mode, Supervisor
 from plant_sim.board import BoardConfig, BoardCore
 from plant_sim.glider import GliderParams
@@ -287,3 +289,53 @@ def test_a_flapping_bus_is_summarised_not_announced_change_by_change() -> None:
     finally:
         spy.shutdown()
         rig.close()
+
+
+def test_a_diverging_pid_is_left_for_failsafe_within_the_stated_bound() -> None:
+    """Gains of the wrong sign (positive feedback), set on the controller object (past
+    the parameter checks): the monitor, which now watches PID too, leaves it for FAILSAFE within
+    health_error_frac * health_window_s + one period of the error passing its limit."""
+    rig = Rig()
+    rig.run(2)
+    rig.sup.request_mode(int(Mode.PID), rig.t)
+    rig.run(300)
+    assert rig.sup.mode == Mode.PID and rig.sup.health_trips == 0
+    ctrl = rig.sup.controller(Mode.PID)
+    assert isinstance(ctrl, PIDMode)
+    g = ctrl.pid.gains
+    ctrl.pid.gains = dataclasses.replace(g, kp=-g.kp, ki=-g.ki, kd=-g.kd)  # positive feedback
+    t_bad, over = rig.t, None
+    while rig.sup.mode == Mode.PID and rig.t < t_bad + 600:
+        rig.run(1)
+        e = abs(rig.core.true_pitch() - rig.sup.reference_rad)
+        if over is None and e > rig.sup.health_limit_rad(rig.t):
+            over = rig.t
+    assert rig.sup.mode == Mode.FAILSAFE
+    assert over is not None
+    cfg = rig.sup.cfg
+    assert rig.t - over <= cfg.health_error_frac * cfg.health_window_s + 2 * TS
+    trips = [e for e in rig.sup.events if "unhealthy" in e.text]
+    assert len(trips) == 1 and trips[0].text.startswith("PID unhealthy")
+    assert "FAILSAFE" in trips[0].text and trips[0].severity == "critical"
+    assert "PID unhealthy" in rig.sup.failsafe_reason
+
+
+@pytest.mark.parametrize("mode", [Mode.RS, Mode.ADAPTIVE_RS])
+def test_rs_modes_never_trip_across_the_paper_range_and_at_minus_45(mode: Mode) -> None:
+    """Eq. 66's -17 -> +17 deg step, then the largest steps the operator may ask for
+    (PITCH_REF_DEG spans -45..45): good tracking of a large reference is not a fault,
+    although the slider then works near its stop."""
+    rig = Rig()
+    rig.run(2)
+    rig.sup.request_mode(int(mode), rig.t)
+    worst = 0.0
+    for ref_deg in (-17.0, 17.0, -45.0, 45.0, -45.0, -17.0):
+        rig.sup.set_reference(math.radians(ref_deg))
+        rig.run(150)
+        worst = max(worst, abs(math.degrees(rig.core.true_pitch()) - ref_deg))
+        assert rig.sup.mode == mode, [e.text for e in rig.sup.events]
+    rig.sup.set_reference(math.radians(-45.0))
+    rig.run(1200)  # twenty minutes held at -45 deg
+    assert rig.sup.mode == mode and rig.sup.health_trips == 0
+    assert abs(math.degrees(rig.core.true_pitch()) + 45.0) < 2.0
+    assert worst < 2.0
