@@ -41,6 +41,11 @@ from protocols.codec import FAULT_EFFECTS, FAULTS
 TS_S = 0.1
 #: A clean stretch: one mode, no fault, for at least this long (s of loop time).
 CLEAN_MIN_S = 120.0
+#: ...and settled: a row is clean only this long after any event (a fault set or
+#: cleared, an accepted mode request or PARAM_SET such as a reference change).
+SETTLE_S = 60.0
+#: The soak fails when any mode but FAILSAFE has a clean stretch above this (deg).
+ES_BOUND_DEG = 3.0
 #: Faults the soak injects, each for a while: every simulator fault but ``bus_off``
 #: runs open-ended until cleared; bus_off is given a duration (the kernel's restart-ms).
 SOAK_FAULTS = tuple(FAULTS)
@@ -80,11 +85,23 @@ class Schedule:
 class Soak:
     """One soak run; :meth:`run` returns the JSON document."""
 
-    def __init__(self, *, hours: float, seed: int, record: str | None) -> None:
+    def __init__(
+        self,
+        *,
+        hours: float,
+        seed: int,
+        record: str | None,
+        tamper: Any = None,
+        schedule: dict[str, float] | None = None,
+    ) -> None:
         self.hours = hours
         self.seed = seed
         self.rng = random.Random(seed)
-        self.sched = Schedule(self.rng)
+        self.sched = Schedule(self.rng, **(schedule or {}))
+        #: a test's hook, called with the loop after the warm-up (e.g. to set a
+        #: destabilising gain on the controller object, past the parameter checks)
+        self.tamper = tamper
+        self._last_event_s = -math.inf
         self.exceptions: list[str] = []
         self.faults: dict[str, int] = {}
         self.requests = {"mode": 0, "mode_accepted": 0, "param": 0, "param_accepted": 0}
@@ -165,6 +182,8 @@ class Soak:
         fault_until: dict[str, float] = {}
         port = loop.ground.link.local_port if loop.ground is not None else 0
         loop.run(ticks=200)  # warm up before the first memory reading
+        if self.tamper is not None:
+            self.tamper(loop)
         rss0 = rss_mb()
         self._rss.append((loop.t_s, rss0))
         half: tuple[float, float] | None = None  # (loop s, MB) at half the run
@@ -186,13 +205,14 @@ class Soak:
                 self._rss.append((t, rss_mb()))
             if half is None and t >= 0.5 * end_s:
                 half = (t, rss_mb())
-            clean = not core.faults
+            clean = not core.faults and t - self._last_event_s >= SETTLE_S - 1e-6
             tm = loop.snapshot()
             self._rows.append((t, tm.mode, clean, abs(core.true_pitch() - loop.sup.reference_rad)))
             for name, until in list(fault_until.items()):
                 if t >= until:
                     core.set_fault(name, False)
                     del fault_until[name]
+                    self._last_event_s = t
             if t >= next_fault:
                 name = self.rng.choice(SOAK_FAULTS)
                 default = FAULT_EFFECTS[name][1]
@@ -202,6 +222,7 @@ class Soak:
                 if name != "bus_off":
                     fault_until[name] = t + span
                 self.faults[name] = self.faults.get(name, 0) + 1
+                self._last_event_s = t
                 next_fault = s.next_after(t, s.fault_every_s)
             if t >= next_mode:
                 # an operator: mostly back to a controller after a failsafe; sometimes
@@ -210,9 +231,12 @@ class Soak:
                 ok, _ = loop.request_mode(mode)
                 self.requests["mode"] += 1
                 self.requests["mode_accepted"] += int(ok)
+                if ok:
+                    self._last_event_s = t
                 next_mode = s.next_after(t, s.mode_every_s)
             if t >= next_param:
-                self._param(loop)
+                if self._param(loop):
+                    self._last_event_s = t
                 next_param = s.next_after(t, s.param_every_s)
             while t >= next_junk:
                 self._junk(junk_bus, sock, port)
@@ -221,10 +245,11 @@ class Soak:
                 progress(min(t, end_s), end_s)
         return self._report(loop, rss0, half, time.perf_counter() - t_wall)
 
-    def _param(self, loop: Any) -> None:
+    def _param(self, loop: Any) -> bool:
+        """One PARAM_SET, valid or not; whether it was accepted."""
         p = self.rng.choice(loop.params.params)
         if p.name == "SIM_FAULT":
-            return
+            return False
         span = p.hi - p.lo
         value = self.rng.choice(
             [p.value, p.lo + self.rng.random() * span, p.hi + span, math.nan, math.inf, -1e9]
@@ -232,6 +257,7 @@ class Soak:
         ok, _ = loop.params.set(p.name, value)
         self.requests["param"] += 1
         self.requests["param_accepted"] += int(ok)
+        return bool(ok)
 
     def _junk(self, bus: can.BusABC, sock: socket.socket, port: int) -> None:
         rng = self.rng
@@ -247,7 +273,8 @@ class Soak:
             self.junk["mavlink_datagrams"] += 1
 
     def _es_by_mode(self) -> dict[str, dict[str, float | int]]:
-        """Es over clean stretches (one mode, no fault, >= CLEAN_MIN_S): the max |e| over
+        """Es over clean stretches (one mode, no fault, SETTLE_S after any event,
+        >= CLEAN_MIN_S): the max |e| over
         each stretch's second half; per mode, the stretches' median and max."""
         out: dict[str, list[float]] = {}
         rows = self._rows
@@ -306,7 +333,11 @@ class Soak:
             "recording_stats": (
                 dataclasses.asdict(self._recorder.stats) if self._recorder is not None else None
             ),
-            "es_deg_by_mode": self._es_by_mode(),
+            "es_deg_by_mode": (es := self._es_by_mode()),
+            "es_bound_deg": ES_BOUND_DEG,
+            "es_over_bound": sorted(
+                m for m, v in es.items() if m != "FAILSAFE" and v["max"] > ES_BOUND_DEG
+            ),
             "wall_s": wall_s,
         }
 
@@ -341,10 +372,18 @@ def main(args: argparse.Namespace) -> int:
         + f"; recorder {'on' if doc['recording'] else 'off'}); wall {doc['wall_s']:.0f} s"
     )
     for mode, es in doc["es_deg_by_mode"].items():
+        verdict = "OVER" if mode in doc["es_over_bound"] else "ok"
         c.print(
             f"  Es {mode}: median {es['median']:.3f}, max {es['max']:.3f} deg"
-            f" over {es['stretches']} clean stretches"
+            f" over {es['stretches']} clean stretches ({verdict}: bound"
+            f" {doc['es_bound_deg']:g} deg{'' if mode != 'FAILSAFE' else ', not judged'})"
         )
     if args.json:
         write_json(args.json, doc)
-    return 0 if doc["exceptions"] == 0 else 1
+    return verdict_code(doc)
+
+
+def verdict_code(doc: dict[str, Any]) -> int:
+    """1 when anything escaped or a mode other than FAILSAFE tracked worse than
+    ES_BOUND_DEG over a clean stretch: the soak judges what the vehicle did."""
+    return 0 if doc["exceptions"] == 0 and not doc["es_over_bound"] else 1

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 from hil.cli import main
+from hil.commands.soak import Soak, verdict_code
+from hil.onboard.supervisor import Mode
 
 
 def test_a_short_soak_has_no_exceptions_and_reports_its_keys(tmp_path: Path) -> None:
@@ -21,6 +25,8 @@ def test_a_short_soak_has_no_exceptions_and_reports_its_keys(tmp_path: Path) -> 
         "rss_end_mb",
         "rss_growth_mb_per_h",
         "es_deg_by_mode",
+        "es_bound_deg",
+        "es_over_bound",
     ):
         assert key in doc, key
     assert doc["exceptions"] == 0, doc["exception_messages"]
@@ -28,3 +34,24 @@ def test_a_short_soak_has_no_exceptions_and_reports_its_keys(tmp_path: Path) -> 
     assert doc["junk"]["can_frames"] > 10 and doc["junk"]["mavlink_datagrams"] > 10
     assert doc["requests"]["param"] >= 1 and doc["requests"]["mode"] >= 1
     assert sum(doc["can_drops"].values()) > 0  # the junk was dropped, and counted
+
+
+def test_a_destabilised_pid_stretch_fails_the_soak() -> None:
+    """Honest sabotage: the monitor off and PID's gains sign-flipped on the controller
+    object (past the parameter checks), no scheduled faults, modes or PARAM_SETs: PID
+    sits far from its reference over clean stretches and the verdict is 1."""
+
+    def tamper(loop: Any) -> None:
+        sup = loop.sup
+        sup.cfg = dataclasses.replace(sup.cfg, health_window_s=0.0)
+        ctrl = sup.controller(Mode.PID)
+        g = ctrl.pid.gains
+        ctrl.pid.gains = dataclasses.replace(g, kp=-g.kp, ki=-g.ki, kd=-g.kd)
+        assert loop.request_mode(int(Mode.PID))[0]
+
+    never = {"fault_every_s": 1e9, "mode_every_s": 1e9, "param_every_s": 1e9}
+    doc = Soak(hours=0.1, seed=4, record=None, tamper=tamper, schedule=never).run()
+    assert doc["es_deg_by_mode"]["PID"]["stretches"] >= 1
+    assert doc["es_deg_by_mode"]["PID"]["max"] > doc["es_bound_deg"] == 3.0
+    assert doc["es_over_bound"] == ["PID"]
+    assert verdict_code(doc) == 1
