@@ -512,6 +512,46 @@ def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> Non
     assert ground_alive == [True]  # the MAVLink thread went on; it does not feed the watchdog
 
 
+_LIMITS = [
+    ("PID_KP", -1.0),
+    ("PID_KP", 0.0),
+    ("PID_KI", -1.0),
+    ("PID_KI", 0.0),
+    ("PID_KD", -1.0),
+    ("PID_KD", -0.67),
+    ("PID_KD", 0.0),
+    ("POLE_WN", 0.05),
+    ("POLE_WN", 5.0),
+    ("POLE_ZETA", 0.1),
+    ("POLE_ZETA", 2.0),
+    ("POLE_AUX_RATE", 0.1),
+    ("POLE_AUX_RATE", 10.0),
+    ("PITCH_REF_DEG", -45.0),
+    ("PITCH_REF_DEG", 45.0),
+    ("RS_TONE_HZ", 1e-4),
+    ("RS_TONE_HZ", 0.4),
+]
+
+_MARGIN_WORDS = ("unstable", "modulus margin", "delay margin", "no trim", "no valid design")
+
+
+def _model_margins(loop: object, name: str) -> tuple[float, float, float]:
+    """(largest |pole|, modulus margin, delay margin samples) of the loop ``name`` governs,
+    recomputed on the model at the reference's trim."""
+    from controller.pid import pid_margins
+    from hil.controllers import make_rs
+    from hil.onboard.paramcheck import rs_margins
+
+    sup = loop.sup  # type: ignore[attr-defined]
+    if name.startswith("PID_") or name == "PITCH_REF_DEG":
+        m = pid_margins(sup.setup.plant(sup.reference_rad), sup.controller(Mode.PID).pid.gains)
+    else:
+        here = dataclasses.replace(sup.setup, theta0_rad=sup.reference_rad)
+        tone = sup.cfg.rs_disturbance_hz if name == "RS_TONE_HZ" else None
+        m = rs_margins(make_rs(here, freq_hz=tone, adaptive=False))
+    return m.spectral_radius, m.modulus_margin, m.delay_margin_samples
+
+
 def test_each_controller_parameter_at_its_limits_is_refused_or_keeps_the_margins() -> None:
     """In FAILSAFE (no mode engaged): a value is either refused with the margin named, the
     value in force unchanged, or accepted and the loop it makes keeps the margins."""
