@@ -79,8 +79,12 @@ class ControllerLink:
         limits_m: tuple[float, float] | None = None,
         reopen: Callable[[], can.BusABC] | None = None,
         period_s: float | None = None,
+        time_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.bus = bus
+        #: the clock of the receive timeouts, the arrival stamps and the latencies (ns;
+        #: the control loop's, which a test may simulate)
+        self.time_ns = time_ns
         self.reopen = reopen  # how to open the bus again after it failed (None: never)
         self.last_error = ""
         self._retry_s = 0.0
@@ -147,18 +151,26 @@ class ControllerLink:
         self.bus = fresh
         self.stats.reopens += 1
 
+    #: Past its timeout, a receive still reads this many frames that are already queued.
+    POLL_FRAMES = 64
+
     def receive_sample(self, timeout_s: float) -> tuple[PitchState, int] | None:
-        """The next PITCH_STATE and its arrival time (ns), or None on timeout (or while
-        the bus cannot be read: see :meth:`_recv`)."""
-        deadline = time.monotonic() + timeout_s
+        """The next PITCH_STATE and its arrival time (ns, on :attr:`time_ns`), or None on
+        timeout (or while the bus cannot be read: see :meth:`_recv`). Once the timeout is
+        up (at once for 0) it still reads what is already queued, without waiting, up to
+        :attr:`POLL_FRAMES` frames: a sample queued behind other frames is not missed."""
+        end_ns = self.time_ns() + int(timeout_s * 1e9)
+        polls = 0
         while True:
-            remaining = deadline - time.monotonic()
+            remaining = (end_ns - self.time_ns()) / 1e9
             if remaining <= 0:
-                return None
-            msg = self._recv(remaining)
+                polls += 1
+                if polls > self.POLL_FRAMES:
+                    return None
+            msg = self._recv(max(0.0, remaining))
             if msg is None:
                 return None
-            t_ns = time.monotonic_ns()
+            t_ns = self.time_ns()
             if self.on_raw is not None:
                 self.on_raw(msg)
             if msg.is_error_frame:
@@ -194,7 +206,7 @@ class ControllerLink:
             self.stats.nonfinite_commands += 1
             return False
         cmd_m = min(max(cmd_m, self.limits_m[0]), self.limits_m[1])
-        latency_us = min(65535, max(0, (time.monotonic_ns() - arrival_ns) // 1000))
+        latency_us = min(65535, max(0, (self.time_ns() - arrival_ns) // 1000))
         sp = SliderSetpoint(
             cmd_m=cmd_m, answers_seq=answers_seq, mode=self.mode, latency_us=latency_us
         )

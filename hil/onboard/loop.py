@@ -1,12 +1,14 @@
 """The onboard real-time loop: CAN in, supervisor, CAN out, against absolute deadlines.
 
 Each PITCH_STATE is answered as soon as it arrives (the setpoint echoes its
-sequence number and the measured latency). Ticks are scheduled on an absolute
-grid ``t0 + k * period`` from ``time.monotonic_ns()``; a sample that does not
-come by its tick's deadline makes a tick without a sample (staleness counts
-toward the failsafe); a wake-up later than a whole period counts the missed
-ticks and skips them instead of bursting. The MAVLink link and the recorder
-run off this path (the link in its own thread, the recorder from a queue).
+sequence number and the measured latency). In real time the schedule follows the
+board's samples (:mod:`hil.onboard.schedule`): the next is due a period after the
+last arrived, a sample that does not come by half a period past that makes a tick
+without one, a stall's missed ticks are counted and skipped, and of the samples that
+queued meanwhile only the newest is used. Loop time is the monotonic clock's, so
+staleness (and the failsafe after a lost board) is measured in real time. The MAVLink
+link and the recorder run off this path (the link in its own thread, the recorder
+from a queue).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from controller.adaptive import Background
 from hil.onboard.canlink import STATS_RING, ControllerLink
 from hil.onboard.groundlink import GroundLink, Param, ParamStore, Telemetry
 from hil.onboard.persist import Persister, Saved
+from hil.onboard.schedule import Schedule
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Event, Mode, Supervisor
 from protocols.codec import FAULTS, ControllerHeartbeat, FaultInject, Sender
@@ -57,6 +60,10 @@ class LoopStats:
     realtime: str = "not requested"
     send_errors: int = 0
     tick_errors: int = 0
+    #: samples passed over because a newer one had queued behind them (after a stall)
+    stale_samples: int = 0
+    #: samples read after their deadline, on which the schedule was re-anchored
+    reanchors: int = 0
 
 
 def try_realtime(priority: int) -> str:
@@ -104,11 +111,15 @@ class ControlLoop:
         notifier: Notifier | None = None,
         persister: Persister | None = None,
         reopen_bus: Callable[[], can.BusABC] | None = None,
+        time_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         if clock not in ("realtime", "lockstep"):
             raise ValueError("loop.clock must be 'realtime' or 'lockstep'")
         self.sup = supervisor
         self.clock = clock
+        #: the monotonic clock (ns) of the real-time schedule, loop time, uptime and the
+        #: CAN link's timeouts and stamps (a test injects a simulated one)
+        self.time_ns = time_ns
         #: the worker thread of the controllers' background designs (started on first use)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
         ts = supervisor.setup.ts_s
@@ -125,12 +136,13 @@ class ControlLoop:
             limits_m=(lim.travel_min_m, lim.travel_max_m),
             reopen=reopen_bus,
             period_s=supervisor.setup.ts_s,
+            time_ns=time_ns,
         )
         self.stats = LoopStats()
         self.lock = threading.Lock()
         self.stop_requested = False
         self.t_s = 0.0
-        self._t0_ns = time.monotonic_ns()
+        self._t0_ns = time_ns()
         self.telemetry = Telemetry()
         self.on_tick = on_tick
         self.notifier = notifier if notifier is not None else Notifier()
@@ -317,7 +329,7 @@ class ControlLoop:
             pending = self.sup.pending if self.sup.pending is not None else self.sup.auto_mode
             tm.intended_mode = int(pending) if pending is not None else tm.mode
             tm.failsafe = res.mode == Mode.FAILSAFE
-            tm.boot_ms = int((time.monotonic_ns() - self._t0_ns) / 1e6)
+            tm.boot_ms = int((self.time_ns() - self._t0_ns) / 1e6)
             if ps is not None:
                 tm.pitch_rad, tm.pitch_rate_rad_s = ps.pitch_rad, ps.rate_rad_s
             tm.reference_rad = self.sup.reference_rad
@@ -403,7 +415,7 @@ class ControlLoop:
         self.notifier.watchdog()
 
     def _can_heartbeat(self, mode: int) -> None:
-        uptime = min((time.monotonic_ns() - self._t0_ns) / 1e9, 4294967.0)
+        uptime = min((self.time_ns() - self._t0_ns) / 1e9, 4294967.0)
         arb, data = self.tool.encode(ControllerHeartbeat(state=mode, uptime_s=uptime))
         try:
             self.link.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
@@ -439,14 +451,13 @@ class ControlLoop:
         """Run until ``ticks`` ticks, ``duration_s`` of loop time, or :attr:`stop_requested`."""
         self.start_ground()
         if self.stats.ticks == 0:
-            self._t0_ns = time.monotonic_ns()
+            self._t0_ns = self.time_ns()
             for note in self.startup_notes:
                 self.sup.report(self.t_s, "notice", note)
             for warning in self.startup_warnings:
                 self.sup.report(self.t_s, "warning", warning)
         period = self.sup.setup.ts_s
-        period_ns = int(period * 1e9)
-        next_due = time.monotonic_ns() + period_ns
+        schedule = Schedule.starting(self.time_ns(), int(period * 1e9))
         start_ticks = self.stats.ticks
         try:
             while not self.stop_requested:
@@ -463,29 +474,33 @@ class ControlLoop:
                         self._safe_tick(got[0], got[1])
                     self.t_s += period
                     continue
-                # real time: wait for the sample of this tick until its deadline
-                deadline = next_due + period_ns // 2
-                got = self.link.receive_sample(
-                    timeout_s=max(0.0, (deadline - time.monotonic_ns()) / 1e9)
-                )
-                woke = time.monotonic_ns()
-                if got is None:
-                    self.stats.lateness_us.append(max(0.0, (woke - deadline) / 1e3))
-                    self._safe_tick(None, woke)
-                else:
-                    self._safe_tick(got[0], got[1])
-                done = time.monotonic_ns()
-                if done - woke > period_ns:
-                    self.stats.overruns += 1
-                next_due += period_ns
-                if done > next_due + period_ns:  # woke a whole period late: skip, do not burst
-                    missed = (done - next_due) // period_ns
-                    self.stats.missed_ticks += int(missed)
-                    next_due += missed * period_ns
-                self.t_s = (next_due - period_ns - self._t0_ns) / 1e9
+                self._realtime_tick(schedule)
         except KeyboardInterrupt:
             self.stop_requested = True
         return self.stats
+
+    def _realtime_tick(self, schedule: Schedule) -> None:
+        """One real-time tick (the real-time path): wait for the due sample until its
+        deadline; of the samples that queued (a stall) use the newest and count the
+        others; count and skip the deadlines a stall passed; tick at the clock's time."""
+        now = self.time_ns
+        got = self.link.receive_sample(timeout_s=max(0.0, (schedule.deadline_ns - now()) / 1e9))
+        if got is not None:
+            while (newer := self.link.receive_sample(timeout_s=0.0)) is not None:
+                got, self.stats.stale_samples = newer, self.stats.stale_samples + 1
+        woke = now()
+        late_ns = woke - schedule.deadline_ns
+        self.stats.missed_ticks += schedule.woke(woke)
+        self.t_s = (woke - self._t0_ns) / 1e9
+        if got is None:
+            self.stats.lateness_us.append(max(0.0, late_ns / 1e3))
+            schedule.timed_out()
+            self._safe_tick(None, woke)
+        else:
+            self.stats.reanchors += schedule.sampled(got[1])
+            self._safe_tick(got[0], got[1])
+        if now() - woke > schedule.period_ns:
+            self.stats.overruns += 1
 
     def shutdown(self) -> None:
         """Stop the loop, the ground link's thread and the design worker."""

@@ -71,3 +71,42 @@ def test_a_valid_crc_babbler_at_ten_times_the_rate_costs_no_genuine_frame() -> N
     finally:
         spy.shutdown()
         rig.close()
+
+
+def test_a_receive_past_its_timeout_reads_what_is_queued_and_no_more() -> None:
+    """After a stall the loop asks with a timeout of 0: a sample queued behind other
+    frames is still read (before, a timeout that was up returned None at once, and the
+    loop ticked without a sample it had); an endless queue of other frames is read at
+    most POLL_FRAMES deep, and an empty one returns at once."""
+    ch = unique_virtual_channel("poll")
+    tx, rx = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    err = can.Message(
+        arbitration_id=error_frame("active")[0],
+        data=error_frame("active")[1],
+        is_error_frame=True,
+        is_extended_id=False,
+    )
+    sender = Sender()
+
+    def sample(seq: int) -> can.Message:
+        arb, data = sender.encode(
+            PitchState(pitch_rad=-0.3, rate_rad_s=0.0, seq=seq, sample_time_ms=100 * seq)
+        )
+        return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+
+    try:
+        link = ControllerLink(rx)
+        assert link.receive_sample(timeout_s=0.0) is None  # nothing queued: at once
+        for msg in (err, err, sample(1)):
+            tx.send(msg)
+        got = link.receive_sample(timeout_s=0.0)
+        assert got is not None and got[0].seq == 1
+        for _ in range(ControllerLink.POLL_FRAMES + 10):
+            tx.send(err)
+        tx.send(sample(2))
+        assert link.receive_sample(timeout_s=0.0) is None  # bounded: not read to the end
+        got = link.receive_sample(timeout_s=0.0)
+        assert got is not None and got[0].seq == 2  # the rest, at the next call
+    finally:
+        tx.shutdown()
+        rx.shutdown()

@@ -23,6 +23,7 @@ from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Mode
 from tests.helpers.control import THETA0
 from tests.helpers.loop import Rig
+from tests.helpers.simboard import SimBoardBus
 from tests.helpers.systemd import FakeSystemd
 
 
@@ -606,3 +607,130 @@ def test_a_refused_gain_is_answered_with_the_value_in_force_and_the_margin() -> 
         assert rig.loop.sup.pid_gain("PID_KD") == kd
     finally:
         rig.close()
+
+
+# --- the real-time schedule on simulated time: a board behind a bus whose clock the
+# loop shares (tests/helpers/simboard.py); every run is reproducible to the bit
+
+PERIOD_S = 0.1
+
+
+class _Run:
+    """A real-time loop in PID against a simulated board; per tick: the clock (s since
+    the start), the loop time's lead over the clock (s), whether it had a sample."""
+
+    def __init__(self, board: SimBoardBus, on_tick: object = None) -> None:
+        from hil.controllers import LoopSetup
+        from hil.onboard.loop import ControlLoop
+        from hil.onboard.supervisor import Supervisor
+        from plant_sim.glider import GliderParams
+
+        self.board = board
+        setup = LoopSetup(GliderParams(), PERIOD_S, THETA0, method="paper")
+        self.loop = ControlLoop(board, Supervisor(setup), clock="realtime", time_ns=board.time_ns)
+        self.loop.sup.auto_mode = Mode.PID
+        self.start_ns = board.time_ns()
+        self.clock_s: list[float] = []
+        self.lead_s: list[float] = []
+        self.sampled: list[bool] = []
+        self.modes: list[Mode] = []
+        self.hook = on_tick
+
+        def tick(t_s: float, sample: object, result: object) -> None:
+            now_s = (board.time_ns() - self.start_ns) / 1e9
+            self.clock_s.append(now_s)
+            self.lead_s.append(t_s - now_s)
+            self.sampled.append(sample is not None)
+            self.modes.append(self.loop.sup.mode)
+            if callable(self.hook):
+                self.hook(self)
+
+        self.loop.on_tick = tick
+
+    def run(self, duration_s: float) -> None:
+        try:
+            self.loop.run(duration_s=duration_s)
+        finally:
+            self.loop.shutdown()
+            self.board.shutdown()
+
+
+def test_after_a_5_s_stall_the_loop_follows_the_clock_and_counts_what_it_missed() -> None:
+    """The process stalls 5 s inside a tick while the board goes on (about 49 samples
+    queue up): the loop does not tick through the backlog ahead of the clock. It uses
+    the newest sample, counts the others stale and the periods it missed, and then
+    ticks once per sample again. (Before, each queued sample advanced the schedule a
+    period: loop time led the clock by about 4.9 s.)"""
+    board = SimBoardBus(period_s=PERIOD_S, phase_s=0.03)
+
+    def stall_at_tick_30(run: _Run) -> None:
+        if run.loop.stats.ticks == 30:
+            run.board.stall(5.0)
+
+    run = _Run(board, stall_at_tick_30)
+    run.run(12.0)
+    stats = run.loop.stats
+    assert max(run.lead_s) <= 1e-9, max(run.lead_s)  # loop time is the clock's, never ahead
+    print(
+        f"lead max {max(run.lead_s):.6f} s, missed {stats.missed_ticks}, stale"
+        f" {stats.stale_samples}, reanchors {stats.reanchors}, ticks {stats.ticks}"
+    )
+    assert 48 <= stats.missed_ticks <= 50
+    assert 48 <= stats.stale_samples <= 50
+    assert run.clock_s[30] - run.clock_s[29] >= 5.0  # the stall, inside tick 30
+    gaps = [b - a for a, b in itertools.pairwise(run.clock_s[30:])]
+    assert max(gaps) < 1.5 * PERIOD_S and min(gaps) > 0.5 * PERIOD_S  # no burst, no hole
+    assert all(run.sampled[30:])  # from the newest queued sample on, one tick per sample
+    assert run.modes[-1] == Mode.PID
+
+
+def test_a_board_lost_right_after_a_stall_is_failsafed_on_time_by_the_clock() -> None:
+    """The stall as above, then the board dies 0.2 s after it: FAILSAFE must follow the
+    last sample by the staleness threshold (stale_periods periods, 0.3 s) and at most a
+    period more, in real time. (Before, the schedule ran ahead by the backlog and the
+    failsafe came seconds late.)"""
+    board = SimBoardBus(period_s=PERIOD_S, phase_s=0.03)
+
+    def stall_then_lose_the_board(run: _Run) -> None:
+        if run.loop.stats.ticks == 30:
+            run.board.stall(5.0)
+            run.board.dies_ns = run.board.time_ns() + 0.2e9
+
+    run = _Run(board, stall_then_lose_the_board)
+    run.run(12.0)
+    stale_s = run.loop.sup.cfg.stale_periods * PERIOD_S
+    last_sample_s = (board.sent_ns[-1] - run.start_ns) / 1e9
+    failsafe = [
+        c for c, m in zip(run.clock_s, run.modes, strict=True) if c > 5.0 and m == Mode.FAILSAFE
+    ]
+    assert failsafe, "no FAILSAFE within the run"
+    delay_s = failsafe[0] - last_sample_s
+    print(f"FAILSAFE {delay_s:.4f} s after the last sample (threshold {stale_s} s)")
+    assert run.modes[29] == Mode.PID
+    assert stale_s < delay_s <= stale_s + PERIOD_S + 0.001
+
+
+@pytest.mark.parametrize("clock_rate", [0.995, 1.0, 1.005], ids=["slow", "same", "fast"])
+def test_a_board_on_its_own_clock_gets_exactly_one_tick_per_sample(clock_rate: float) -> None:
+    """The board's samples land just after the deadline of a schedule started with the
+    loop (the phase that made the reverted re-anchoring tick twice a period), with a
+    seeded jitter of +-20 ms, and its clock runs 0.5 % slow, true, or 0.5 % fast against
+    ours. After the first sample every tick has one, every 10 s holds 100 +- 1 ticks,
+    and loop time never leads the clock. (Before: a slow board drifted through the
+    deadline, a tick without a sample then the late one at once; a fast one ran the
+    schedule ahead of the clock by 0.5 ms a period.)"""
+    board = SimBoardBus(
+        period_s=PERIOD_S, phase_s=1.5 * PERIOD_S + 0.002, clock_rate=clock_rate, jitter_s=0.02
+    )
+    run = _Run(board)
+    run.run(40.0)
+    first = run.sampled.index(True)
+    without = [c for c, s in zip(run.clock_s, run.sampled, strict=True) if not s]
+    assert all(run.sampled[first:]), without
+    for start in (5.0, 15.0, 25.0):
+        n = sum(start <= c < start + 10.0 for c in run.clock_s)
+        assert 99 <= n <= 101, (start, n)
+    assert max(run.lead_s) <= 1e-9
+    stats = run.loop.stats
+    assert stats.missed_ticks == 0 and stats.stale_samples == 0
+    assert stats.samples == len(board.sent_ns) - len(board.queue)  # every sample answered
