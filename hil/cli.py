@@ -453,7 +453,13 @@ def _add_sweep(sub: Any) -> None:
         " every scenario where the adaptive controller is worse than PID or unstable, and"
         " writes the JSON and a report. See docs/robustness.md and configs/sweeps/.",
     )
-    w.add_argument("scenarios", metavar="SCENARIOS.toml", help="the scenario file")
+    w.add_argument(
+        "scenarios",
+        metavar="SCENARIOS.toml",
+        nargs="?",
+        default=None,
+        help="the scenario file (or --heldout)",
+    )
     _json_flag(w, "every scenario's results and the summary")
     w.add_argument(
         "--jobs", type=count(1), default=None, help="worker processes here (default: all cores)"
@@ -488,6 +494,20 @@ def _add_sweep(sub: Any) -> None:
         metavar="NAME",
         default=None,
         help="leave this group's scenarios out (repeatable)",
+    )
+    w.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit 1 when a scenario misses a target (default: 0; 1 only for a failed run)",
+    )
+    w.add_argument(
+        "--heldout",
+        nargs=2,
+        type=count(0),
+        metavar=("SEED", "N"),
+        default=None,
+        help="instead of a file, draw N held-out scenarios of the wrong-model class from SEED"
+        " (group 'held out'; run once, at the end: docs/robustness.md)",
     )
     w.set_defaults(command_module="sweep")
 

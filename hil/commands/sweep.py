@@ -13,7 +13,7 @@ from rich.table import Table
 
 from hil.commands.common import check_output_dir, check_output_file, console, fmt, jsonable
 from hil.commands.common import write_json as _write_json
-from hil.study import sweep
+from hil.study import sweep, targets
 
 #: How many marked scenarios the printed table lists (the JSON has them all).
 MAX_MARKED_ROWS = 60
@@ -55,7 +55,8 @@ def print_table(doc: dict[str, Any]) -> None:
         groups.setdefault(sc["group"], []).append(sc)
     tab = Table(title="hil sweep: by group (median Es in deg; stable runs of all)")
     for col in (
-        "group", "scenarios", "PID", "adaptive", "RS", "IMPID", "adaptive worse/unstable"
+        "group", "scenarios", "PID", "adaptive", "RS", "IMPID", "adaptive worse/unstable",
+        "targets missed",
     ):  # fmt: skip
         tab.add_column(col, justify="right")
     for group, scs in groups.items():
@@ -71,7 +72,10 @@ def print_table(doc: dict[str, Any]) -> None:
             stable = sum(bool(r["stable"]) for r in ok)
             cells.append(f"{fmt(med, 3)} ({stable}/{len(rs)})")
         marked = sum(bool(sweep.verdict(sc["results"])) for sc in scs)
-        tab.add_row(group, str(len(scs)), *cells, str(marked) if marked else "-")
+        missed = sum(bool((sc.get("targets") or targets.judge(sc))["missed"]) for sc in scs)
+        tab.add_row(
+            group, str(len(scs)), *cells, str(marked) if marked else "-", str(missed or "-")
+        )
     console.print(tab)
     marked = summary["adaptive_worse_or_unstable"]
     if marked:
@@ -85,12 +89,45 @@ def print_table(doc: dict[str, Any]) -> None:
         console.print(mt)
         if len(marked) > MAX_MARKED_ROWS:
             console.print(f"... and {len(marked) - MAX_MARKED_ROWS} more (all in the JSON)")
+    print_targets(summary)
     where = "the cluster" if summary["scheduler"] else f"{summary['jobs']} job(s)"
     console.print(
         f"{summary['scenarios']} scenarios, {summary['scenario_runs']} scenario-runs,"
         f" {summary['failed_runs']} failed; {fmt(summary['runs_per_s'], 1)} runs/s"
         f" with {where}; wall {summary['wall_s']:.1f} s"
     )
+
+
+def print_targets(summary: dict[str, Any]) -> None:
+    """The issue's targets: the counts, and every scenario that misses one, with its numbers."""
+    counts, misses = summary["targets"], summary["target_misses"]
+    by = counts["missed_by_target"]
+    console.print(
+        f"targets (adaptive stable; Es <= {targets.ES_RATIO_MAX:g} x PID; Es <="
+        f" {targets.MOVING_RATIO_MAX:g} x PID on the {counts['moving']} moving tones):"
+        f" {counts['met']} of {counts['scenarios']} scenarios meet all, {counts['missed']} miss"
+        f" (unstable {by['stable']}, Es above {targets.ES_RATIO_MAX:g} x PID {by['es_vs_pid']},"
+        f" moving tone above {targets.MOVING_RATIO_MAX:g} x PID {by['moving_tone']})"
+    )
+    if not misses:
+        return
+    mt = Table(title=f"scenarios that miss a target: {len(misses)}")
+    for col in ("scenario", "PID Es", "adaptive Es", "ratio", "stable", "missed"):
+        mt.add_column(col, justify="left" if col in ("scenario", "missed") else "right")
+    for m in misses:
+        mt.add_row(
+            m["name"],
+            _g(m["pid_es_deg"]),
+            _g(m["adaptive_es_deg"]),
+            _g(m["ratio"]),
+            {True: "yes", False: "no", None: "-"}[m["stable"]],
+            targets.describe(m),
+        )
+    console.print(mt)
+
+
+def _g(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g}"
 
 
 def select_groups(
@@ -115,11 +152,27 @@ def select_groups(
     return keep
 
 
+def _specs(args: argparse.Namespace) -> list[sweep.ScenarioSpec]:
+    """The scenario file's, or the held-out set ``--heldout SEED N`` draws (not both)."""
+    from hil.config import ConfigError
+
+    drawn = getattr(args, "heldout", None)
+    if (args.scenarios is None) == (drawn is None):
+        raise ConfigError("hil sweep needs SCENARIOS.toml or --heldout SEED N (one of them)")
+    if drawn is not None:
+        from hil.study import heldout
+
+        return heldout.draw(seed=drawn[0], n=drawn[1])
+    return sweep.load(args.scenarios)
+
+
 def main(args: argparse.Namespace) -> int:
+    """0 when every run completed (target misses included: CI does not fail on them yet),
+    1 when a run failed, or with ``--strict`` when a scenario misses a target."""
     check_output_file(args.json, "--json")
     check_output_dir(args.report, "--report")
     specs = select_groups(
-        sweep.load(args.scenarios),
+        _specs(args),
         only=getattr(args, "group", None),
         skip=getattr(args, "skip_group", None),
     )
@@ -138,4 +191,11 @@ def main(args: argparse.Namespace) -> int:
 
         files = sweep_report.write(Path(args.report), doc)
         console.print(f"wrote {len(files)} files to {args.report} (open index.html)")
+    summary = doc["summary"]
+    if summary["failed_runs"]:
+        console.print(f"{summary['failed_runs']} run(s) failed (their messages are in the JSON)")
+        return 1
+    if getattr(args, "strict", False) and summary["targets"]["missed"]:
+        console.print(f"--strict: {summary['targets']['missed']} scenario(s) miss a target")
+        return 1
     return 0

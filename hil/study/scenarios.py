@@ -29,14 +29,87 @@ def reference_segments() -> list[tuple[float, float]]:
     return [(0.0, T_STEP_S), (T_STEP_S, T_END_S)]
 
 
+#: How many slow components a random wander sums, and the horizon (in its periods) over
+#: which its peak deviation is scaled to the stated fraction.
+WANDER_COMPONENTS = 5
+WANDER_HORIZON_PERIODS = 20
+
+
+@dataclass(frozen=True, slots=True)
+class Wander:
+    """A tone's frequency wandering about its centre: ``f(t) = f0 (1 + fraction d(t))``.
+
+    ``shape = "sine"``: ``d(t) = sin(2 pi t / period_s)``, the frequency swings by
+    +-``fraction`` once every ``period_s``. ``shape = "random"``: ``d`` is a sum of
+    :data:`WANDER_COMPONENTS` sinusoids with periods drawn in [period_s / 2, 2 period_s],
+    random weights and phases (from ``seed``), scaled so its largest magnitude over
+    :data:`WANDER_HORIZON_PERIODS` periods is 1: a slow random wander, never beyond
+    +-``fraction``. The phase is the exact integral of the frequency.
+    """
+
+    fraction: float
+    period_s: float
+    shape: str = "sine"
+    seed: int = 0
+    _c: FloatArray = field(init=False, repr=False, compare=False)
+    _p: FloatArray = field(init=False, repr=False, compare=False)
+    _phi: FloatArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.fraction < 1.0:
+            raise ValueError("wander.fraction must lie in (0, 1)")
+        if not (math.isfinite(self.period_s) and self.period_s > 0):
+            raise ValueError("wander.period_s must be a finite number > 0")
+        if self.shape == "sine":
+            c, per, phi = np.ones(1), np.array([self.period_s]), np.zeros(1)
+        elif self.shape == "random":
+            rng = np.random.default_rng([self.seed, 21])
+            per = self.period_s * 2.0 ** rng.uniform(-1.0, 1.0, WANDER_COMPONENTS)
+            c = rng.uniform(0.5, 1.0, WANDER_COMPONENTS)
+            phi = rng.uniform(0.0, 2 * math.pi, WANDER_COMPONENTS)
+            t = np.linspace(0.0, WANDER_HORIZON_PERIODS * self.period_s, 20_000)
+            peak = float(np.max(np.abs(_sines(c, per, phi, t))))
+            c = c / peak
+        else:
+            raise ValueError(f'wander.shape must be "sine" or "random", not {self.shape!r}')
+        object.__setattr__(self, "_c", c)
+        object.__setattr__(self, "_p", per)
+        object.__setattr__(self, "_phi", phi)
+
+    def deviation(self, t_s: FloatArray) -> FloatArray:
+        """The relative frequency deviation ``fraction d(t)`` on the grid ``t_s``."""
+        return self.fraction * _sines(self._c, self._p, self._phi, np.asarray(t_s, dtype=float))
+
+    def phase_s(self, t_s: FloatArray) -> FloatArray:
+        """``integral_0^t (1 + fraction d(s)) ds``: the tone's phase is ``2 pi f0`` times it."""
+        t = np.asarray(t_s, dtype=float)
+        out = t.copy()
+        for c, per, phi in zip(self._c, self._p, self._phi, strict=True):
+            w = 2 * math.pi / per
+            out += self.fraction * c / w * (math.cos(phi) - np.cos(w * t + phi))
+        return out
+
+
+def _sines(c: FloatArray, per: FloatArray, phi: FloatArray, t: FloatArray) -> FloatArray:
+    return np.sum(c[:, None] * np.sin(2 * math.pi * t[None, :] / per[:, None] + phi[:, None]), 0)
+
+
 @dataclass(frozen=True, slots=True)
 class Tone:
-    """p(t) = amp_deg cos(2 pi f t) over [t0_s, t1_s)."""
+    """p(t) = amp_deg cos(2 pi f t) over [t0_s, t1_s); with a ``wander``, the frequency
+    moves about ``freq_hz`` (the centre) and the phase is its integral from t = 0."""
 
     freq_hz: float
     amp_deg: float
     t0_s: float = 0.0
     t1_s: float = math.inf
+    wander: Wander | None = None
+
+    def phase_rad(self, t_s: FloatArray) -> FloatArray:
+        """The tone's phase on the grid ``t_s``."""
+        t = np.asarray(t_s, dtype=float)
+        run = t if self.wander is None else self.wander.phase_s(t)
+        return 2 * math.pi * self.freq_hz * run
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,9 +125,7 @@ class Disturbance:
         p = np.zeros_like(t)
         for tone in self.tones:
             on = (t >= tone.t0_s) & (t < tone.t1_s)
-            p += np.where(
-                on, math.radians(tone.amp_deg) * np.cos(2 * math.pi * tone.freq_hz * t), 0.0
-            )
+            p += np.where(on, math.radians(tone.amp_deg) * np.cos(tone.phase_rad(t)), 0.0)
         if self.waves is not None:
             p += self.waves.at(t)
         return p

@@ -31,9 +31,10 @@ from controller.design import delay_margin_s, modulus_margin
 from controller.impid import IMPID
 from hil.config import ConfigError
 from hil.controllers import Controller, LoopSetup, ScheduledRS, make_impid, make_pid, make_rs
-from hil.study import metrics
-from hil.study.scenarios import REF_DEG, Disturbance, Tone, WaveSpectrum
+from hil.study import metrics, targets
+from hil.study.scenarios import REF_DEG, Disturbance, Tone, Wander, WaveSpectrum
 from hil.study.sim import SimResult, simulate
+from hil.study.targets import ES_EQUAL_DEG
 from plant_sim.glider import GliderParams, ModelError, trim
 from protocols.codec import wire_pitch
 
@@ -46,9 +47,6 @@ PERTURBABLE = tuple(
 )
 #: A transient has ended when |e| stays within this fraction of the tone's amplitude.
 TRANSIENT_BAND = 0.10
-#: Es closer than this (deg) counts as equal when the sweep marks "adaptive worse than
-#: PID": with no disturbance and no noise both are rounding (1e-14 against 7e-7 deg)
-ES_EQUAL_DEG = 1e-4
 
 
 # --- the scenario as data ---------------------------------------------------------------
@@ -87,6 +85,8 @@ class ScenarioSpec:
     quantise: bool = False
     delay_s: float = 0.0
     perturb: tuple[tuple[str, float], ...] = ()
+    #: the name of the ``[hulls]`` entry the perturbation came from ("" if none)
+    hull: str = ""
     controllers: tuple[str, ...] = ()
     group: str = "scenarios"
     #: the adaptive scheme the RS controllers use: robust (default) or paper
@@ -117,15 +117,12 @@ class ScenarioSpec:
             "ts_s": self.ts_s,
             "duration_s": self.duration_s,
             "seed": self.seed,
-            "tones": [
-                {"hz": t.freq_hz, "deg": t.amp_deg, "t0_s": t.t0_s}
-                | ({"t1_s": t.t1_s} if math.isfinite(t.t1_s) else {})
-                for t in self.tones
-            ],
+            "tones": [_tone_json(t) for t in self.tones],
             "noise_deg": self.noise_deg,
             "quantise": self.quantise,
             "delay_s": self.delay_s,
             "perturb": dict(self.perturb),
+            "hull": self.hull,
             "controllers": list(self.runs()),
             "group": self.group,
             "method": self.method,
@@ -136,6 +133,18 @@ class ScenarioSpec:
         if self.sea is not None:
             out["sea"] = dataclasses.asdict(self.sea)
         return out
+
+
+def _tone_json(t: Tone) -> dict[str, Any]:
+    out: dict[str, Any] = {"hz": t.freq_hz, "deg": t.amp_deg, "t0_s": t.t0_s}
+    if math.isfinite(t.t1_s):
+        out["t1_s"] = t.t1_s
+    if t.wander is not None:
+        w = t.wander
+        out["wander"] = {"fraction": w.fraction, "period_s": w.period_s, "shape": w.shape}
+        if w.shape == "random":
+            out["wander"]["seed"] = w.seed
+    return out
 
 
 # --- parsing ----------------------------------------------------------------------------
@@ -152,6 +161,7 @@ _SCENARIO_KEYS = {
     "quantise",
     "delay_s",
     "perturb",
+    "hull",
     "controllers",
     "method",
     "pitch_filter",
@@ -184,26 +194,66 @@ def _table(key: str, v: Any, allowed: set[str], required: set[str]) -> dict[str,
     return v
 
 
+def _seed(key: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise _Bad(f"{key} must be a whole number >= 0, not {v!r}")
+    return v
+
+
 def _tone(i: int, v: Any) -> Tone:
     key = f"tones[{i}]"
-    t = _table(key, v, {"hz", "deg", "t0_s", "t1_s"}, {"hz", "deg"})
+    t = _table(key, v, {"hz", "deg", "t0_s", "t1_s", "wander"}, {"hz", "deg"})
     t0 = _num(f"{key}.t0_s", t.get("t0_s", 0.0), lo=0.0)
     t1 = _num(f"{key}.t1_s", t["t1_s"]) if "t1_s" in t else math.inf
     if not t1 > t0:
         raise _Bad(f"{key}.t1_s must be after t0_s")
+    wander = _wander(f"{key}.wander", t["wander"]) if "wander" in t else None
     return Tone(
-        _num(f"{key}.hz", t["hz"], positive=True), _num(f"{key}.deg", t["deg"], lo=0.0), t0, t1
+        _num(f"{key}.hz", t["hz"], positive=True),
+        _num(f"{key}.deg", t["deg"], lo=0.0),
+        t0,
+        t1,
+        wander,
     )
 
 
-def _spec(raw: dict[str, Any], *, group: str) -> ScenarioSpec:
+def _wander(key: str, v: Any) -> Wander:
+    w = _table(key, v, {"fraction", "period_s", "shape", "seed"}, {"fraction", "period_s"})
+    fraction = _num(f"{key}.fraction", w["fraction"], positive=True)
+    if not fraction < 1.0:
+        raise _Bad(f"{key}.fraction must be < 1 (the frequency stays > 0), not {fraction!r}")
+    period = _num(f"{key}.period_s", w["period_s"], positive=True)
+    shape = w.get("shape", "sine")
+    if shape not in ("sine", "random"):
+        raise _Bad(f'{key}.shape must be "sine" or "random", not {shape!r}')
+    if "seed" in w and shape != "random":
+        raise _Bad(f'{key}.seed is for shape = "random" only')
+    return Wander(fraction, period, shape, _seed(f"{key}.seed", w.get("seed", 0)))
+
+
+def _spec(
+    raw: dict[str, Any], *, group: str, hulls: dict[str, dict[str, Any]] | None = None
+) -> ScenarioSpec:
     name = raw.get("name")
     if not isinstance(name, str) or not name.strip():
         raise ConfigError(f"a scenario needs a name (a non-empty string), not {name!r}")
     try:
-        return _spec_checked(raw, name, group)
+        return _spec_checked(_with_hull(raw, hulls or {}), name, group)
     except _Bad as exc:
         raise ConfigError(f"scenario {name!r}: {exc}") from None
+
+
+def _with_hull(raw: dict[str, Any], hulls: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """``hull = "NAME"`` replaced by the ``[hulls]`` entry's factors as ``perturb``."""
+    if "hull" not in raw:
+        return raw
+    hull = raw["hull"]
+    if not isinstance(hull, str) or hull not in hulls:
+        known = ", ".join(repr(h) for h in hulls) or "none: the file has no [hulls]"
+        raise _Bad(f"hull must name an entry of [hulls] ({known}), not {hull!r}")
+    if "perturb" in raw:
+        raise _Bad("hull and perturb are exclusive (a hull is a named perturb)")
+    return {**raw, "perturb": hulls[hull]}
 
 
 def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
@@ -230,6 +280,13 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
                 f"tones[{i}].hz {t.freq_hz:g} is at or above the Nyquist frequency"
                 f" {nyquist:g} Hz of ts_s {ts:g}"
             )
+        if t.wander is not None and t.freq_hz * (1 + t.wander.fraction) >= nyquist:
+            raise _Bad(
+                f"tones[{i}].wander reaches {t.freq_hz * (1 + t.wander.fraction):g} Hz, at or"
+                f" above the Nyquist frequency {nyquist:g} Hz of ts_s {ts:g}"
+            )
+        if t.wander is not None and t.wander.period_s < 2 * ts:
+            raise _Bad(f"tones[{i}].wander.period_s must be at least two periods of ts_s {ts:g}")
     chirp = None
     if "chirp" in raw:
         c = _table("chirp", raw["chirp"], {"from_hz", "to_hz", "deg"}, {"from_hz", "to_hz", "deg"})
@@ -283,6 +340,7 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
         quantise=quantise,
         delay_s=_num("delay_s", raw.get("delay_s", 0.0), lo=0.0),
         perturb=perturb,
+        hull=raw.get("hull", ""),
         controllers=tuple(ctrl_raw),
         group=group,
         method=method,
@@ -299,15 +357,29 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
     return spec
 
 
+def _tone_label(t: Any) -> str:
+    if not isinstance(t, dict):
+        return str(t)
+    w = t.get("wander")
+    if isinstance(w, dict):
+        shape = "" if w.get("shape", "sine") == "sine" else f"{w.get('shape')}:"
+        moves = f"~{shape}{w.get('fraction')}/{w.get('period_s')}s"
+    else:
+        moves = ""
+    return f"{t.get('hz')}Hz/{t.get('deg')}deg{moves}"
+
+
 def _label(key: str, v: Any) -> str:
     if key == "tones":
-        return "tones=" + ("+".join(f"{t.get('hz')}Hz/{t.get('deg')}deg" for t in v) or "none")
+        return "tones=" + ("+".join(_tone_label(t) for t in v) or "none")
     if isinstance(v, dict):
         return f"{key}=" + ",".join(f"{k}:{x}" for k, x in v.items())
     return f"{key}={v}"
 
 
-def _grid(table: Any, defaults: dict[str, Any], index: int) -> Iterator[ScenarioSpec]:
+def _grid(
+    table: Any, defaults: dict[str, Any], index: int, hulls: dict[str, dict[str, Any]]
+) -> Iterator[ScenarioSpec]:
     if not isinstance(table, dict):
         raise ConfigError("[grid] must be a table of lists")
     prefix = table.get("name", f"grid {index + 1}" if index else "grid")
@@ -323,7 +395,7 @@ def _grid(table: Any, defaults: dict[str, Any], index: int) -> Iterator[Scenario
     for combo in itertools.product(*(axes[k] for k in keys)):
         values = dict(zip(keys, combo, strict=True))
         name = f"{prefix}: " + " ".join(_label(k, v) for k, v in values.items())
-        yield _spec({**defaults, **values, "name": name}, group=prefix)
+        yield _spec({**defaults, **values, "name": name}, group=prefix, hulls=hulls)
 
 
 def _monte_carlo(table: Any, defaults: dict[str, Any], index: int) -> Iterator[ScenarioSpec]:
@@ -358,9 +430,24 @@ def _blocks(data: dict[str, Any], key: str) -> list[Any]:
     return v if isinstance(v, list) else [v]
 
 
+def _hulls(table: Any) -> dict[str, dict[str, Any]]:
+    """``[hulls]``: named perturbations (``NAME = { j2_kg_m2 = 1.3, ... }``), each checked
+    as a ``perturb`` is and naming the hull."""
+    if not isinstance(table, dict):
+        raise ConfigError("[hulls] must be a table of named perturbations")
+    for name, factors in table.items():
+        try:
+            _table("perturb", factors, set(PERTURBABLE), set())
+            for k, v in factors.items():
+                _num(f"perturb.{k}", v, positive=True)
+        except _Bad as exc:
+            raise ConfigError(f"[hulls] {name!r}: {exc}") from None
+    return table
+
+
 def parse(data: dict[str, Any]) -> list[ScenarioSpec]:
     """Scenarios from a parsed TOML document; ConfigError naming the scenario and key."""
-    known = {"defaults", "scenario", "grid", "monte_carlo"}
+    known = {"defaults", "scenario", "grid", "monte_carlo", "hulls"}
     for k in data:
         if k not in known:
             raise ConfigError(f"[{k}] is not a known section (known: {', '.join(sorted(known))})")
@@ -372,6 +459,7 @@ def parse(data: dict[str, Any]) -> list[ScenarioSpec]:
     for k in defaults:
         if k not in _SCENARIO_KEYS:
             raise ConfigError(f"[defaults] {k} is not a known key")
+    hulls = _hulls(data.get("hulls", {}))
     specs: list[ScenarioSpec] = []
     scenarios = data.get("scenario", [])
     if not isinstance(scenarios, list):
@@ -379,9 +467,13 @@ def parse(data: dict[str, Any]) -> list[ScenarioSpec]:
     for raw in scenarios:
         if not isinstance(raw, dict):
             raise ConfigError("each [[scenario]] must be a table")
-        specs.append(_spec({**defaults, **raw}, group="scenarios"))
+        group = raw.get("group", "scenarios")
+        if not isinstance(group, str) or not group.strip():
+            raise ConfigError(f"[[scenario]] group must be a non-empty string, not {group!r}")
+        body = {k: v for k, v in raw.items() if k != "group"}
+        specs.append(_spec({**defaults, **body}, group=group, hulls=hulls))
     for i, g in enumerate(_blocks(data, "grid")):
-        specs.extend(_grid(g, defaults, i))
+        specs.extend(_grid(g, defaults, i, hulls))
     for i, mc in enumerate(_blocks(data, "monte_carlo")):
         specs.extend(_monte_carlo(mc, defaults, i))
     if not specs:
@@ -663,7 +755,9 @@ def run_scenario(spec: ScenarioSpec) -> dict[str, Any]:
             results[kind] = run_one(spec, kind)
         except Exception as exc:  # reported, never stops the sweep
             results[kind] = {"failed": f"{type(exc).__name__}: {exc}"}
-    return {"name": spec.name, "group": spec.group, "spec": spec.to_json(), "results": results}
+    doc = {"name": spec.name, "group": spec.group, "spec": spec.to_json(), "results": results}
+    doc["targets"] = targets.judge(doc)
+    return doc
 
 
 # --- many runs ----------------------------------------------------------------------------
@@ -744,6 +838,7 @@ def summarise(scenarios: list[dict[str, Any]]) -> dict[str, Any]:
         row["es_p90_deg"] = float(np.percentile(es, 90)) if es.size else None
         out[kind] = row
     out["adaptive_worse_or_unstable"] = marked
+    out["targets"], out["target_misses"] = targets.summarise(scenarios)
     return out
 
 
