@@ -29,10 +29,8 @@ def reference_segments() -> list[tuple[float, float]]:
     return [(0.0, T_STEP_S), (T_STEP_S, T_END_S)]
 
 
-#: How many slow components a random wander sums, and the horizon (in its periods) over
-#: which its peak deviation is scaled to the stated fraction.
+#: How many slow components a random wander sums.
 WANDER_COMPONENTS = 5
-WANDER_HORIZON_PERIODS = 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,14 +41,16 @@ class Wander:
     +-``fraction`` once every ``period_s``. ``shape = "random"``: ``d`` is a sum of
     :data:`WANDER_COMPONENTS` sinusoids with periods drawn in [period_s / 2, 2 period_s],
     random weights and phases (from ``seed``), scaled so its largest magnitude over
-    :data:`WANDER_HORIZON_PERIODS` periods is 1: a slow random wander, never beyond
-    +-``fraction``. The phase is the exact integral of the frequency.
+    ``[0, horizon_s]`` (the run) is 1: a slow random wander that reaches +-``fraction``
+    once and never goes beyond it (to 1e-4 of it: the peak is found on a 0.2 s grid for a
+    4000 s run). The phase is the exact integral of the frequency.
     """
 
     fraction: float
     period_s: float
     shape: str = "sine"
     seed: int = 0
+    horizon_s: float = 4000.0
     _c: FloatArray = field(init=False, repr=False, compare=False)
     _p: FloatArray = field(init=False, repr=False, compare=False)
     _phi: FloatArray = field(init=False, repr=False, compare=False)
@@ -60,6 +60,8 @@ class Wander:
             raise ValueError("wander.fraction must lie in (0, 1)")
         if not (math.isfinite(self.period_s) and self.period_s > 0):
             raise ValueError("wander.period_s must be a finite number > 0")
+        if not (math.isfinite(self.horizon_s) and self.horizon_s > 0):
+            raise ValueError("wander.horizon_s must be a finite number > 0")
         if self.shape == "sine":
             c, per, phi = np.ones(1), np.array([self.period_s]), np.zeros(1)
         elif self.shape == "random":
@@ -67,7 +69,7 @@ class Wander:
             per = self.period_s * 2.0 ** rng.uniform(-1.0, 1.0, WANDER_COMPONENTS)
             c = rng.uniform(0.5, 1.0, WANDER_COMPONENTS)
             phi = rng.uniform(0.0, 2 * math.pi, WANDER_COMPONENTS)
-            t = np.linspace(0.0, WANDER_HORIZON_PERIODS * self.period_s, 20_000)
+            t = np.linspace(0.0, self.horizon_s, 20_001)
             peak = float(np.max(np.abs(_sines(c, per, phi, t))))
             c = c / peak
         else:

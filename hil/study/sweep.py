@@ -200,14 +200,14 @@ def _seed(key: str, v: Any) -> int:
     return v
 
 
-def _tone(i: int, v: Any) -> Tone:
+def _tone(i: int, v: Any, duration_s: float) -> Tone:
     key = f"tones[{i}]"
     t = _table(key, v, {"hz", "deg", "t0_s", "t1_s", "wander"}, {"hz", "deg"})
     t0 = _num(f"{key}.t0_s", t.get("t0_s", 0.0), lo=0.0)
     t1 = _num(f"{key}.t1_s", t["t1_s"]) if "t1_s" in t else math.inf
     if not t1 > t0:
         raise _Bad(f"{key}.t1_s must be after t0_s")
-    wander = _wander(f"{key}.wander", t["wander"]) if "wander" in t else None
+    wander = _wander(f"{key}.wander", t["wander"], duration_s) if "wander" in t else None
     return Tone(
         _num(f"{key}.hz", t["hz"], positive=True),
         _num(f"{key}.deg", t["deg"], lo=0.0),
@@ -217,7 +217,7 @@ def _tone(i: int, v: Any) -> Tone:
     )
 
 
-def _wander(key: str, v: Any) -> Wander:
+def _wander(key: str, v: Any, duration_s: float) -> Wander:
     w = _table(key, v, {"fraction", "period_s", "shape", "seed"}, {"fraction", "period_s"})
     fraction = _num(f"{key}.fraction", w["fraction"], positive=True)
     if not fraction < 1.0:
@@ -228,7 +228,8 @@ def _wander(key: str, v: Any) -> Wander:
         raise _Bad(f'{key}.shape must be "sine" or "random", not {shape!r}')
     if "seed" in w and shape != "random":
         raise _Bad(f'{key}.seed is for shape = "random" only')
-    return Wander(fraction, period, shape, _seed(f"{key}.seed", w.get("seed", 0)))
+    seed = _seed(f"{key}.seed", w.get("seed", 0))
+    return Wander(fraction, period, shape, seed, horizon_s=duration_s)
 
 
 def _spec(
@@ -272,7 +273,7 @@ def _spec_checked(raw: dict[str, Any], name: str, group: str) -> ScenarioSpec:
         raise _Bad("tones must be a list of tables")
     if len(tones_raw) > 3:
         raise _Bad("tones: at most three simultaneous tones")
-    tones = tuple(_tone(i, t) for i, t in enumerate(tones_raw))
+    tones = tuple(_tone(i, t, duration) for i, t in enumerate(tones_raw))
     nyquist = 0.5 / ts
     for i, t in enumerate(tones):
         if t.freq_hz >= nyquist:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.study import targets
 from hil.study.sweep import verdict
 
 MARKERS = {"pid": "o", "adaptive": "s", "rs": "^", "impid": "v"}
@@ -100,6 +101,7 @@ def write(out: Path, result: dict[str, Any]) -> list[Path]:
         f"<p>{result['summary']['scenarios']} scenarios;"
         f" {len(result['summary']['adaptive_worse_or_unstable'])} where the adaptive"
         " controller is worse than PID, unstable or failed (marked red).</p>",
+        *_targets_html(result["scenarios"]),
     ]
     for i, (group, scs) in enumerate(groups.items()):
         png = out / f"{i:02d}-{_slug(group)}.png"
@@ -107,21 +109,51 @@ def write(out: Path, result: dict[str, Any]) -> list[Path]:
         files.append(png)
         parts.append(f"<h2>{html.escape(group)}</h2><img src='{png.name}' width='900'>")
         parts.append("<table><tr><th>scenario</th><th>PID Es</th><th>adaptive Es</th>")
-        parts.append("<th>RS Es</th><th>IMPID Es</th><th>verdict</th></tr>")
+        parts.append("<th>RS Es</th><th>IMPID Es</th><th>adaptive / PID</th><th>verdict</th>")
+        parts.append("<th>targets missed</th></tr>")
         for sc in scs:
             why = verdict(sc["results"])
+            v = sc.get("targets") or targets.judge(sc)
             cells = [_cell(sc["results"].get(k)) for k in ("pid", "adaptive", "rs", "impid")]
-            cls = " class='bad'" if why else ""
+            cells.append("-" if v["ratio"] is None else f"{v['ratio']:.3g}")
+            cls = " class='bad'" if why or v["missed"] else ""
             parts.append(
                 f"<tr{cls}><td>{html.escape(sc['name'])}</td>"
                 + "".join(f"<td>{c}</td>" for c in cells)
-                + f"<td>{html.escape(why)}</td></tr>"
+                + f"<td>{html.escape(why)}</td><td>{html.escape(', '.join(v['missed']))}</td></tr>"
             )
         parts.append("</table>")
     index = out / "index.html"
     index.write_text("\n".join(parts) + "\n")
     files.append(index)
     return files
+
+
+def _targets_html(scenarios: list[dict[str, Any]]) -> list[str]:
+    """The targets' counts and a table of every scenario that misses one."""
+    counts, misses = targets.summarise(scenarios)
+    by = counts["missed_by_target"]
+    out = [
+        f"<h2>Targets</h2><p>Adaptive stable, Es &le; {targets.ES_RATIO_MAX:g} &times; PID, and"
+        f" Es &le; {targets.MOVING_RATIO_MAX:g} &times; PID on a moving tone (wander, chirp:"
+        f" {counts['moving']} scenarios). {counts['met']} of {counts['scenarios']} scenarios"
+        f" meet all; {counts['missed']} miss (unstable {by['stable']}, Es above the PID"
+        f" bound {by['es_vs_pid']}, moving tone above half of PID {by['moving_tone']}).</p>"
+    ]
+    if misses:
+        out.append(
+            "<table><tr><th>scenario</th><th>PID Es</th><th>adaptive Es</th>"
+            "<th>adaptive / PID</th><th>missed</th></tr>"
+        )
+        for m in misses:
+            nums = [m["pid_es_deg"], m["adaptive_es_deg"], m["ratio"]]
+            cells = "".join(f"<td>{'-' if x is None else f'{x:.3g}'}</td>" for x in nums)
+            out.append(
+                f"<tr class='bad'><td>{html.escape(m['name'])}</td>{cells}"
+                f"<td>{html.escape(targets.describe(m))}</td></tr>"
+            )
+        out.append("</table>")
+    return out
 
 
 def _cell(r: dict[str, Any] | None) -> str:

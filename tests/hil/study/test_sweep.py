@@ -16,11 +16,17 @@ from hil.config import ConfigError
 from hil.controllers import LoopSetup, make_pid
 from hil.study import metrics, sweep
 from hil.study.paper import Job, run_job
+from hil.study.scenarios import Wander
 from hil.study.sim import simulate
 from plant_sim.glider import GliderParams
 from tests.helpers import ROOT
 from tests.helpers.control import THETA0
 from tests.helpers.sweeps import scenario_results
+
+
+def _wt(**wander: Any) -> dict[str, Any]:
+    """A 0.05 Hz tone with a wander (+-20 % over 600 s unless ``wander`` says otherwise)."""
+    return {"hz": 0.05, "deg": 1.0, "wander": {"fraction": 0.2, "period_s": 600.0, **wander}}
 
 
 def _one(**raw: Any) -> sweep.ScenarioSpec:
@@ -78,6 +84,40 @@ def test_defaults_apply_rs_only_with_one_tone_impid_with_known_tones() -> None:
         sweep.parse({"scenario": [{"name": "x", "controllers": ["pid", "impid"]}]})
 
 
+def test_wanders_named_hulls_and_groups_are_parsed_and_reported() -> None:
+    """A tone's wander, a hull named in [hulls] and a [[scenario]]'s group reach the spec,
+    its JSON and the grid's scenario names (a wandering tone is not named as a steady one)."""
+    specs = sweep.parse(
+        {
+            "hulls": {"A": {"j2_kg_m2": 1.3, "k_q_kg_s": 0.75}},
+            "scenario": [{"name": "s", "group": "wrong", "hull": "A", "tones": [_wt()]}],
+            "grid": {
+                "name": "g",
+                "hull": ["A"],
+                "tones": [
+                    [{"hz": 0.05, "deg": 1.0}],
+                    [_wt()],
+                    [_wt(shape="random", seed=4)],
+                ],
+            },
+        }
+    )
+    s = specs[0]
+    assert s.group == "wrong" and s.hull == "A"
+    assert dict(s.perturb) == {"j2_kg_m2": 1.3, "k_q_kg_s": 0.75}
+    assert s.tones[0].wander == Wander(0.2, 600.0)
+    got = s.to_json()
+    assert got["hull"] == "A" and got["perturb"] == {"j2_kg_m2": 1.3, "k_q_kg_s": 0.75}
+    assert got["tones"][0]["wander"] == {"fraction": 0.2, "period_s": 600.0, "shape": "sine"}
+    assert specs[3].to_json()["tones"][0]["wander"]["seed"] == 4
+    assert [x.name for x in specs[1:]] == [
+        "g: hull=A tones=0.05Hz/1.0deg",
+        "g: hull=A tones=0.05Hz/1.0deg~0.2/600.0s",
+        "g: hull=A tones=0.05Hz/1.0deg~random:0.2/600.0s",
+    ]
+    assert sweep.true_params(specs[1]).j2_kg_m2 == pytest.approx(1.3 * GliderParams().j2_kg_m2)
+
+
 def test_grid_crosses_its_lists_into_named_scenarios() -> None:
     specs = sweep.parse({"grid": {"name": "g", "ts_s": [0.1, 0.5, 1.0], "noise_deg": [0.0, 0.05]}})
     assert len(specs) == 6
@@ -127,6 +167,20 @@ def test_monte_carlo_draws_seeded_perturbations_of_every_parameter() -> None:
         ({"controllers": ["lqr"]}, "controllers must be a list drawn from"),
         ({"controllers": ["pid", "pid"]}, "twice"),
         ({"controllers": ["rs"]}, "rs (the RS told the true tone) needs exactly one tone"),
+        ({"tones": [_wt(fraction=1.2)]}, "tones[0].wander.fraction must be < 1"),
+        ({"tones": [_wt(fraction=-0.1)]}, "tones[0].wander.fraction must be > 0"),
+        ({"tones": [_wt(fraction=math.nan)]}, "tones[0].wander.fraction must be a finite number"),
+        ({"tones": [_wt(fraction="20 %")]}, "tones[0].wander.fraction must be a finite number"),
+        ({"tones": [{"hz": 0.05, "deg": 1, "wander": {"fraction": 0.2}}]}, "wander needs period_s"),
+        ({"tones": [_wt(period_s=math.inf)]}, "tones[0].wander.period_s must be a finite number"),
+        ({"tones": [_wt(period_s=1.5)]}, "wander.period_s must be at least two periods"),
+        ({"tones": [_wt(shape="square")]}, 'tones[0].wander.shape must be "sine" or "random"'),
+        ({"tones": [_wt(seed=3)]}, 'tones[0].wander.seed is for shape = "random" only'),
+        ({"tones": [_wt(shape="random", seed=-3)]}, "tones[0].wander.seed must be a whole"),
+        ({"tones": [_wt(centre=0.1)]}, "tones[0].wander.centre is not a known key"),
+        ({"tones": [{**_wt(), "hz": 0.45}]}, "tones[0].wander reaches 0.54 Hz, at or above the"),
+        ({"tones": [{"hz": 0.05, "deg": 1, "wander": 0.2}]}, "tones[0].wander must be a table"),
+        ({"hull": "Z"}, "hull must name an entry of [hulls] (none: the file has no [hulls])"),
     ],
 )
 def test_bad_scenarios_are_refused_naming_the_scenario_and_key(
@@ -153,6 +207,20 @@ def test_bad_scenarios_are_refused_naming_the_scenario_and_key(
         ({"monte_carlo": {"n": 0}}, "n must be a whole number"),
         ({"monte_carlo": {"n": 3, "perturb_pct": 120}}, "perturb_pct must lie in"),
         ({"monte_carlo": {"n": 3, "perturb": {}}}, "perturb is drawn"),
+        ({"hulls": {"A": {"colour": 1.1}}}, "[hulls] 'A': perturb.colour is not a known key"),
+        ({"hulls": {"A": {"j2_kg_m2": -1}}}, "[hulls] 'A': perturb.j2_kg_m2 must be > 0"),
+        ({"hulls": {"A": 1.3}}, "[hulls] 'A': perturb must be a table"),
+        ({"hulls": [1]}, "[hulls] must be a table"),
+        (
+            {"hulls": {"A": {"r_m": 1.1}}, "scenario": [{"name": "s", "hull": "B"}]},
+            "scenario 's': hull must name an entry of [hulls] ('A'), not 'B'",
+        ),
+        (
+            {"hulls": {"A": {"r_m": 1.1}}, "scenario": [{"name": "s", "hull": "A", "perturb": {}}]},
+            "hull and perturb are exclusive",
+        ),
+        ({"scenario": [{"name": "s", "group": ""}]}, "group must be a non-empty string"),
+        ({"scenario": [{"name": "s", "group": 3}]}, "group must be a non-empty string"),
     ],
 )
 def test_bad_files_are_refused(doc: dict[str, Any], needle: str) -> None:
@@ -288,8 +356,36 @@ def test_the_shipped_scenario_files_parse(name: str) -> None:
         assert rates <= edge
         for n in (2, 3):  # two and three tones at once, at every rate
             assert {s.ts_s for s in specs if len({t.freq_hz for t in s.tones}) == n} >= rates
+        _check_wrong_model_group([s for s in specs if s.group == "wrong model"])
     else:
         assert len({s.seed for s in specs}) == 12
+
+
+def _check_wrong_model_group(specs: list[sweep.ScenarioSpec]) -> None:
+    """Issue 21's group: 40-60 scenarios at Ts 0.2, 0.5 and 1 s covering what it names."""
+    assert 40 <= len(specs) <= 60
+    rates = {0.2, 0.5, 1.0}
+    assert {s.ts_s for s in specs} == rates
+    hulls = [s for s in specs if s.perturb]
+    assert {s.ts_s for s in hulls} == rates
+    for s in hulls:
+        assert all(0.25 <= abs(f - 1.0) <= 0.35 for _, f in s.perturb)
+        assert {f > 1 for _, f in s.perturb} == {True, False}  # mixed directions
+    assert sum(len(s.perturb) == len(sweep.PERTURBABLE) for s in hulls) >= len(hulls) // 2
+    assert {len(s.tones) for s in hulls} >= {0, 1, 2, 3}
+    assert {s.sea.peak_period_s for s in hulls if s.sea} >= {8.0, 20.0}
+    delayed = [s for s in specs if s.delay_s]
+    assert all(
+        1.0 <= s.delay_s / s.ts_s + 1e-9 and s.delay_s / s.ts_s <= 2.5 + 1e-9 for s in delayed
+    )
+    assert {len(s.tones) for s in delayed} >= {1, 2, 3} and any(s.sea for s in delayed)
+    assert any(t.freq_hz > 0.45 for s in specs for t in s.tones)  # above the tracker's band
+    assert any(t.freq_hz == 0.3 and t.amp_deg == 8.0 for s in specs for t in s.tones)
+    wander = [t.wander for s in specs for t in s.tones if t.wander]
+    assert {w.shape for w in wander} == {"sine", "random"}
+    assert all(w.fraction == 0.2 and w.period_s == 600.0 for w in wander)
+    chirps = [s.chirp for s in specs if s.chirp]
+    assert {c.to_hz / c.from_hz for c in chirps} == {2.0, 0.5}
 
 
 def test_the_counts_the_docs_give_are_the_parsers() -> None:
