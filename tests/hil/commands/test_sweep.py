@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -44,3 +45,51 @@ def test_groups_can_be_run_or_left_out_and_a_wrong_name_is_refused(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--group 'c'" in err[0] and "'a', 'b'" in err[0]
     assert main(["sweep", str(f), "--group", "a", "--skip-group", "a"]) == 2
+
+
+def test_a_missed_target_exits_0_unless_strict_and_a_failed_run_exits_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Too short for the tracker to acquire its tone, the adaptive controller misses
+    "Es <= 1.05 x PID" (as measured on this seed): the JSON says so per scenario and in
+    the summary, the table lists it with its numbers, and only --strict makes it exit 1.
+    A run that raises exits 1 with or without --strict."""
+    from hil.study import sweep
+
+    f = tmp_path / "t.toml"
+    f.write_text(
+        '[[scenario]]\nname = "short"\nduration_s = 300.0\ncontrollers = ["pid", "adaptive"]\n'
+        "tones = [{ hz = 0.05, deg = 1.0 }]\n"
+    )
+    out = tmp_path / "o.json"
+    assert main(["sweep", str(f), "--jobs", "1", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (sc,) = doc["scenarios"]
+    assert sc["targets"]["missed"] == ["es_vs_pid"] and sc["targets"]["ratio"] > 1.05
+    assert doc["summary"]["targets"]["missed"] == 1
+    assert [m["name"] for m in doc["summary"]["target_misses"]] == ["short"]
+    text = capsys.readouterr().out
+    assert "scenarios that miss a target: 1" in text and "0 of 1 scenarios meet all" in text
+    assert main(["sweep", str(f), "--jobs", "1", "--strict"]) == 1
+
+    def boom(kind: str, spec: sweep.ScenarioSpec, setup: object) -> object:
+        raise RuntimeError("the hull fell off")
+
+    monkeypatch.setattr(sweep, "_controller", boom)
+    assert main(["sweep", str(f), "--jobs", "1", "--json", str(out)]) == 1
+    assert doc["summary"]["failed_runs"] == 0
+    assert json.loads(out.read_text())["summary"]["failed_runs"] == 2
+
+
+def test_heldout_replaces_the_file_and_one_of_them_is_needed(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    f = tmp_path / "t.toml"
+    f.write_text('[[scenario]]\nname = "s"\nduration_s = 60.0\n')
+    assert main(["sweep"]) == 2
+    assert "SCENARIOS.toml or --heldout SEED N" in capsys.readouterr().err
+    assert main(["sweep", str(f), "--heldout", "1", "3"]) == 2
+    assert main(["sweep", "--heldout", "1", "0"]) == 2
+    assert "--heldout N must lie in 1..1000" in capsys.readouterr().err
+    assert main(["sweep", "--heldout", "1", "3", "--group", "wrong model"]) == 2
+    assert "'held out'" in capsys.readouterr().err

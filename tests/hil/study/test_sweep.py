@@ -369,7 +369,7 @@ def _check_wrong_model_group(specs: list[sweep.ScenarioSpec]) -> None:
     hulls = [s for s in specs if s.perturb]
     assert {s.ts_s for s in hulls} == rates
     for s in hulls:
-        assert all(0.25 <= abs(f - 1.0) <= 0.35 for _, f in s.perturb)
+        assert all(0.25 - 1e-9 <= abs(f - 1.0) <= 0.35 + 1e-9 for _, f in s.perturb)
         assert {f > 1 for _, f in s.perturb} == {True, False}  # mixed directions
     assert sum(len(s.perturb) == len(sweep.PERTURBABLE) for s in hulls) >= len(hulls) // 2
     assert {len(s.tones) for s in hulls} >= {0, 1, 2, 3}
