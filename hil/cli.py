@@ -450,8 +450,11 @@ def _add_sweep(sub: Any) -> None:
         help="the controllers over many scenarios (rates, tones, noise, delay, hull, seas)",
         description="Runs PID, the adaptive RS and the known-tone RS on every scenario of a TOML"
         " file (offline closed loop on the nonlinear plant), prints a table by group that marks"
-        " every scenario where the adaptive controller is worse than PID or unstable, and"
-        " writes the JSON and a report. See docs/robustness.md and configs/sweeps/.",
+        " every scenario where the adaptive controller is worse than PID or unstable, lists"
+        " every scenario that misses a target of issue 21 (adaptive stable, Es <= 1.05 x PID,"
+        " <= 0.5 x PID on a moving tone), and writes the JSON and a report. Exit 1 if a run"
+        " failed (or, with --strict, a target is missed). See docs/robustness.md and"
+        " configs/sweeps/.",
     )
     w.add_argument(
         "scenarios",

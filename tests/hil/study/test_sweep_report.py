@@ -18,3 +18,5 @@ def test_the_report_has_a_figure_per_group_and_an_index(tmp_path: Path) -> None:
     assert sorted(p.suffix for p in out.iterdir()) == [".html", ".json", ".png", ".png"]
     index = (out / "index.html").read_text()
     assert "noise: noise_deg=0.1" in index and "<img" in index
+    assert "<h2>Targets</h2>" in index and "of 3 scenarios meet all" in index
+    assert "<th>targets missed</th>" in index
