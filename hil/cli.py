@@ -210,7 +210,7 @@ def _add_design(sub: Any) -> None:
 
 
 def _add_bench(sub: Any) -> None:
-    b = _cmd(sub, "bench", help="benchmarks that print numbers (controller, can, loop)")
+    b = _cmd(sub, "bench", help="benchmarks that print numbers (controller, can, loop, link)")
     bs = b.add_subparsers(dest="what", required=True, metavar="BENCH")
     c = _cmd(
         bs,
@@ -254,7 +254,31 @@ def _add_bench(sub: Any) -> None:
     )
     sw.add_argument("--scenarios", type=count(2), default=16, help="scenarios per timing")
     _json_flag(sw, "runs_per_s_1, runs_per_s_all, ratio")
+    li = _cmd(
+        bs,
+        "link",
+        help="memory and queues of the vehicle's MAVLink side under many spoofed sources",
+        description="Builds the vehicle's ground link in this process on a loopback UDP port"
+        " and sends it PARAM_REQUEST_LIST, PARAM_SET, COMMAND_LONG and CAN_FILTER_MODIFY from"
+        " SOURCES distinct spoofed (system id, component id) pairs; prints the growth of the"
+        " process's VmRSS (after a garbage collection) and the link's queue sizes.",
+    )
+    li.add_argument(
+        "--sources",
+        type=_sources,
+        default=20000,
+        help="spoofed (system id, component id) pairs, 1-64524",
+    )
+    _json_flag(li, "rss_growth_mb, queued_max, queued_end, counts, ...")
     b.set_defaults(command_module="bench")
+
+
+def _sources(text: str) -> int:
+    """--sources: a whole number of spoofed pairs the bench can make distinct."""
+    v = count(1)(text)
+    if v > 64524:
+        raise argparse.ArgumentTypeError(f"at most 64524 distinct sources, got {v}")
+    return v
 
 
 def _add_plant(sub: Any) -> None:

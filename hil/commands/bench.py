@@ -1,4 +1,4 @@
-"""``hil bench controller | can | loop``: benchmarks that print numbers.
+"""``hil bench controller | can | loop | sweep | link``: benchmarks that print numbers.
 
 Timing on shared machines is noisy, so every figure is a median and a p99
 over many samples, with a baseline measured in the same run.
@@ -413,6 +413,32 @@ def _phases() -> Iterator[Phase]:
         yield lambda text: prog.update(task, description=text)
 
 
+def _main_link(args: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from hil.commands.benchlink import bench_link
+
+    with _phases() as phase:
+        res = bench_link(sources=args.sources, phase=phase)
+    tab = Table(title=f"vehicle's MAVLink side, {res['sources']} spoofed sources, 4 messages each")
+    for col in ("", "value"):
+        tab.add_column(col, justify="right")
+    tab.add_row("VmRSS after warm-up (MB)", f"{res['rss_start_mb']:.1f}")
+    tab.add_row("VmRSS at the end (MB)", f"{res['rss_end_mb']:.1f}")
+    tab.add_row("growth (MB)", f"{res['rss_growth_mb']:.2f}")
+    tab.add_row("objects tracked by gc, growth", str(res["objects_growth"]))
+    tab.add_row("queued to send: max / at the end", f"{res['queued_max']} / {res['queued_end']}")
+    tab.add_row("CAN clients / signing streams", f"{res['can_clients']} / {res['signing_streams']}")
+    tab.add_row("messages received / sent", f"{res['messages_received']} / {res['messages_sent']}")
+    tab.add_row("reply bytes / bytes sent", f"{res['reply_bytes']} / {res['sent_bytes']}")
+    console.print(tab)
+    verdict = "within" if res["rss_growth_mb"] < res["bound_mb"] else "OVER"
+    console.print(f"growth {verdict} the {res['bound_mb']:g} MB bound; {res['wall_s']:.1f} s")
+    if args.json:
+        write_json(args.json, res)
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
     from rich.table import Table
 
@@ -456,6 +482,8 @@ def main(args: argparse.Namespace) -> int:
         if args.json:
             write_json(args.json, res)
         return 0
+    if args.what == "link":
+        return _main_link(args)
     if args.what == "can":
         with _phases() as phase:
             res = bench_can(cycles=args.cycles, phase=phase)

@@ -42,6 +42,10 @@ BAD_ARGS: list[tuple[list[str], str]] = [
     (["bench", "controller", "--samples", "0"], "--samples"),
     (["bench", "loop", "--seconds", "0"], "--seconds"),
     (["bench", "can", "--cycles", "-1"], "--cycles"),
+    (["bench", "link", "--sources", "0"], "--sources"),
+    (["bench", "link", "--sources", "64525"], "--sources"),
+    (["bench", "link", "--sources", "x"], "--sources"),
+    (["bench", "link", "--json", "/nonexistent/dir/l.json"], "/nonexistent/dir"),
     (["lockstep", "--period-s", "0"], "--period-s"),
     (["lockstep", "--samples", "-1"], "--samples"),
     (["lockstep", "--controller", "rs"], "--freq-hz"),
@@ -287,6 +291,7 @@ def test_every_command_has_help_with_defaults(capsys: pytest.CaptureFixture[str]
         ["bench", "controller"],
         ["bench", "can"],
         ["bench", "loop"],
+        ["bench", "link"],
     ):
         text = _help(argv, capsys)
         assert "default" in text, argv
