@@ -17,7 +17,16 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.adaptive import METHODS, AdaptiveGuards, AdaptiveRS, Background, make_adaptive
+from controller.adaptive import (
+    METHODS,
+    AdaptiveGuards,
+    AdaptiveRS,
+    Background,
+    CentralLoop,
+    make_adaptive,
+)
+from controller.adaptive.base import CentralDesigner
+from controller.adaptive.jobs import Job
 from controller.design import Plant, PoleSpec, central_poles, tone_w
 from controller.impid import IMPID, IMPIDTuning, design_impid
 from controller.intersample import Intersample
@@ -64,8 +73,11 @@ class ModeController(Protocol):
         """The closed-loop poles of its design now (z-plane); [] if it has none."""
         ...
 
-    def use_background(self, background: Background) -> None:
-        """Where its slow designs run from now on."""
+    def use_background(
+        self, background: Background, *, scheduler: Background | None = None
+    ) -> None:
+        """Where its slow designs run from now on; ``scheduler``: where a new trim's
+        design runs (default: ``background``)."""
         ...
 
 
@@ -99,7 +111,9 @@ class PIDMode:
     def poles_z(self) -> list[complex]:
         return []
 
-    def use_background(self, background: Background) -> None:
+    def use_background(
+        self, background: Background, *, scheduler: Background | None = None
+    ) -> None:
         """Nothing runs in the background."""
 
 
@@ -174,6 +188,12 @@ class ScheduledRS:
     holds a pitch), so when the pitch reference changes by more than
     ``schedule_tol_rad`` the model, the central controller and the installed
     internal model are redesigned at the new trim (gain scheduling).
+
+    With a background executor (the vehicle) the new trim's central loop is designed
+    off the loop (a second or more of CPU) and installed at a tick boundary, the tick
+    fixed by the act it was started on (:class:`~controller.adaptive.jobs.Background`);
+    the law runs on the old linearisation until then. Inline (offline) it is made at
+    once, as the reference moves.
     """
 
     def __init__(self, setup: LoopSetup, ctrl: AdaptiveRS, *, schedule_tol_rad: float) -> None:
@@ -183,6 +203,17 @@ class ScheduledRS:
         self.schedule_tol_rad = schedule_tol_rad
         self._theta = setup.theta0_rad
         self._cache: dict[float, tuple[Plant, Intersample | None]] = {}
+        self._acts = 0  # the background jobs' clock: acts made
+        #: where a new trim's central loop is designed (inline unless told otherwise)
+        self.scheduler = ctrl.background
+        self.schedule_failures = 0  #: new trims whose design could not be started
+        self.schedule_error = ""  #: why the last one could not
+        self._job: Job | None = None  # a trim's central loop under way
+
+    @property
+    def theta_rad(self) -> float:
+        """The trim pitch its model is linearised at now."""
+        return self._theta
 
     def step(self, r: float, y: float) -> float:
         u = self.act(r, y)
@@ -190,19 +221,58 @@ class ScheduledRS:
         return u
 
     def act(self, r: float, y: float) -> float:
-        """The sample's command (see :meth:`AdaptiveRS.act`); :meth:`learn` after it."""
-        if abs(r - self._theta) > self.schedule_tol_rad:
-            self._theta = r
-            key = round(r, 9)
-            got = self._cache.get(key)
-            if got is None:
-                got = (self.setup.plant(r), self.setup.intersample(r))
-                if len(self._cache) >= 32:  # bounded: an operator can ask for any reference
-                    self._cache.pop(next(iter(self._cache)))
-            self._cache[key] = got
-            plant, inter = got
-            self.ctrl.set_plant(plant, self.setup.p0(plant), inter)
+        """The sample's command (see :meth:`AdaptiveRS.act`); :meth:`learn` after it.
+        The real-time path on the vehicle: a new trim's design is only started here
+        (or installed, once made); inline it is made here."""
+        self._acts += 1
+        if self._job is not None:
+            self._land()
+        if abs(r - self._theta) > self.schedule_tol_rad and self._job is None:
+            if self.scheduler.inline:
+                self.schedule(r)
+            else:
+                self._start(r)
         return self.ctrl.act(r, y)
+
+    def _start(self, r: float) -> None:
+        """Start the design at the trim of ``r``; a worker that cannot take it (a broken
+        pool) leaves the law on the trim it has, counted, and never fails the act."""
+        try:
+            self._job = self.scheduler.start(
+                "schedule", self._acts, _schedule_job, self.setup, self.ctrl.central_designer(), r
+            )
+        except Exception as exc:
+            self._theta = r  # not asked again for this reference
+            self.schedule_failures += 1
+            self.schedule_error = f"{type(exc).__name__}: {exc}"
+
+    def schedule(self, r: float) -> None:
+        """Re-linearise at the trim of ``r`` now, inline (a controller not yet in use, or
+        offline). Not on the real-time path."""
+        self._theta = r
+        key = round(r, 9)
+        got = self._cache.get(key)
+        if got is None:
+            got = (self.setup.plant(r), self.setup.intersample(r))
+            if len(self._cache) >= 32:  # bounded: an operator can ask for any reference
+                self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = got
+        plant, inter = got
+        self.ctrl.set_plant(plant, self.setup.p0(plant), inter)
+
+    def _land(self) -> None:
+        """Install the background trim's design if this is its tick (a failed design
+        keeps the law as it is: the next act starts another)."""
+        assert self._job is not None
+        done = self.scheduler.take(self._job, self._acts)
+        if done is None:
+            return
+        self._job = None
+        if done.error is not None:
+            return
+        r, plant, p0, inter, central = done.result
+        self._theta = r
+        self.ctrl.set_plant(plant, p0, inter, central=central)
 
     def learn(self) -> None:
         """The adaptive scheme's learning for the sample just commanded."""
@@ -230,8 +300,23 @@ class ScheduledRS:
         _, _, p = self.ctrl.current_rs()
         return [complex(z) for z in roots(p)]
 
-    def use_background(self, background: Background) -> None:
+    def use_background(
+        self, background: Background, *, scheduler: Background | None = None
+    ) -> None:
+        """The scheme's own slow designs on ``background``; a new trim's on ``scheduler``
+        (the vehicle: a worker process, as a trim's design is seconds of CPU)."""
         self.ctrl.background = background
+        self.scheduler = scheduler or background
+
+
+def _schedule_job(
+    setup: LoopSetup, design: CentralDesigner, r: float
+) -> tuple[float, Plant, FloatArray, Intersample | None, CentralLoop]:
+    """The model, poles and central loop at the trim of ``r`` (a background job: pure)."""
+    plant = setup.plant(r)
+    p0 = setup.p0(plant)
+    inter = setup.intersample(r)
+    return r, plant, p0, inter, design(plant, p0, inter)
 
 
 def make_rs(

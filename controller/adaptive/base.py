@@ -8,7 +8,9 @@ installs. Every public method says whether it runs on the real-time path.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -31,6 +33,26 @@ from controller.rls import ToneEstimator
 from controller.rst import YoulaRST
 from controller.shaping import ShapingSpec, laguerre, laguerre_at, log_grid
 from controller.tones import Tone, ToneTracker
+
+#: the central design as a pure function of (plant, p0, intersample)
+CentralDesigner = Callable[[Plant, FloatArray, Intersample | None], CentralLoop]
+
+
+def _central_design(
+    plant: Plant,
+    p0: FloatArray,
+    intersample: Intersample | None,
+    *,
+    hr: tuple[float, ...],
+    qfixed: tuple[float, ...],
+    shaping: ShapingSpec | None,
+    robust: bool,
+    min_delay_samples: float,
+) -> CentralLoop:
+    return CentralLoop.design(
+        plant, np.asarray(p0, dtype=float), hr=hr, qfixed=qfixed, shaping=shaping,
+        robust=robust, intersample=intersample, min_delay_samples=min_delay_samples,
+    )  # fmt: skip
 
 
 class AdaptiveRS(Protocol):
@@ -60,8 +82,14 @@ class AdaptiveRS(Protocol):
     def learn(self) -> None: ...
     def reset(self, *, y0: float, u0: float) -> None: ...
     def set_plant(
-        self, plant: Plant, p0: ArrayLike, intersample: Intersample | None = None
+        self,
+        plant: Plant,
+        p0: ArrayLike,
+        intersample: Intersample | None = None,
+        *,
+        central: CentralLoop | None = None,
     ) -> None: ...
+    def central_designer(self) -> CentralDesigner: ...
     def fall_back(self) -> None: ...
     def set_guards(self, guards: AdaptiveGuards) -> None: ...
     def current_rs(self) -> tuple[FloatArray, FloatArray, FloatArray]: ...
@@ -127,10 +155,16 @@ class AdaptiveBase:
         self.fixed_w_rad: float | None = None  #: the tone it was told (RS mode)
 
     def _design(self, plant: Plant, p0: FloatArray, intersample: Intersample | None) -> CentralLoop:
-        return CentralLoop.design(
-            plant, p0, hr=self.hr, qfixed=self._qfixed, shaping=self._shaping_spec,
-            robust=self.shaped_central, intersample=intersample,
-            min_delay_samples=self.guards.min_delay_samples,
+        return self.central_designer()(plant, p0, intersample)
+
+    def central_designer(self) -> CentralDesigner:
+        """The central design as a pure function of (plant, p0, intersample), this
+        scheme's choices bound by value: a background job may call it (a re-linearisation
+        made off the loop, installed with :meth:`set_plant`'s ``central``). Not on the
+        real-time path."""
+        return functools.partial(
+            _central_design, hr=self.hr, qfixed=self._qfixed, shaping=self._shaping_spec,
+            robust=self.shaped_central, min_delay_samples=self.guards.min_delay_samples,
         )  # fmt: skip
 
     # --- the snapshot the scheme runs on (never changed in place) -------------------
@@ -171,10 +205,15 @@ class AdaptiveBase:
         return self._tones
 
     def _new_central(
-        self, plant: Plant, p0: ArrayLike, intersample: Intersample | None
+        self,
+        plant: Plant,
+        p0: ArrayLike,
+        intersample: Intersample | None,
+        central: CentralLoop | None = None,
     ) -> CentralLoop:
-        """A re-linearisation: the new snapshot, and the law's model moved to it."""
-        c = self._design(plant, np.asarray(p0, dtype=float), intersample)
+        """A re-linearisation: the new snapshot (``central`` if it was designed already,
+        for this plant and poles), and the law's model moved to it."""
+        c = central or self._design(plant, np.asarray(p0, dtype=float), intersample)
         self.rst.set_model(plant, c.r0, c.s0, c.t)
         self._central = c
         return c

@@ -17,6 +17,7 @@ from typing import Any
 from numpy.typing import ArrayLike
 
 from controller.adaptive.base import AdaptiveBase
+from controller.adaptive.central import CentralLoop
 from controller.adaptive.changes import SetQ
 from controller.design import Plant, youla_q_tuples
 from controller.intersample import Intersample
@@ -82,12 +83,18 @@ class PaperAdaptive(AdaptiveBase):
         return True
 
     def set_plant(
-        self, plant: Plant, p0: ArrayLike, intersample: Intersample | None = None
+        self,
+        plant: Plant,
+        p0: ArrayLike,
+        intersample: Intersample | None = None,
+        *,
+        central: CentralLoop | None = None,
     ) -> None:
         """Re-linearised model (gain scheduling): new central design, same signals; the
-        installed tone is designed again on it. Not on the real-time path."""
+        installed tone is designed again on it; ``central``: as designed already off the
+        loop (:meth:`central_designer`). Not on the real-time path."""
         self.changes.discard()
-        self._new_central(plant, p0, intersample)
+        self._new_central(plant, p0, intersample, central)
         self.estimator.set_model(plant.a)
         w = self.status.installed_w_rad
         self.changes.do(SetQ((0.0,)))

@@ -18,6 +18,7 @@ from typing import Any
 from numpy.typing import ArrayLike
 
 from controller.adaptive.base import AdaptiveBase
+from controller.adaptive.central import CentralLoop
 from controller.adaptive.changes import SetBroadband
 from controller.adaptive.detune import DetuneMemory, detune_all
 from controller.adaptive.guards import AdaptiveGuards, same_tone
@@ -118,14 +119,21 @@ class RobustAdaptive(AdaptiveBase):
         return self.notch.install(tones)
 
     def set_plant(
-        self, plant: Plant, p0: ArrayLike, intersample: Intersample | None = None
+        self,
+        plant: Plant,
+        p0: ArrayLike,
+        intersample: Intersample | None = None,
+        *,
+        central: CentralLoop | None = None,
     ) -> None:
         """Re-linearised model (gain scheduling): a new central loop, same signals; the
         installed tones are designed again on it (their resonators' state carries on).
-        ``intersample``: the new model's continuous form (None: a plain internal model).
-        Not on the real-time path."""
+        ``intersample``: the new model's continuous form (None: a plain internal model);
+        ``central``: its central loop if a background job designed it already
+        (:meth:`central_designer`), which leaves only the cheap part here. Not on the
+        real-time path."""
         staged = self.changes.discard()  # a decision staged on the old model is made anew
-        self._new_central(plant, p0, intersample)
+        self._new_central(plant, p0, intersample, central)
         self._shape_central()
         # no tone is added for tone_hold_s but those known at the step: installed, and
         # (a sea's shaping in force, which set the notches aside) those the tracker shows

@@ -137,12 +137,22 @@ class GroundStation:
                 self.target_system, self.target_component, name.encode(), -1
             )
         )
-        pv = self.pump(timeout_s, lambda m: m.get_type() == "PARAM_VALUE" and _pid(m) == name)
+        answer = lambda m: m.get_type() == "PARAM_VALUE" and _pid(m) == name  # noqa: E731
+        pv = self.pump(timeout_s, lambda m: answer(m) or _pending(m, name))
+        if pv is not None and pv.get_type() == "STATUSTEXT":  # checked and designed first:
+            pv = self.pump(max(timeout_s, self.PENDING_TIMEOUT_S), answer)  # answered then
         if pv is None:
             raise GcsError(f"no PARAM_VALUE for {name}")
         return float(pv.param_value)
 
+    #: how long a PARAM_SET the vehicle says is pending (a redesign: checked and designed
+    #: off its loop, seconds of CPU) is waited for
+    PENDING_TIMEOUT_S = 60.0
+
     def param_set(self, name: str, value: float, timeout_s: float = 5.0) -> tuple[bool, float, str]:
+        """Set ``name``; (the vehicle took ``value``, the value in force, its texts). A
+        redesign is answered once it is in force or refused: the vehicle says it is
+        pending (one STATUSTEXT) and this waits up to :attr:`PENDING_TIMEOUT_S` then."""
         if self.heartbeat is None:
             self.connect(timeout_s)
         self.texts.clear()
@@ -155,7 +165,10 @@ class GroundStation:
                 mavlink.MAV_PARAM_TYPE_REAL32,
             )
         )
-        pv = self.pump(timeout_s, lambda m: m.get_type() == "PARAM_VALUE" and _pid(m) == name)
+        answer = lambda m: m.get_type() == "PARAM_VALUE" and _pid(m) == name  # noqa: E731
+        pv = self.pump(timeout_s, lambda m: answer(m) or _pending(m, name))
+        if pv is not None and pv.get_type() == "STATUSTEXT":  # checked and designed first:
+            pv = self.pump(max(timeout_s, self.PENDING_TIMEOUT_S), answer)  # answered then
         if pv is None:
             raise GcsError(f"no PARAM_VALUE for {name}")
         got = float(pv.param_value)
@@ -222,3 +235,11 @@ _RESULTS = {
 def _pid(msg: Any) -> str:
     pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
     return pid.rstrip("\x00")
+
+
+def _pending(msg: Any, name: str) -> bool:
+    """The vehicle's word that a PARAM_SET of ``name`` is being checked and designed."""
+    if msg.get_type() != "STATUSTEXT":
+        return False
+    text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+    return text.startswith(f"{name} ") and " pending: " in text

@@ -56,6 +56,13 @@ class Param:
     doc: str = ""
     #: set by the vehicle only (a status shown in the list); a PARAM_SET is refused
     readonly: bool = False
+    #: a slow check made off the loop's lock before the value applies: raises ValueError
+    #: to refuse, else returns what applies it (quick, under the lock; instead of apply)
+    prepare: Callable[[float], Callable[[], None]] | None = None
+    #: a change checked and designed in the background (the ground link's PARAM_SET):
+    #: asks for it under the lock and says what became of the request; the outcome comes
+    #: back through :meth:`ParamStore.landed` at the tick it is installed or refused
+    request: Callable[[float], str] | None = None
 
     def __post_init__(self) -> None:
         if len(self.name) > 16:
@@ -76,24 +83,58 @@ class ParamStore:
     def get(self, name: str) -> Param | None:
         return next((p for p in self.params if p.name == name), None)
 
-    def set(self, name: str, value: float) -> tuple[bool, str]:
-        """Range-checked set; (changed, reason)."""
+    def _admit(self, name: str, value: float) -> tuple[Param | None, str]:
         p = self.get(name)
         if p is None:
-            return False, f"no parameter {name}"
+            return None, f"no parameter {name}"
         if p.readonly:
-            return False, f"{name} is read-only"
+            return None, f"{name} is read-only"
         if not math.isfinite(value) or not p.lo <= value <= p.hi:
-            return False, f"{name} {value:g} outside [{p.lo:g}, {p.hi:g}]"
-        with self.lock if self.lock is not None else contextlib.nullcontext():
-            try:
-                p.apply(value)
-            except ValueError as exc:
-                return False, f"{name}: {exc}"
-            p.value = value
+            return None, f"{name} {value:g} outside [{p.lo:g}, {p.hi:g}]"
+        return p, ""
+
+    def set(self, name: str, value: float) -> tuple[bool, str]:
+        """Range-checked set, applied before it returns; (changed, reason). A parameter's
+        slow check (:attr:`Param.prepare`) runs off the lock."""
+        p, why = self._admit(name, value)
+        if p is None:
+            return False, why
+        try:
+            commit = p.prepare(value) if p.prepare is not None else None
+            with self.lock if self.lock is not None else contextlib.nullcontext():
+                commit() if commit is not None else p.apply(value)
+                p.value = value
+        except ValueError as exc:
+            return False, f"{name}: {exc}"
         if self.on_change is not None:
             self.on_change(name, value)
         return True, ""
+
+    def request(self, name: str, value: float) -> tuple[bool, str, bool]:
+        """A PARAM_SET from the ground: (accepted so far, reason, pending). A parameter
+        with :attr:`Param.request` is pending (its outcome comes at a later tick, to
+        :meth:`landed`); any other is :meth:`set` at once."""
+        p, why = self._admit(name, value)
+        if p is None:
+            return False, why, False
+        if p.request is None:
+            ok, why = self.set(name, value)
+            return ok, why, False
+        if value == p.value:  # the value in force: nothing to design
+            return True, "", False
+        try:
+            with self.lock if self.lock is not None else contextlib.nullcontext():
+                note = p.request(value)
+        except ValueError as exc:
+            return False, f"{name}: {exc}", False
+        return True, note, True
+
+    def landed(self, name: str, value: float, ok: bool) -> None:
+        """A requested change was installed (``ok``) or refused at a tick: the value in
+        force follows. Called on the loop's thread, under its lock."""
+        p = self.get(name)
+        if p is not None and ok:
+            p.value = value
 
     def values(self) -> dict[str, float]:
         return {p.name: p.value for p in self.params}
@@ -245,6 +286,10 @@ class GroundLink:
         self.handled: Counter[str] = Counter()  # by message type (bounded: one key a type)
         self.errors_reported: set[str] = set()
         self._texts: deque[tuple[str, str]] = deque(maxlen=self.TEXT_QUEUE)  # sent in order
+        #: pending PARAM_SETs' outcomes, to answer (one per parameter at most is pending)
+        self._landed: deque[tuple[str, bool, str]] = deque(
+            maxlen=max(8, 2 * len(self.params.params))
+        )
         #: the one parameter stream of the link: which indexes are still to be sent, and
         #: where the stream is (a request joining it resets every index to pending)
         self._param_pending = bytearray()
@@ -575,14 +620,26 @@ class GroundLink:
                 self._answer(idx)
         elif kind == "PARAM_SET":
             name = _text(msg.param_id)
-            p = self.params.get(name)
             value = float(msg.param_value)
-            ok, why = self.params.set(name, value)
-            if not ok:
-                self.counts["refused_value"] += 1
-                self._send_text("warning", f"refused {why}")
-            if p is not None:
-                self._answer(self.params.params.index(p))
+            ok, why, pending = self.params.request(name, value)
+            if pending:  # answered when it is in force or refused (param_landed)
+                self._send_text("info", f"{name} {value:g} pending: {why}")
+            else:
+                self._param_answer(name, ok, why)
+
+    def _param_answer(self, name: str, ok: bool, why: str) -> None:
+        """PARAM_VALUE with the value in force; a refusal also one STATUSTEXT."""
+        if not ok:
+            self.counts["refused_value"] += 1
+            self._send_text("warning", f"refused {why}")
+        p = self.params.get(name)
+        if p is not None:
+            self._answer(self.params.params.index(p))
+
+    def param_landed(self, name: str, ok: bool, why: str) -> None:
+        """A pending PARAM_SET's outcome (from the loop's thread): answered by
+        :meth:`service`. Bounded: one entry per parameter at most is ever pending."""
+        self._landed.append((name, ok, f"{name}: {why}"))
 
     def _handler_failed(self, where: str, exc: Exception) -> None:
         self.counts["handler_error"] += 1
@@ -604,6 +661,8 @@ class GroundLink:
                 self.handle(msg)
             except Exception as exc:
                 self._handler_failed(msg.get_type(), exc)
+        while self._landed:
+            self._param_answer(*self._landed.popleft())
         try:
             self._periodic(now)
             mono = self.clock()

@@ -17,12 +17,13 @@ import ctypes.util
 import dataclasses
 import gc
 import math
+import multiprocessing
 import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import can
@@ -38,12 +39,29 @@ from protocols.codec import FAULTS, ControllerHeartbeat, FaultInject, Sender
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
+def design_worker_init() -> None:
+    """The design worker process: an ordinary process whatever the loop got (a real-time
+    scheduling policy is inherited across fork and would let a design starve the loop's
+    own process; locked memory is not inherited)."""
+    with contextlib.suppress(PermissionError, OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    import hil.onboard.redesign  # noqa: F401  (the designs' imports, before the first job)
+
+
 def _setter(fn: Callable[[str, float], None], name: str) -> Callable[[float], None]:
     return lambda v: fn(name, v)
 
 
 def _pole_setter(sup: Supervisor, field_name: str) -> Callable[[float], None]:
     return lambda v: sup.set_poles(**{field_name: v})
+
+
+def _prepare_gain(sup: Supervisor, name: str) -> Callable[[float], Callable[[], None]]:
+    return lambda v: sup.prepare_pid_gain(name, v)
+
+
+def _redesign(sup: Supervisor, name: str) -> Callable[[float], str]:
+    return lambda v: sup.request_redesign(name, v)
 
 
 @dataclass(slots=True)
@@ -84,7 +102,9 @@ class ControlLoop:
     """Composes the CAN link, the supervisor, and (optionally) the ground link.
 
     It owns the one worker thread the controllers' slow designs run on (a sea's convex
-    shaping, a detuned notch's search) and shuts it down in :meth:`shutdown`. A design
+    shaping, a detuned notch's search) and the one worker process the parameter
+    redesigns and new trims run in (:mod:`hil.onboard.redesign`), and shuts both down
+    in :meth:`shutdown`. A design
     started at a tick is installed :attr:`BACKGROUND_S` of loop time later: in lockstep
     the loop waits for it there if it must (two runs decide the same commands), in real
     time it lands at that tick or, if the solve is late, at the first tick after it."""
@@ -111,13 +131,20 @@ class ControlLoop:
         self.clock = clock
         #: the worker thread of the controllers' background designs (started on first use)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
+        #: the worker process of the parameter redesigns and new trims (started on first
+        #: use): seconds of CPU each, which a thread would take from the loop through the
+        #: interpreter's lock (setpoints 0.2-0.3 s late at 10 Hz, measured)
+        self.redesign_executor = ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("forkserver"),
+            initializer=design_worker_init,
+        )  # fmt: skip
         ts = supervisor.setup.ts_s
+        delay = max(1, round(self.BACKGROUND_S / ts))
         supervisor.use_background(
-            Background(
-                self.executor,
-                wait=clock == "lockstep",
-                delay_ticks=max(1, round(self.BACKGROUND_S / ts)),
-            )
+            Background(self.executor, wait=clock == "lockstep", delay_ticks=delay),
+            redesign=Background(
+                self.redesign_executor, wait=clock == "lockstep", delay_ticks=delay
+            ),
         )
         lim = supervisor.setup.params.slider  # setpoints clipped to the configured travel
         self.link = ControllerLink(
@@ -158,7 +185,18 @@ class ControlLoop:
         )
         self.ground = ground(self) if ground is not None else None
         self._ground_thread: threading.Thread | None = None
+        self._warm = False
         supervisor.on_event = self._event
+        supervisor.on_param = self._param_landed
+
+    def _param_landed(self, name: str, value: float, ok: bool, why: str) -> None:
+        """A redesign requested from the ground is in force or refused (the loop's
+        thread, under the lock): the value in force, saved, and the ground link answers."""
+        self.params.landed(name, value, ok)
+        if ok and self.params.on_change is not None:
+            self.persist()  # written on the persister's thread: the tick does not wait
+        if self.ground is not None:
+            self.ground.param_landed(name, ok, why)
 
     @property
     def bus(self) -> can.BusABC:
@@ -229,6 +267,7 @@ class ControlLoop:
                 45.0,
                 lambda v: sup.set_operator_reference(math.radians(v)),
                 "pitch reference (refused where no trim is or the PID fails a margin)",
+                prepare=lambda v: sup.prepare_reference(math.radians(v)),
             )
         )
         store.add(
@@ -249,20 +288,40 @@ class ControlLoop:
                 100.0,
                 sup.set_rs_tone,
                 "mode RS's known tone (below Nyquist)",
+                request=_redesign(sup, "RS_TONE_HZ"),
             )
         )
         store.add(
             Param("SIM_FAULT", 0.0, 0.0, float(len(FAULTS)), self.inject_fault, "simulator fault")
         )
         for name in ("PID_KP", "PID_KI", "PID_KD"):
-            store.add(Param(name, sup.pid_gain(name), -1.0, 0.0, _setter(sup.set_pid_gain, name)))
+            store.add(
+                Param(
+                    name,
+                    sup.pid_gain(name),
+                    -1.0,
+                    0.0,
+                    _setter(sup.set_pid_gain, name),
+                    prepare=_prepare_gain(sup, name),
+                )
+            )
         poles = sup.setup.poles
         for name, field_name, value, lo, hi in (
             ("POLE_WN", "wn_rad_s", poles.wn_rad_s, 0.05, 5.0),
             ("POLE_ZETA", "zeta", poles.zeta, 0.1, 2.0),
             ("POLE_AUX_RATE", "aux_rate_rad_s", poles.aux_rate_rad_s, 0.1, 10.0),
         ):
-            store.add(Param(name, value, lo, hi, _pole_setter(sup, field_name), "central poles"))
+            store.add(
+                Param(
+                    name,
+                    value,
+                    lo,
+                    hi,
+                    _pole_setter(sup, field_name),
+                    "central poles",
+                    request=_redesign(sup, name),
+                )
+            )
         store.add(
             Param(
                 "RLS_LAMBDA",
@@ -428,7 +487,17 @@ class ControlLoop:
                         )
                 time.sleep(0.02)  # not a tight loop if the error persists
 
+    def warm_up(self) -> None:
+        """Start the design worker process now, before the first tick: starting it takes
+        tenths of a second that a tick (a new trim's design) or the ground link's lock
+        (a redesign) must not wait for. Real time only (lockstep may wait)."""
+        if self.clock == "realtime" and not self._warm:
+            self._warm = True
+            with contextlib.suppress(Exception):  # a pool that cannot start: said by its jobs
+                self.redesign_executor.submit(int)
+
     def start_ground(self) -> None:
+        self.warm_up()
         if self.ground is not None and self._ground_thread is None:
             self._ground_thread = threading.Thread(
                 target=self._ground_loop, daemon=True, name="mavlink"
@@ -491,6 +560,7 @@ class ControlLoop:
         """Stop the loop, the ground link's thread and the design worker."""
         self.stop_requested = True
         self.executor.shutdown(wait=False, cancel_futures=True)
+        self.redesign_executor.shutdown(wait=False, cancel_futures=True)
         if self._ground_thread is not None:
             self._ground_thread.join(timeout=2.0)
             self._ground_thread = None

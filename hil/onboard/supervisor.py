@@ -24,7 +24,9 @@ from controller.pid import PID
 from controller.poly import DesignError
 from hil.config import SupervisorConfig
 from hil.controllers import LoopSetup, ModeController, PIDMode, ScheduledRS, make_pid, make_rs
-from hil.onboard.paramcheck import Verdict, check_pid, check_reference, check_rs
+from hil.onboard import redesign
+from hil.onboard.paramcheck import Verdict, check_pid, check_reference
+from hil.onboard.redesign import POLE_FIELDS
 from protocols.codec import PitchState, SliderStatus
 from protocols.modes import MODE_BY_NAME, Mode
 
@@ -50,8 +52,136 @@ class TickResult:
     switched: bool = False
 
 
+class Tunables:
+    """The ground station's parameters on the supervisor (all bumpless): checks, inline
+    setters (restore, tests) and the redesigns made off the loop."""
+
+    setup: LoopSetup
+    cfg: SupervisorConfig
+    reference_rad: float
+    last_pitch_rad: float
+    last_command_m: float
+    ticks: int
+    background: Background
+    redesign_background: Background
+    redesigns: redesign.Redesigns
+    _pid_mode: PIDMode | None
+    _adaptive_mode: ScheduledRS | None
+    _controllers: dict[Mode, ModeController]
+
+    def _install(self, done: redesign.Designed) -> None:
+        """Install a redesign's controllers (the supervisor's own)."""
+
+    def set_reference(self, theta_rad: float) -> None:
+        """A new pitch reference (the supervisor's own)."""
+
+    def set_poles(self, **changes: float) -> None:
+        """New central poles (continuous-time wn, zeta, aux rate), inline: the RS modes are
+        redesigned; the active one restarts bumplessly. Refused (ValueError) if the new
+        design cannot be made, or if its central loop on the model at the reference's
+        trim fails a margin (:func:`hil.onboard.paramcheck.check_rs`). The loop asks for
+        it off the loop instead (:meth:`request_redesign`)."""
+        names = {f: n for n, f in POLE_FIELDS.items()}
+        for field_name, value in changes.items():
+            done = redesign.design(names[field_name], value, self.basis())
+            _refuse(Verdict(done.ok, "", done.why))
+            self._install(done)
+
+    def basis(self) -> redesign.Basis:
+        """What a redesign starts from now (by value)."""
+        return redesign.Basis(self.setup, self.reference_rad, self.cfg.rs_disturbance_hz)
+
+    def request_redesign(self, name: str, value: float) -> str:
+        """``name = value`` (:data:`hil.onboard.redesign.REDESIGNED`) checked and designed
+        in the background, installed at a tick boundary (:mod:`hil.onboard.redesign`);
+        :attr:`on_param` hears the outcome. Quick (under the loop's lock)."""
+        return self.redesigns.request(
+            name, value, self.basis(), self.redesign_background, self.ticks
+        )
+
+    def set_rs_tone(self, freq_hz: float) -> None:
+        """A new known tone for mode RS, inline (redesigned; bumpless if RS is active).
+        Refused (ValueError) at or above Nyquist, if no design can be made, or if the
+        loop with the tone on the model at the reference's trim fails a margin."""
+        done = redesign.design("RS_TONE_HZ", freq_hz, self.basis())
+        _refuse(Verdict(done.ok, "", done.why))
+        self._install(done)
+
+    def set_stale_periods(self, n: float) -> None:
+        self.cfg = dataclasses.replace(self.cfg, stale_periods=n)
+
+    def _pid(self) -> PID:
+        if self._pid_mode is None:
+            raise ValueError("no PID design at this period")
+        return self._pid_mode.pid
+
+    def pid_gain(self, name: str) -> float:
+        return float(getattr(self._pid().gains, _PID_FIELDS[name]))
+
+    def set_pid_gain(self, name: str, value: float) -> None:
+        """A new PID gain (``PID_KP``, ``PID_KI``, ``PID_KD``), in force when PID is next
+        engaged (at once if it is active). Refused (ValueError, the margin named) if the
+        PID loop it makes on the model at the reference's trim fails a margin, in any mode;
+        the value in force is always accepted (it changes nothing)."""
+        self.prepare_pid_gain(name, value)()
+
+    def prepare_pid_gain(self, name: str, value: float) -> Callable[[], None]:
+        """:meth:`set_pid_gain`'s check (tens of ms: off the loop's lock), and what
+        applies it (checked again if the gains, poles or reference changed since)."""
+        pid, basis = self._pid(), (self._pid().gains, self.setup, self.reference_rad)
+        gains = dataclasses.replace(pid.gains, **{_PID_FIELDS[name]: value})
+        if gains != pid.gains:  # else nothing changes (a restore, a repeated PARAM_SET)
+            _refuse(check_pid(self.setup, self.reference_rad, gains))
+
+        def commit() -> None:
+            if (pid.gains, self.setup, self.reference_rad) != basis:
+                _refuse(check_pid(self.setup, self.reference_rad, gains))
+            pid.gains = gains
+
+        return commit
+
+    def set_operator_reference(self, theta_rad: float) -> None:
+        """The operator's reference (PITCH_REF_DEG): :meth:`set_reference` once
+        :meth:`check_reference` passes; refused (ValueError, the reason) otherwise."""
+        self.prepare_reference(theta_rad)()
+
+    def prepare_reference(self, theta_rad: float) -> Callable[[], None]:
+        """:meth:`set_operator_reference`'s check off the loop's lock, and what applies
+        it (checked again if the gains or the model changed since). The RS modes move
+        to the new trim in the background (:class:`hil.controllers.ScheduledRS`)."""
+        basis = (self._pid_mode and self._pid_mode.pid.gains, self.setup)
+        _refuse(self.check_reference(theta_rad))
+
+        def commit() -> None:
+            if (self._pid_mode and self._pid_mode.pid.gains, self.setup) != basis:
+                _refuse(self.check_reference(theta_rad))
+            self.set_reference(theta_rad)
+
+        return commit
+
+    def check_reference(self, theta_rad: float) -> Verdict:
+        """Whether the operator may set the reference ``theta_rad``
+        (:func:`hil.onboard.paramcheck.check_reference`). Not on the real-time path."""
+        gains = None if self._pid_mode is None else self._pid_mode.pid.gains
+        return check_reference(self.setup, theta_rad, gains)
+
+    def _adaptive(self) -> AdaptiveRS:
+        if self._adaptive_mode is None:
+            raise ValueError("no adaptive design at this period")
+        return self._adaptive_mode.ctrl
+
+    def rls_lambda(self) -> float:
+        a = self._adaptive_mode
+        return a.ctrl.estimator.forgetting if a is not None else 0.98
+
+    def set_rls_lambda(self, lam: float) -> None:
+        if Mode.ADAPTIVE_RS not in self._controllers:
+            raise ValueError("no adaptive design at this period")
+        self._adaptive().estimator.set_forgetting(lam)
+
+
 @dataclass(slots=True)
-class Supervisor:
+class Supervisor(Tunables):
     """Owns the controllers and the mode; one :meth:`tick` per control period."""
 
     setup: LoopSetup
@@ -88,6 +218,14 @@ class Supervisor:
     #: notch's search): inline by default; the onboard loop gives its own executor
     #: (:meth:`use_background`)
     background: Background = field(default_factory=Background)
+    #: where parameter redesigns and new trims are designed (:meth:`use_background`)
+    redesign_background: Background = field(default_factory=Background)
+    #: ticks made (the background jobs' clock)
+    ticks: int = 0
+    #: parameter changes being redesigned off the loop (:meth:`request_redesign`)
+    redesigns: redesign.Redesigns = field(default_factory=redesign.Redesigns)
+    #: told each redesign's outcome at its tick: (name, value, accepted, reason)
+    on_param: Callable[[str, float, bool, str], None] | None = None
 
     def __post_init__(self) -> None:
         x0 = self.setup.x0()
@@ -124,11 +262,13 @@ class Supervisor:
         self._controllers[mode] = ctrl
         self.design_errors.pop(mode, None)
 
-    def use_background(self, background: Background) -> None:
-        """Where the controllers' slow designs run from now on (the loop's executor)."""
+    def use_background(self, background: Background, *, redesign: Background | None = None) -> None:
+        """Where the controllers' slow designs run from now on (the loop's worker thread),
+        and the parameter redesigns and new trims (``redesign``; default: the same)."""
         self.background = background
+        self.redesign_background = redesign or background
         for ctrl in self._controllers.values():
-            ctrl.use_background(background)
+            ctrl.use_background(background, scheduler=self.redesign_background)
 
     def adaptive(self) -> AdaptiveRS | None:
         """The adaptive scheme of mode ADAPTIVE_RS (None: no valid design)."""
@@ -330,31 +470,32 @@ class Supervisor:
         if limit is not None and silent_s > limit and self.mode != Mode.FAILSAFE:
             self._enter_failsafe(t_s, f"ground station silent {silent_s:.0f} s")
 
-    def set_poles(self, **changes: float) -> None:
-        """New central poles (continuous-time wn, zeta, aux rate): the RS modes are
-        redesigned; the active one restarts bumplessly. Refused (ValueError) if the
-        new design cannot be made, or if its central loop on the model at the
-        reference's trim fails a margin (:func:`hil.onboard.paramcheck.check_rs`)."""
-        old_setup = self.setup
-        try:
-            poles = dataclasses.replace(self.setup.poles, **changes)  # type: ignore[arg-type]
-            new_setup = dataclasses.replace(self.setup, poles=poles)
-        except (DesignError, ValueError) as exc:
-            raise ValueError(f"no valid design with those poles: {exc}") from exc
-        _refuse(check_rs(new_setup, self.reference_rad, freq_hz=None))
-        try:
-            self.setup = new_setup
-            rs, adaptive = self._make_rs(self.cfg.rs_disturbance_hz), self._make_adaptive()
-        except (DesignError, ValueError) as exc:
-            self.setup = old_setup
-            raise ValueError(f"no valid design with those poles: {exc}") from exc
-        for mode, ctrl in ((Mode.RS, rs), (Mode.ADAPTIVE_RS, adaptive)):
-            ctrl.reset(
-                y0=self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0,
-                u0=self.last_command_m,
-            )
+    def _land_redesign(self, t_s: float) -> None:
+        """At a tick boundary: install a redesign whose tick this is, or say its refusal."""
+        done = self.redesigns.take(self.redesign_background, self.ticks)
+        if done is None:
+            return
+        if done.ok:
+            self._install(done)
+            self._emit(t_s, "info", f"{done.name} {done.value:g} in force")
+        if self.on_param is not None:
+            self.on_param(done.name, done.value, done.ok, done.why)
+        failed = self.redesigns.start_next(self.basis(), self.redesign_background, self.ticks)
+        if failed is not None and self.on_param is not None:
+            self.on_param(failed[0], failed[1], False, failed[2])
+
+    def _install(self, done: redesign.Designed) -> None:
+        """The controllers a redesign made, restarted bumplessly from the last sample."""
+        assert done.setup is not None
+        self.setup = done.setup
+        self.cfg = dataclasses.replace(self.cfg, rs_disturbance_hz=done.rs_tone_hz)
+        y0 = self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0
+        for mode, ctrl in done.controllers:
+            ctrl.use_background(self.background, scheduler=self.redesign_background)
+            ctrl.reset(y0=y0, u0=self.last_command_m)
             self._put(mode, ctrl)
-        self._adaptive_mode = adaptive
+            if mode == Mode.ADAPTIVE_RS:
+                self._adaptive_mode = ctrl
 
     def poles_z(self) -> list[complex]:
         """The closed-loop poles of the adaptive design now (z-plane): the central ones and
@@ -393,6 +534,8 @@ class Supervisor:
         :meth:`after_command`, which the real-time loop calls once the setpoint is out
         (the command then waits only for the RST law); otherwise they run here."""
         self.after_command(t_s)  # a learning step left over from the last tick
+        self.ticks += 1
+        self._land_redesign(t_s)
         if sample is not None and math.isfinite(sample.pitch_rad):
             self.last_sample_t_s = t_s
             self.last_pitch_rad = sample.pitch_rad
@@ -458,75 +601,6 @@ class Supervisor:
 
     def designed_tone_w(self) -> float:
         return tone_w(self.cfg.rs_disturbance_hz, self.setup.ts_s)
-
-    # --- tunables (the ground station's parameters); all bumpless
-    def set_rs_tone(self, freq_hz: float) -> None:
-        """A new known tone for mode RS (redesigned; bumpless if RS is active).
-        Refused (ValueError) at or above Nyquist, if no design can be made, or if the
-        loop with the tone on the model at the reference's trim fails a margin."""
-        ny = 0.5 / self.setup.ts_s
-        if not (math.isfinite(freq_hz) and 0 < freq_hz < ny):
-            raise ValueError(f"{freq_hz:g} Hz >= Nyquist {ny:g} Hz")
-        _refuse(check_rs(self.setup, self.reference_rad, freq_hz=freq_hz))
-        try:
-            ctrl = self._make_rs(freq_hz)
-        except (DesignError, ValueError) as exc:
-            raise ValueError(f"no RS design at {freq_hz:g} Hz: {exc}") from exc
-        ctrl.reset(
-            y0=self.last_pitch_rad if math.isfinite(self.last_pitch_rad) else 0.0,
-            u0=self.last_command_m,
-        )
-        self.cfg = dataclasses.replace(self.cfg, rs_disturbance_hz=freq_hz)
-        self._put(Mode.RS, ctrl)
-
-    def set_stale_periods(self, n: float) -> None:
-        self.cfg = dataclasses.replace(self.cfg, stale_periods=n)
-
-    def _pid(self) -> PID:
-        if self._pid_mode is None:
-            raise ValueError("no PID design at this period")
-        return self._pid_mode.pid
-
-    def pid_gain(self, name: str) -> float:
-        return float(getattr(self._pid().gains, _PID_FIELDS[name]))
-
-    def set_pid_gain(self, name: str, value: float) -> None:
-        """A new PID gain (``PID_KP``, ``PID_KI``, ``PID_KD``), in force when PID is next
-        engaged (at once if it is active). Refused (ValueError, the margin named) if the
-        PID loop it makes on the model at the reference's trim fails a margin, in any mode;
-        the value in force is always accepted (it changes nothing)."""
-        pid = self._pid()
-        gains = dataclasses.replace(pid.gains, **{_PID_FIELDS[name]: value})
-        if gains == pid.gains:  # nothing changes (a restore, a repeated PARAM_SET)
-            return
-        _refuse(check_pid(self.setup, self.reference_rad, gains))
-        pid.gains = gains
-
-    def set_operator_reference(self, theta_rad: float) -> None:
-        """The operator's reference (PITCH_REF_DEG): :meth:`set_reference` once
-        :meth:`check_reference` passes; refused (ValueError, the reason) otherwise."""
-        _refuse(self.check_reference(theta_rad))
-        self.set_reference(theta_rad)
-
-    def check_reference(self, theta_rad: float) -> Verdict:
-        """Whether the operator may set the reference ``theta_rad``
-        (:func:`hil.onboard.paramcheck.check_reference`). Not on the real-time path."""
-        gains = None if self._pid_mode is None else self._pid_mode.pid.gains
-        return check_reference(self.setup, theta_rad, gains)
-
-    def _adaptive(self) -> AdaptiveRS:
-        if self._adaptive_mode is None:
-            raise ValueError("no adaptive design at this period")
-        return self._adaptive_mode.ctrl
-
-    def rls_lambda(self) -> float:
-        a = self._adaptive_mode
-        return a.ctrl.estimator.forgetting if a is not None else 0.98
-
-    def set_rls_lambda(self, lam: float) -> None:
-        if Mode.ADAPTIVE_RS not in self._controllers:
-            raise ValueError("no adaptive design at this period")
-        self._adaptive().estimator.set_forgetting(lam)
 
 
 _PID_FIELDS = {"PID_KP": "kp", "PID_KI": "ki", "PID_KD": "kd"}
