@@ -287,7 +287,7 @@ class GroundLink:
         self.errors_reported: set[str] = set()
         self._texts: deque[tuple[str, str]] = deque(maxlen=self.TEXT_QUEUE)  # sent in order
         #: pending PARAM_SETs' outcomes, to answer (one per parameter at most is pending)
-        self._landed: deque[tuple[str, bool, str]] = deque(
+        self._landed: deque[tuple[str, float, bool, str]] = deque(
             maxlen=max(8, 2 * len(self.params.params))
         )
         #: the one parameter stream of the link: which indexes are still to be sent, and
@@ -636,10 +636,16 @@ class GroundLink:
         if p is not None:
             self._answer(self.params.params.index(p))
 
-    def param_landed(self, name: str, ok: bool, why: str) -> None:
-        """A pending PARAM_SET's outcome (from the loop's thread): answered by
-        :meth:`service`. Bounded: one entry per parameter at most is ever pending."""
-        self._landed.append((name, ok, f"{name}: {why}"))
+    def param_landed(self, name: str, value: float, ok: bool, why: str) -> None:
+        """A pending PARAM_SET's outcome (from the loop's thread): saved, if accepted,
+        and answered by :meth:`service`. Bounded: one entry per parameter at most is
+        ever pending."""
+        self._landed.append((name, value, ok, f"{name}: {why}"))
+
+    def _answer_landed(self, name: str, value: float, ok: bool, why: str) -> None:
+        if ok and self.params.on_change is not None:  # on disk before the answer
+            self.params.on_change(name, value)
+        self._param_answer(name, ok, why)
 
     def _handler_failed(self, where: str, exc: Exception) -> None:
         self.counts["handler_error"] += 1
@@ -662,7 +668,7 @@ class GroundLink:
             except Exception as exc:
                 self._handler_failed(msg.get_type(), exc)
         while self._landed:
-            self._param_answer(*self._landed.popleft())
+            self._answer_landed(*self._landed.popleft())
         try:
             self._periodic(now)
             mono = self.clock()

@@ -191,12 +191,13 @@ class ControlLoop:
 
     def _param_landed(self, name: str, value: float, ok: bool, why: str) -> None:
         """A redesign requested from the ground is in force or refused (the loop's
-        thread, under the lock): the value in force, saved, and the ground link answers."""
+        thread, under the lock): the value in force; the ground link saves it and then
+        answers (its thread waits for the write, never the loop)."""
         self.params.landed(name, value, ok)
-        if ok and self.params.on_change is not None:
+        if self.ground is not None:  # saved there, before the answer (as any PARAM_SET)
+            self.ground.param_landed(name, value, ok, why)
+        elif ok and self.params.on_change is not None:
             self.persist()  # written on the persister's thread: the tick does not wait
-        if self.ground is not None:
-            self.ground.param_landed(name, ok, why)
 
     @property
     def bus(self) -> can.BusABC:

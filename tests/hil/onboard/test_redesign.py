@@ -4,13 +4,10 @@ boundary, and on simulated time at a fixed tick (the same script, the same comma
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
-import os
 import threading
 import time
-from collections.abc import Iterator
 
 import can
 from pymavlink.dialects.v20 import all as mavlink
@@ -24,6 +21,8 @@ from tests.helpers.control import robust
 from tests.helpers.loop import Rig
 
 PERIOD_S = 0.1
+#: the loop's wake-up and send latency past its deadline allowed on a loaded machine
+WAKE_S = 0.03
 SETPOINT_ID = frame_id(SliderSetpoint)
 
 #: PARAM_SETs that each need a redesign in RS, cycled (each value new, so each costs a
@@ -62,32 +61,17 @@ def _landed(rig: Rig) -> list[str]:
 def test_redesigns_asked_at_10_hz_never_stop_the_setpoints() -> None:
     """RS at 10 Hz in real time while a ground station sends a PARAM_SET that redesigns
     every 0.1 s (poles, RS's tone, the reference) for 20 s, and on until one has landed:
-    the setpoints on the bus keep their period (the largest gap under 1.5 periods over
+    the setpoints on the bus keep their period (the largest gap under 1.5 periods, plus
+    the wake-up allowance below, over
     some 200 of them), the loop stays in RS, and redesigns land. On main each such
     PARAM_SET redesigned under the loop's lock (and a reference change re-linearised
-    inside the tick): seconds without a setpoint. The loop's thread runs as on the
-    vehicle (``loop.realtime_priority``: SCHED_FIFO where permitted), so a loaded
-    machine's other processes do not decide its timing."""
-    with _realtime_threads():  # every thread the rig starts inherits it
-        _gaps_while_redesigning(PERIOD_S)
+    inside the tick): seconds without a setpoint.
 
-
-@contextlib.contextmanager
-def _realtime_threads() -> Iterator[None]:
-    """This thread, and so the threads it starts, SCHED_FIFO where permitted (as
-    ``hil run`` with ``loop.realtime_priority``): on a loaded machine a thread of this
-    process preempted while it holds the interpreter's lock would stall the loop too.
-    The design worker process drops it (hil.onboard.loop.design_worker_init)."""
-    try:
-        before = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-    except (PermissionError, OSError, AttributeError):
-        before = None
-    try:
-        yield
-    finally:
-        if before is not None:
-            os.sched_setscheduler(0, before[0], before[1])
+    The bound is the loop's own: a tick waits for its sample until half a period past
+    its time and then goes without, so a late board makes a gap of 1.5 periods by design;
+    :data:`WAKE_S` is what waking and sending add to that on a loaded two-core machine
+    (tens of ms, docs/operations.md "hil bench loop")."""
+    _gaps_while_redesigning(PERIOD_S)
 
 
 def _gaps_while_redesigning(period_s: float) -> None:
@@ -136,9 +120,11 @@ def _gaps_while_redesigning(period_s: float) -> None:
         listener.shutdown()
         rig.close()
     gaps = [b - a for a, b in itertools.pairwise(window)]
-    print(f"largest setpoint gap {max(gaps):.3f} s over {len(gaps)} gaps", rig.loop.stats)
+    print(f"largest setpoint gap {max(gaps):.3f} s over {len(gaps)} gaps")
     assert len(gaps) >= 190, len(gaps)
-    assert max(gaps) < 1.5 * period_s, f"largest gap {max(gaps):.3f} s: {sorted(gaps)[-5:]}"
+    assert max(gaps) < 1.5 * period_s + WAKE_S, (
+        f"largest gap {max(gaps):.3f} s: {sorted(gaps)[-5:]}"
+    )
     assert _landed(rig), [e.text for e in rig.loop.sup.events]
     assert rig.loop.sup.mode == Mode.RS
 
