@@ -61,6 +61,21 @@ class AdaptiveGuards:
     #: tones beside a larger one not yet found leave the power as it was (0.25 and 0.1 Hz
     #: beside 1 deg at 0.03 Hz at Ts = 0.5 s: 1.003 of it), and were taken out
     harm_tolerance: float = 0.05
+    #: robust scheme, the watch of an installed change (controller.adaptive.watch): from
+    #: its settling (at most ``fade_s`` + 60 s) on, for as long as it is in, a CUSUM on the
+    #: error power's ratio to the power before it (scaled by the disturbance estimate's
+    #: growth, at most ``watch_cap``), tuned to find ``watch_rho`` times it, alarm at
+    #: ``watch_h``, on blocks of ``watch_block_s``; and a growth test of the envelope. A
+    #: change found doing harm is taken out and its band barred for ``harm_ban_s``,
+    #: doubled for each further harm there, at most ``harm_ban_max_s`` (or ``harm_ban_s``
+    #: if longer); a new model ends the bans. ``watch = False``: the one-shot trial
+    #: alone (the issue-10 rule)
+    watch: bool = True
+    watch_rho: float = 2.0
+    watch_h: float = 9.2
+    watch_block_s: float = 2.0
+    watch_cap: float = 16.0
+    harm_ban_max_s: float = 4800.0
     #: robust scheme: redesign when a tone moved by this fraction of the installed notch's
     #: width (the rejection at the tone is then within about this fraction of perfect),
     #: or by ``refine_tol_frac`` once the tone has settled (its wander below 1e-3)
@@ -125,6 +140,14 @@ class AdaptiveGuards:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"adaptive.{name} must be a finite time >= 0")
+        for name in ("watch_rho", "watch_h", "watch_block_s", "watch_cap", "harm_ban_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"adaptive.{name} must be a finite number > 0")
+        if self.watch_rho <= 1.0 or self.watch_cap < 1.0:
+            raise ValueError("adaptive.watch_rho must be > 1 and adaptive.watch_cap >= 1")
+        if not (math.isfinite(self.harm_ban_max_s) and self.harm_ban_max_s > 0):
+            raise ValueError("adaptive.harm_ban_max_s must be a finite time > 0")
         if self.max_rate_per_s is not None and not self.max_rate_per_s > 0:
             raise ValueError("adaptive.max_rate_per_s must be > 0")
 
@@ -148,6 +171,9 @@ class AdaptiveStatus:
     shaping: str = ""
     redesigns: int = 0
     harm_trips: int = 0
+    #: of those, the trips of the continuous watch (CUSUM or growth), after or beside the
+    #: one-shot trial's verdict
+    watch_trips: int = 0
     #: the broadband shaping in force, and its predicted RMS against the loop without it
     broadband: bool = False
     broadband_rms_ratio: float | None = None

@@ -26,7 +26,8 @@ from controller.adaptive.jobs import Job
 from controller.adaptive.noise import NoiseMeter
 from controller.adaptive.notch import NotchDesigner
 from controller.adaptive.sea import SeaAction, SeaShaping
-from controller.adaptive.trial import Bans, ErrorPower, Trial
+from controller.adaptive.trial import ErrorPower
+from controller.adaptive.watch import BanBook, DisturbancePower, Watch
 from controller.design import Plant
 from controller.intersample import Intersample
 from controller.shaping import BroadbandSpec
@@ -54,11 +55,12 @@ class RobustAdaptive(AdaptiveBase):
         self.estimator = ToneTracker(plant.a, plant.ts_s, tracker)  #: the tones it follows
         self.estimator.set_model(plant.a, level=self._p_level())
         g = self.guards
-        self.clock = 0  #: samples learned from (the trials' and bans' time)
+        self.clock = 0  #: samples learned from (the watches' and bans' time)
         self.power = ErrorPower()  #: the tracking error's power (60 s)
-        self.trial: Trial | None = None  #: a tone set on trial
+        self.d_power = DisturbancePower()  #: the disturbance estimate's power (60 s)
+        self.watch: Watch | None = None  #: the watch of the tone set installed
         self._trial_grown = 0  # tones added to the set on trial
-        self.bans = Bans()  #: frequencies barred after harm
+        self.bans = BanBook()  #: frequency bands (and the sea's shaping) barred after harm
         self._tried: tuple[float, ...] = ()  # the tone set last designed for
         self._refined = -(10**9)
         self._to_learn: tuple[float, float, float] | None = None  # (r, y, w) of act
@@ -126,6 +128,8 @@ class RobustAdaptive(AdaptiveBase):
         Not on the real-time path."""
         staged = self.changes.discard()  # a decision staged on the old model is made anew
         self._new_central(plant, p0, intersample)
+        self.bans.clear()  # a new model: what did harm on the old one is tried again
+        self.watch = None  # the tones designed anew below are watched afresh
         self._shape_central()
         # no tone is added for tone_hold_s but those known at the step: installed, and
         # (a sea's shaping in force, which set the notches aside) those the tracker shows
@@ -145,6 +149,7 @@ class RobustAdaptive(AdaptiveBase):
         for a in actions:
             if a.kind == "refuse":
                 st.harm_trips += a.harm
+                st.watch_trips += a.watch
                 self.refuse(a.why)
             elif a.kind == "remove":
                 self.changes.do(SetBroadband(0.0, (), ()))
@@ -156,7 +161,7 @@ class RobustAdaptive(AdaptiveBase):
                 if self._tones:  # the sea's peaks were notched: the shaping replaces them
                     self.fall_back()
                     self._tried = ()
-                    self.trial = None
+                self.watch = None  # the shaping is watched by the sea's part
                 d = a.design
                 self.changes.do(SetBroadband(d.pole, d.coef, d.fixed))
                 st.broadband = True
@@ -194,6 +199,7 @@ class RobustAdaptive(AdaptiveBase):
         try:
             est = self.estimator
             est.update(w)
+            self.d_power.push(est.last_p, math.exp(-self.plant.ts_s / self.guards.harm_window_s))
             if est.jumps != self._jumps:  # the disturbance changed at once: the
                 self._jumps = est.jumps  # spectrum of its past describes another one
                 self.sea.monitor.clear()
@@ -205,7 +211,8 @@ class RobustAdaptive(AdaptiveBase):
                     self._sea_do(
                         self.sea.step(
                             self.clock, r - y, central=self.central, tones=self._sea_tones,
-                            power=self.power.value, noise=self.noise,
+                            power=self.power.value, d_power=self.d_power.value,
+                            noise=self.noise, bans=self.bans,
                             background=self.background,
                         )
                     )  # fmt: skip
@@ -216,40 +223,57 @@ class RobustAdaptive(AdaptiveBase):
         return [t.w_rad for t in self.estimator.tones() if not self.bans.banned(t.w_rad)]
 
     def judge(self, e: float) -> None:
-        """Do no harm: the tracking error's power before a new tone set went in against
-        its mean power over ``harm_window_s`` once the set has had its fade and three
-        time constants of its notch; no better by ``harm_ratio`` and the new tones are
-        taken out and barred for ``harm_ban_s`` (a sea's wandering peak, or the loop's
-        own resonance under a wrong hull, is not a tone a notch can help with). The
-        window starts after the settling: an average that still remembered the install's
-        transient took out notches that were working (0.2 deg of noise at Ts = 0.1 s)."""
+        """Do no harm (:mod:`.watch`): the tone set installed is watched from its settling
+        on for as long as it is in. Its trial compares the error's mean power over
+        ``harm_window_s``, once the set has had its fade and three time constants of its
+        notch, with the power before it (no better by ``harm_ratio`` is harm); the CUSUM
+        and the growth test keep comparing it after. A set found doing harm has its new
+        tones taken out (the set before it stays, and is watched against the power it
+        had) and their bands barred (:class:`~.watch.BanBook`: ``harm_ban_s``, doubled at
+        each repeat, at most ``harm_ban_max_s``). The trial's window starts after the
+        settling: an average that still remembered the install's transient took out
+        notches that were working (0.2 deg of noise at Ts = 0.1 s)."""
         g = self.guards
         self.power.push(e, math.exp(-self.plant.ts_s / g.harm_window_s))
         self.clock += 1
         self.bans.expire(self.clock)
-        trial = self.trial
-        if trial is None:
+        watch = self.watch
+        if watch is None:
             return
-        after = trial.observe(self.clock, e, empty=self.power.value)
-        if after is None:
+        if not self._tones:
+            self.watch = None  # nothing in to watch: the central loop runs
             return
-        self.trial = None
-        added = trial.subject
-        if trial.harmed(after) and added:
-            self.bans.add(added, self.clock + round(g.harm_ban_s / self.plant.ts_s))
-            self.status.harm_trips += 1
-            ts = self.plant.ts_s
-            self.refuse(
-                "no better with the tone model at "
-                + ", ".join(f"{w / (2 * math.pi * ts):.3g} Hz" for w in added)
-                + ": taken out"
-            )
-            keep = tuple(t for t in self._tones if not any(same_tone(t.w_rad, w) for w in added))
-            self._tried = ()
-            if keep:
-                self.install_tones(keep)
-            else:
-                self.fall_back()
+        why = watch.observe(self.clock, e, self.d_power.value)
+        if why is None:
+            if not watch.in_trial and not watch.continuous:
+                self.watch = None  # the one-shot rule: passed, and no longer watched
+            return
+        self.watch = None
+        added = watch.subject
+        if not added:
+            return
+        ts = self.plant.ts_s
+        self.bans.add(
+            added, self.clock, first=round(g.harm_ban_s / ts), cap=round(g.harm_ban_max_s / ts)
+        )
+        self.status.harm_trips += 1
+        self.status.watch_trips += not why.startswith("no better")
+        self.refuse(
+            "harm with the tone model at "
+            + ", ".join(f"{w / (2 * math.pi * ts):.3g} Hz" for w in added)
+            + f": {why}, taken out"
+        )
+        keep = tuple(t for t in self._tones if not any(same_tone(t.w_rad, w) for w in added))
+        self._tried = ()
+        if keep and self.install_tones(keep):
+            # the set before the harmful one, watched against the power it had then
+            self.watch = Watch.put_on(
+                g, ts, self.clock, settle=round(g.fade_s / ts), window=0,
+                before=watch.before, d_before=watch.d_before, threshold=watch.trial.threshold,
+                subject=tuple(t.w_rad for t in keep), trial=False,
+            )  # fmt: skip
+        elif not keep:
+            self.fall_back()
 
     def follow(self) -> None:
         """Follow the tracker's significant tones: design a new or moved tone set once,
@@ -285,7 +309,7 @@ class RobustAdaptive(AdaptiveBase):
         if refine:
             self._refined = self.clock
         before = self._tones
-        trial = self.trial
+        trial = self.watch if self.watch is not None and self.watch.in_trial else None
         if self.install_tones(found) and (trial is None or self._trial_grown < 2):
             added = tuple(
                 t.w_rad for t in self._tones if not any(same_tone(t.w_rad, b.w_rad) for b in before)
@@ -293,29 +317,32 @@ class RobustAdaptive(AdaptiveBase):
             if added:
                 self._start_trial(trial, added)
 
-    def _start_trial(self, trial: Trial | None, added: tuple[float, ...]) -> None:
-        """Put a set with new tones on trial, judged once it has had its chance (its
-        notch converges with time constant 1 / rate). A tone added while another is on
-        trial: the whole set is judged, from now, against the loop before the first
-        (judged alone, the first's window held the second tone coming in and its notch's
-        transient: 0.2 Hz beside 0.05 Hz was taken out at every rate); at most twice, or
-        a flickering tone would put the verdict off. A verdict held for the set it
-        judged: a tone barred beside an unmodelled larger one is tried again."""
+    def _start_trial(self, trial: Watch | None, added: tuple[float, ...]) -> None:
+        """Put a set with new tones on trial and under watch, judged once it has had its
+        chance (its notch converges with time constant 1 / rate). A tone added while
+        another is on trial: the whole set is judged, from now, against the loop before
+        the first (judged alone, the first's window held the second tone coming in and its
+        notch's transient: 0.2 Hz beside 0.05 Hz was taken out at every rate); at most
+        twice, or a flickering tone would put the verdict off. A verdict held for the set
+        it judged: a tone barred once beside an unmodelled larger one is tried again (a
+        tone barred twice stays barred: :meth:`~.watch.BanBook.lift_first`)."""
         g = self.guards
         ts = self.plant.ts_s
         rate_now = self.status.notch_rate_rad_s or g.notch_rates_rad_s[0]
         settle = round((g.fade_s + 3.0 / rate_now) / ts)
-        end = settle + round(g.harm_window_s / ts)
-        self.bans.clear()
+        self.bans.lift_first()
         prev: tuple[float, ...] = ()
         if trial is None:
             self._trial_grown = 0
-            base = self.power.value
+            base, d_base = self.power.value, self.d_power.value
         else:
             self._trial_grown += 1
-            base, prev = trial.before, trial.subject
+            base, d_base, prev = trial.before, trial.d_before, trial.subject
         threshold = g.harm_ratio * (1.0 + g.harm_tolerance)
-        self.trial = Trial(self.clock + settle, self.clock + end, base, threshold, prev + added)
+        self.watch = Watch.put_on(
+            g, ts, self.clock, settle=settle, window=round(g.harm_window_s / ts), before=base,
+            d_before=d_base, threshold=threshold, subject=prev + added,
+        )  # fmt: skip
 
     # --- the detuned notch's background search --------------------------------------
 

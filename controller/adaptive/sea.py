@@ -7,7 +7,8 @@ the measured spectrum (:func:`sea_design`, a pure function that may run in a bac
 job): the notches on the tracker's tones, the shaping in force, and a new shaping (a
 convex solve, :func:`controller.shaping.shape_for_spectrum`). :class:`SeaShaping` keeps
 the state and says what it decides as :class:`SeaAction` values; a shaping it installs
-is on trial like any change (:class:`~controller.adaptive.trial.Trial`).
+is on trial and under watch like any change (:class:`~controller.adaptive.watch.Watch`),
+and barred after harm in the same book as the tones (its band: ``None``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from controller.adaptive.central import CentralLoop
 from controller.adaptive.guards import AdaptiveGuards
 from controller.adaptive.jobs import Background, Job
 from controller.adaptive.noise import NoiseMeter
-from controller.adaptive.trial import Trial
+from controller.adaptive.watch import BanBook, Watch
 from controller.broadband import MeasuredSpectrum, SpectrumMonitor
 from controller.shaping import BroadbandDesign, BroadbandSpec, shape_for_spectrum
 
@@ -56,6 +57,8 @@ class SeaAction:
     ratio: float | None = None
     why: str = ""
     harm: bool = False
+    #: the harm was found by the continuous watch (not the trial's verdict)
+    watch: bool = False
 
 
 def sea_design(
@@ -118,8 +121,8 @@ def sea_design(
 
 
 class SeaShaping:
-    """The sea's state: the spectrum monitor, the shaping in force, its trial, the next
-    decision's sample, a ban after harm, a design under way."""
+    """The sea's state: the spectrum monitor, the shaping in force, its watch, the next
+    decision's sample, a design under way (its bans are in the scheme's book)."""
 
     def __init__(self, ts_s: float, g: AdaptiveGuards, min_tone: float) -> None:
         self.guards = g
@@ -130,8 +133,7 @@ class SeaShaping:
         self.design: BroadbandDesign | None = None  #: the shaping in force
         self.solves = 0  #: convex solves run (installed or not)
         self._next = 0
-        self._trial: Trial | None = None
-        self._ban_until = 0
+        self._watch: Watch | None = None
         self._job: Job | None = None
 
     @property
@@ -147,7 +149,7 @@ class SeaShaping:
     def remove(self) -> SeaAction:
         """Take the shaping out (faded)."""
         self.design = None
-        self._trial = None
+        self._watch = None
         return SeaAction("remove")
 
     def step(
@@ -158,12 +160,15 @@ class SeaShaping:
         central: CentralLoop,
         tones: Callable[[], list[float]],
         power: float,
+        d_power: float,
         noise: NoiseMeter,
         background: Background,
+        bans: BanBook,
     ) -> list[SeaAction]:
         """One sample (``e`` the tracking error, ``tones()`` the tracker's unbarred tones,
-        ``power`` the error's power now): judge a shaping on trial, take a finished
-        design, and every ``broadband_every_s`` decide again."""
+        ``power`` the error's power now, ``d_power`` the disturbance estimate's): watch
+        the shaping in force, take a finished design, and every ``broadband_every_s``
+        decide again; a shaping found doing harm is taken out and barred in ``bans``."""
         g = self.guards
         out: list[SeaAction] = []
         if self._job is not None:
@@ -177,26 +182,29 @@ class SeaShaping:
                         )
                     )
                 else:
-                    out += self._apply(done.result, central, clock, power)
-        if self._trial is not None:
-            after = self._trial.observe(clock, e, empty=0.0)
-            if after is not None:
-                trial, self._trial = self._trial, None
-                if self.in_force and trial.harmed(after):
-                    out.append(
-                        SeaAction(
-                            "refuse",
-                            why="no better with the broadband shaping: taken out",
-                            harm=True,
-                        )
+                    out += self._apply(done.result, central, clock, power, d_power)
+        if self._watch is not None and self.in_force:
+            why = self._watch.observe(clock, e, d_power)
+            if why is None and not (self._watch.in_trial or self._watch.continuous):
+                self._watch = None  # the one-shot rule: passed, no longer watched
+            elif why is not None:
+                out.append(
+                    SeaAction(
+                        "refuse", why=f"harm with the broadband shaping: {why}, taken out",
+                        harm=True, watch=not why.startswith("no better"),
                     )
-                    self._ban_until = clock + round(g.harm_ban_s / self.ts_s)
-                    out.append(self.remove())
+                )  # fmt: skip
+                ts = self.ts_s
+                bans.add(
+                    (None,), clock, first=round(g.harm_ban_s / ts),
+                    cap=round(g.harm_ban_max_s / ts),
+                )  # fmt: skip
+                out.append(self.remove())
         mon = self.monitor
         if clock < self._next or mon.seconds < g.broadband_min_s:
             return out
         self._next = clock + round(g.broadband_every_s / self.ts_s)
-        if clock < self._ban_until or self._job is not None:
+        if bans.banned(None) or self._job is not None:
             return out
         spec = mon.spectrum()
         noise.put(spec.noise_var, clock)
@@ -215,13 +223,13 @@ class SeaShaping:
             "narrowband_fraction": g.narrowband_fraction,
         }
         if background.inline:
-            out += self._apply(sea_design(*args, **kw), central, clock, power)
+            out += self._apply(sea_design(*args, **kw), central, clock, power, d_power)
         else:
             self._job = background.start("sea", clock, _sea_job, args, kw)
         return out
 
     def _apply(
-        self, got: SeaDesign, central: CentralLoop, clock: int, power: float
+        self, got: SeaDesign, central: CentralLoop, clock: int, power: float, d_power: float
     ) -> list[SeaAction]:
         """Notches, the shaping in force, a new shaping, or the central loop: whichever the
         spectrum predicts best, by a clear margin (``min_gain``) over the loop in force."""
@@ -256,11 +264,13 @@ class SeaShaping:
         self.design = d
         jc = got.j_central
         ratio = math.sqrt(j_new / jc) if jc > 0 else None
-        if newly:  # on trial: judged once faded in and settled
-            g = self.guards
-            start = clock + round((g.fade_s + 30.0) / self.ts_s)
-            end = start + round(g.broadband_trial_s / self.ts_s)
-            self._trial = Trial(start, end, power, g.harm_ratio)
+        if newly:  # on trial and watched once faded in and settled
+            g, ts = self.guards, self.ts_s
+            self._watch = Watch.put_on(
+                g, ts, clock, settle=round((g.fade_s + 30.0) / ts),
+                window=round(g.broadband_trial_s / ts), before=power, d_before=d_power,
+                threshold=g.harm_ratio,
+            )  # fmt: skip
         return [SeaAction("install", design=d, ratio=ratio)]
 
     def clear(self) -> list[SeaAction]:

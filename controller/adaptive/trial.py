@@ -1,5 +1,6 @@
-"""Do no harm after the fact: a change on trial, judged by the tracking error it leaves,
-and the frequencies barred after a change did harm.
+"""Do no harm after the fact: a change on trial, judged once by the tracking error it
+leaves (the first verdict of its watch, :mod:`.watch`, which keeps judging it after and
+keeps the bans).
 
 One mechanism for every kind of change (a tone set's notches, a sea's shaping): the
 tracking error's power before the change is the baseline; once the change has settled,
@@ -10,8 +11,6 @@ the baseline and the change did harm.
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-from controller.adaptive.guards import same_tone
 
 
 class ErrorPower:
@@ -62,24 +61,3 @@ class Trial:
     def harmed(self, after: float) -> bool:
         """The verdict on the mean power ``after``."""
         return after > self.threshold * self.before
-
-
-class Bans:
-    """Frequencies barred until a sample: (w rad/sample, the sample the ban ends)."""
-
-    __slots__ = ("_bans",)
-
-    def __init__(self) -> None:
-        self._bans: list[tuple[float, int]] = []
-
-    def add(self, ws: tuple[float, ...], until: int) -> None:
-        self._bans.extend((w, until) for w in ws)
-
-    def expire(self, clock: int) -> None:
-        self._bans = [(w, until) for w, until in self._bans if until > clock]
-
-    def clear(self) -> None:
-        self._bans = []
-
-    def banned(self, w: float) -> bool:
-        return any(same_tone(w, b) for b, _ in self._bans)

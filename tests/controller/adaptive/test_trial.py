@@ -1,4 +1,5 @@
-"""The do-no-harm trial of a change: a tone set, or a broadband shaping, that does not lower
+"""The do-no-harm trial of a change (the first verdict of its watch,
+controller/adaptive/watch.py): a tone set, or a broadband shaping, that does not lower
 the tracking error is taken out and barred; the baseline is unbiased, a tie is no harm,
 the install's transient is not judged."""
 
@@ -11,7 +12,8 @@ import pytest
 from controller.adaptive import (
     AdaptiveGuards,
 )
-from controller.adaptive.trial import Bans, ErrorPower, Trial
+from controller.adaptive.trial import ErrorPower, Trial
+from controller.adaptive.watch import BanBook, Watch
 from controller.design import tone_w
 from controller.tones import Tone
 from hil.controllers import make_rs
@@ -19,10 +21,14 @@ from tests.helpers.control import robust
 from tests.helpers.sweeps import run_with_controller
 
 
-def _on_trial(a, start: int, end: int, before: float, ws: tuple[float, ...]) -> Trial:  # type: ignore[no-untyped-def]
-    """A trial of ``ws`` as the scheme starts one (its threshold from the guards)."""
+def _on_trial(a, start: int, end: int, before: float, ws: tuple[float, ...]) -> Watch:  # type: ignore[no-untyped-def]
+    """A watch of ``ws`` as the scheme puts one on (its threshold from the guards), its
+    trial from ``start`` to ``end``."""
     g = a.guards
-    return Trial(start, end, before, g.harm_ratio * (1.0 + g.harm_tolerance), ws)
+    return Watch.put_on(
+        g, a.plant.ts_s, a.clock, settle=start - a.clock, window=end - start, before=before,
+        d_before=0.0, threshold=g.harm_ratio * (1.0 + g.harm_tolerance), subject=ws,
+    )  # fmt: skip
 
 
 def test_the_harm_monitor_takes_out_a_tone_that_does_not_help() -> None:
@@ -32,11 +38,11 @@ def test_the_harm_monitor_takes_out_a_tone_that_does_not_help() -> None:
 
     w = tone_w(0.1, 1.0)
     assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
-    a.trial = _on_trial(a, a.clock + 2, a.clock + 6, 1e-8, (w,))  # before: almost no error
+    a.watch = _on_trial(a, a.clock + 2, a.clock + 6, 1e-8, (w,))  # before: almost no error
     for _ in range(10):
         a.judge(-(math.radians(1.0)))  # after: 1 deg of error
     assert a.status.harm_trips == 1 and not a.status.installed_tones
-    assert "no better" in a.status.last_refusal
+    assert "harm with the tone model" in a.status.last_refusal
     assert a.bans.banned(w) and not a.bans.banned(2 * w)
 
 
@@ -50,7 +56,7 @@ def test_the_harm_verdict_ignores_the_install_transient() -> None:
         a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
         a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
         assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
-        a.trial = _on_trial(a, a.clock + 3, a.clock + 8, 1e-6, (w,))  # before: 0.06 deg rms
+        a.watch = _on_trial(a, a.clock + 3, a.clock + 8, 1e-6, (w,))  # before: 0.06 deg rms
         for k in range(10):
             big = k == spike_at  # 6 deg once: in the settling, or inside the window
             a.judge(-(math.radians(6.0 if big else 0.01)))
@@ -77,10 +83,11 @@ def test_a_tie_is_no_harm_and_a_new_set_lifts_the_bans() -> None:
         a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
         a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
         assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
-        a.trial = _on_trial(a, a.clock + 1, a.clock + 6, 1e-4, (w,))
+        a.watch = _on_trial(a, a.clock + 1, a.clock + 6, 1e-4, (w,))
         for _ in range(10):
             a.judge(-(0.01 * math.sqrt(worse)))
         assert a.status.harm_trips == tripped, worse
+        assert a.status.watch_trips == 0  # the trial's verdict: the CUSUM needs 1.39 x
     assert a.bans.banned(w)
     a.estimator.tones = lambda: (Tone(tone_w(0.03, 1.0), math.radians(1.0), 100.0),)  # type: ignore[method-assign]
     a.follow()
@@ -111,8 +118,8 @@ def test_a_trial_with_no_sample_falls_back_to_what_it_is_told() -> None:
 
 
 def test_bans_expire_and_match_by_the_same_tone_rule() -> None:
-    b = Bans()
-    b.add((1.0,), until=5)
+    b = BanBook()
+    b.add((1.0,), 0, first=5, cap=40)
     assert b.banned(1.03) and not b.banned(1.2)
     b.expire(5)
     assert not b.banned(1.0)
