@@ -62,19 +62,21 @@ class AdaptiveGuards:
     #: beside 1 deg at 0.03 Hz at Ts = 0.5 s: 1.003 of it), and were taken out
     harm_tolerance: float = 0.05
     #: robust scheme, the watch of an installed change (controller.adaptive.watch): from
-    #: its settling (at most ``fade_s`` + 60 s) on, for as long as it is in, a CUSUM on the
+    #: its settling (at most ``fade_s`` + 10 s) on, for as long as it is in, a CUSUM on the
     #: error power's ratio to the power before it (scaled by the disturbance estimate's
     #: growth, at most ``watch_cap``), tuned to find ``watch_rho`` times it, alarm at
     #: ``watch_h``, on blocks of ``watch_block_s``; and a growth test of the envelope. A
     #: change found doing harm is taken out and its band barred for ``harm_ban_s``,
     #: doubled for each further harm there, at most ``harm_ban_max_s`` (or ``harm_ban_s``
-    #: if longer); a new model ends the bans. ``watch = False``: the one-shot trial
-    #: alone (the issue-10 rule)
+    #: if longer); the bans are the hull's: a re-linearisation keeps them, a new hull
+    #: model ends them (``RobustAdaptive.forget_harm``). After a harm no tone is added
+    #: for ``tone_hold_s`` unless steady (the loop rings as after a reference step).
+    #: ``watch = False``: the one-shot trial alone (the issue-10 rule)
     watch: bool = True
     watch_rho: float = 2.0
     watch_h: float = 9.2
     watch_block_s: float = 2.0
-    watch_cap: float = 16.0
+    watch_cap: float = 4.0
     harm_ban_max_s: float = 4800.0
     #: robust scheme: redesign when a tone moved by this fraction of the installed notch's
     #: width (the rejection at the tone is then within about this fraction of perfect),

@@ -128,7 +128,7 @@ class RobustAdaptive(AdaptiveBase):
         Not on the real-time path."""
         staged = self.changes.discard()  # a decision staged on the old model is made anew
         self._new_central(plant, p0, intersample)
-        self.bans.clear()  # a new model: what did harm on the old one is tried again
+        # the bans stay: the same hull at another trim (forget_harm: a new hull model)
         self.watch = None  # the tones designed anew below are watched afresh
         self._shape_central()
         # no tone is added for tone_hold_s but those known at the step: installed, and
@@ -150,6 +150,8 @@ class RobustAdaptive(AdaptiveBase):
             if a.kind == "refuse":
                 st.harm_trips += a.harm
                 st.watch_trips += a.watch
+                if a.harm:
+                    self._hold_after_harm()
                 self.refuse(a.why)
             elif a.kind == "remove":
                 self.changes.do(SetBroadband(0.0, (), ()))
@@ -265,6 +267,7 @@ class RobustAdaptive(AdaptiveBase):
         )
         keep = tuple(t for t in self._tones if not any(same_tone(t.w_rad, w) for w in added))
         self._tried = ()
+        self._hold_after_harm(keep)
         if keep and self.install_tones(keep):
             # the set before the harmful one, watched against the power it had then
             self.watch = Watch.put_on(
@@ -274,6 +277,18 @@ class RobustAdaptive(AdaptiveBase):
             )  # fmt: skip
         elif not keep:
             self.fall_back()
+
+    def _hold_after_harm(self, keep: tuple[Tone, ...] = ()) -> None:
+        """After a harm the loop rings as after a reference step: no tone is added for
+        ``tone_hold_s`` unless steady (a notch on the ringing chases the mode it moves)."""
+        until = self.clock + round(self.guards.tone_hold_s / self.plant.ts_s)
+        self.hold.start(until, tuple(t.w_rad for t in keep))
+
+    def forget_harm(self) -> None:
+        """A new hull model (not a re-linearisation of the same one): what did harm on
+        the old hull is no evidence on this one, and every ban ends with its count. Not
+        on the real-time path."""
+        self.bans.clear()
 
     def follow(self) -> None:
         """Follow the tracker's significant tones: design a new or moved tone set once,

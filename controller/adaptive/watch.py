@@ -64,8 +64,8 @@ class WatchRule:
     rho: float = 2.0
     h: float = 9.2
     block_s: float = 2.0
-    cap: float = 16.0
-    growth_ratio: float = 1.5
+    cap: float = 4.0
+    growth_ratio: float = 1.25
     growth_blocks: int = 5
     growth_windows: int = 3
 
@@ -174,9 +174,10 @@ class Watch:
     ) -> Watch:
         """A change installed at ``clock``: its trial judges samples ``settle`` to
         ``settle + window`` from now (``trial = False``: no trial, a design gone back
-        to), the watch runs from ``min(settle, fade_s + 60 s)``."""
+        to), the watch runs from ``min(settle, fade_s + 10 s)`` (the fade, and the
+        faded-in change's first seconds)."""
         rule = rule_of(g)
-        start = clock + min(settle, round((g.fade_s + 60.0) / ts_s))
+        start = clock + min(settle, round((g.fade_s + 10.0) / ts_s))
         t = Trial(clock + settle, clock + settle + window, before, threshold, subject)
         return cls(
             rule, rule.block(ts_s), t, d_before, since=start, trial_open=trial,
@@ -261,9 +262,10 @@ class BanBook:
     within :data:`~controller.adaptive.guards.SAME_TONE_FRAC` of it; ``None`` for a sea's
     shaping) for ``first`` samples, doubled for every further harm in the same band, at
     most ``cap``. The count stays after a ban ends (the next harm is barred for longer);
-    a new model (the central loop's snapshot) ends the bans and their counts
-    (:meth:`clear`). A ban of a tone banned once only is lifted by a new tone set on trial
-    (:meth:`lift_first`): a set judged beside a larger tone not yet found is new evidence."""
+    the book is the hull's: a re-linearisation at another trim keeps it, a new hull model
+    ends the bans and their counts (:meth:`clear`). A ban of a tone banned once only is
+    lifted by a new tone set on trial (:meth:`lift_first`): a set judged beside a larger
+    tone not yet found is new evidence."""
 
     __slots__ = ("_entries", "now")
 
