@@ -177,35 +177,47 @@ def _rms_deg(res: Any, t0: float, t1: float) -> float:
     return math.degrees(float(np.sqrt(np.mean((res.pitch_fine[m] - res.ref_fine[m]) ** 2))))
 
 
-#: the stated bound at Ts 1 s: the settling (fade_s + 60 s at most) and 15 blocks of 2 s
-#: for a power four times the reference (a loop going unstable passes that on its way)
-BOUND_S = 6.0 + 60.0 + 15 * 2.0
+#: the stated bound at Ts 1 s: the watch starts fade_s + 10 s after the install, and a
+#: power 4 x the reference (at most 16 x the power before) is found in 15 blocks of 2 s
+START_S, FOUND_S = 6.0 + 10.0, 15 * 2.0
 
 DELAYED = {"ts_s": 1.0, "delay_s": 2.0, "tones": [{"hz": 0.05, "deg": 1.0}]}
 
 
-def test_a_notch_on_a_delayed_loop_is_taken_out_in_time_and_not_tried_again() -> None:
-    """The issue's 0.05 Hz tone with two samples of unmodelled delay at Ts 1 s (57 deg,
-    unstable, on the one-shot trial): every change installed is taken out within the
-    stated time once its loop grows; afterwards the error is within 1.25 x the central
-    loop's on the same run; over 6000 s the same harm is not retried more often than the
-    back-off allows (600, 1200, 2400 s)."""
-    duration = 6000.0
-    res, log, a = _run(DELAYED, duration)
-    central, _, c = _run(DELAYED, duration, w_min_rad=3.0, w_max_rad=3.1, broadband=False)
-    assert c.status.redesigns == 0  # nothing installed: the central loop alone
-    assert a.status.harm_trips >= 1
-    # each stretch with a change in that ends in a harm trip lasts at most the bound
-    start = None
+def _stretches(log: _Log) -> list[tuple[int, int, bool]]:
+    """(installed at, out at, taken out for harm) of every change the log shows."""
+    out, start = [], None
     for k, on, trips, _, _ in log.rows:
         if on and start is None:
             start = k
         elif not on and start is not None:
-            if trips > log.rows[start][2]:
-                grew = _rms_deg(res, start + BOUND_S, k) > 2.0 * _rms_deg(res, start - 60, start)
-                assert not grew or k - start <= BOUND_S + 60.0, (start, k)
+            out.append((start, k, trips > log.rows[start][2]))
             start = None
-    assert a.status.harm_trips <= 4  # 0.05 Hz barred 600, 1200, 2400 s: the fourth at most
+    return out
+
+
+def test_a_notch_on_a_delayed_loop_is_taken_out_in_time_and_not_tried_again() -> None:
+    """The issue's 0.05 Hz tone with two samples of unmodelled delay at Ts 1 s (57 deg,
+    unstable, on the one-shot trial): a change whose loop grows past 16 x the power
+    before it (4 x the capped reference) is out within the stated 30 s of that, once the
+    watch has started (16 s); over 6000 s at one trim the harm is not retried more often
+    than the back-off allows; the last 1000 s are within 1.25 x the central loop's error
+    on the same run, and the loop never diverges."""
+    duration = 6000.0
+    res, log, a = _run(DELAYED, duration)
+    central, _, c = _run(DELAYED, duration, w_min_rad=3.0, w_max_rad=3.1, broadband=False)
+    assert c.status.redesigns == 0  # nothing installed: the central loop alone
+    assert a.status.harm_trips >= 1 and a.status.watch_trips >= 1
+    e2 = (res.y - res.r) ** 2  # the sampled error, one sample a second
+    harmed = [s for s in _stretches(log) if s[2]]
+    assert harmed
+    for start, out, _ in harmed:
+        before = float(np.mean(e2[max(0, start - 60) : start]))
+        for t in range(start + round(START_S) + 10, out):
+            if float(np.mean(e2[t - 10 : t])) > 16.0 * before:
+                assert out - t <= FOUND_S + 10.0, (start, t, out)
+                break
+    assert a.status.harm_trips <= 4  # barred 600, 1200, 2400 s: the fourth at most
     tail = (duration - 1000.0, duration)
     assert _rms_deg(res, *tail) <= 1.25 * _rms_deg(central, *tail) + 1e-3
     assert np.max(np.abs(res.pitch_fine - res.ref_fine)) < math.radians(45.0)
@@ -219,3 +231,25 @@ def test_a_clean_tone_on_the_nominal_hull_never_trips_the_watch() -> None:
     assert a.status.installed_tones and a.watch is not None and not a.watch.in_trial
     assert a.watch.blocks > 3000
     assert _rms_deg(res, 7000.0, 8000.0) < 0.02
+
+
+WRONG_HULL = {
+    "ts_s": 1.0,
+    "sea": {"peak_period_s": 12.0, "hs_deg": 2.0},
+    "perturb": {"j2_kg_m2": 1.3, "m_s_kg": 0.75, "m_f3_kg": 1.25, "k_q_kg_s": 0.75, "k_m_kg": 1.25},
+}
+
+
+def test_a_shaping_on_a_wrong_hull_is_taken_out_and_backed_off() -> None:
+    """The issue's wrong hull with a 12 s sea (diverged on the one-shot trial): each
+    shaping the sea's part installs grows the loop and is taken out by the watch; the
+    back-off (600, 1200, 2400 s) lets it in at most three times in 5000 s at one trim
+    (every 600 s would be seven), and the loop never diverges."""
+    res, log, a = _run(WRONG_HULL, 5000.0)
+    assert 2 <= a.status.broadband_designs <= 3
+    assert a.status.watch_trips >= 2
+    assert a.bans.count(None) == a.status.broadband_designs  # each one out for harm
+    for start, out, harm in _stretches(log):
+        if harm:
+            assert out - start <= 200, (start, out)
+    assert np.max(np.abs(res.pitch_fine - res.ref_fine)) < math.radians(45.0)
