@@ -137,7 +137,7 @@ class _Log:
 
     def __init__(self, inner: Any) -> None:
         self.inner = inner
-        self.rows: list[tuple[int, bool, int, int, int]] = []
+        self.rows: list[tuple[int, bool, int, int, bool]] = []
 
     def step(self, r: float, y: float) -> float:
         u = self.inner.step(r, y)
@@ -145,7 +145,7 @@ class _Log:
         st = a.status
         self.rows.append(
             (len(self.rows), bool(st.installed_tones) or st.broadband, st.harm_trips,
-             st.watch_trips, st.redesigns),
+             st.watch_trips, st.broadband),
         )  # fmt: skip
         return float(u)
 
@@ -184,10 +184,12 @@ START_S, FOUND_S = 6.0 + 10.0, 15 * 2.0
 DELAYED = {"ts_s": 1.0, "delay_s": 2.0, "tones": [{"hz": 0.05, "deg": 1.0}]}
 
 
-def _stretches(log: _Log) -> list[tuple[int, int, bool]]:
-    """(installed at, out at, taken out for harm) of every change the log shows."""
+def _stretches(log: _Log, *, sea: bool = False) -> list[tuple[int, int, bool]]:
+    """(installed at, out at, taken out for harm) of every change the log shows (``sea``:
+    of the sea's shapings only)."""
     out, start = [], None
-    for k, on, trips, _, _ in log.rows:
+    for k, any_on, trips, _, shaped in log.rows:
+        on = shaped if sea else any_on
         if on and start is None:
             start = k
         elif not on and start is not None:
@@ -249,7 +251,8 @@ def test_a_shaping_on_a_wrong_hull_is_taken_out_and_backed_off() -> None:
     assert 2 <= a.status.broadband_designs <= 3
     assert a.status.watch_trips >= 2
     assert a.bans.count(None) == a.status.broadband_designs  # each one out for harm
-    for start, out, harm in _stretches(log):
-        if harm:
-            assert out - start <= 200, (start, out)
+    shapings = _stretches(log, sea=True)
+    assert shapings and all(harm for _, _, harm in shapings)
+    for start, out, _ in shapings:
+        assert out - start <= 200, (start, out)
     assert np.max(np.abs(res.pitch_fine - res.ref_fine)) < math.radians(45.0)
