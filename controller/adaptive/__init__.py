@@ -4,14 +4,14 @@ with guards; one class per scheme behind one protocol (:class:`AdaptiveRS`).
 - :class:`PaperAdaptive` (``method = "paper"``): the seed's scheme, which reproduces its
   Table 2 (:mod:`.paper`).
 - :class:`RobustAdaptive` (``method = "robust"``, the default): a shaped central loop,
-  a three-tone tracker, guarded notches, do-no-harm trials and a sea's shaping
-  (:mod:`.robust`).
+  a three-tone tracker, guarded notches, a sea's shaping, and a watch of every change
+  it installs for as long as it is in (:mod:`.robust`, :mod:`.watch`).
 
 The parts, each readable alone: :mod:`.guards` (the rules and the status),
 :mod:`.central` (the central loop as a frozen snapshot), :mod:`.checks` and
 :mod:`.noise` (pure checks returning verdicts), :mod:`.notch`, :mod:`.detune`,
-:mod:`.hold`, :mod:`.trial`, :mod:`.sea`, :mod:`.jobs` (background jobs on an injected
-executor) and :mod:`.changes` (typed changes to the running law). docs/design.md draws
+:mod:`.hold`, :mod:`.trial`, :mod:`.watch`, :mod:`.sea`, :mod:`.jobs` (background jobs on
+an injected executor) and :mod:`.changes` (typed changes to the running law). docs/design.md draws
 which part decides what and which thread runs it.
 """
 

@@ -1,13 +1,14 @@
 """The robust adaptive scheme: a shaped central loop, a three-tone tracker, guarded notches
-that must keep 6 dB and one sample of delay margin, do-no-harm trials, and for a sea a
-loop shaped for the spectrum it measures.
+that must keep 6 dB and one sample of delay margin, a watch of every installed change for
+as long as it is in, and for a sea a loop shaped for the spectrum it measures.
 
 The real-time path is :meth:`RobustAdaptive.act` (observe, apply what was staged,
 command); everything else runs in :meth:`~RobustAdaptive.learn`, after the setpoint has
 gone out, and stages its changes (:mod:`controller.adaptive.changes`) for the next
 sample. The parts: :mod:`.notch` designs a tone set's model, :mod:`.checks` and
-:mod:`.noise` judge it, :mod:`.trial` watches it once in, :mod:`.hold` and :mod:`.sea`
-decide when tones or a shaping are wanted, :mod:`.jobs` runs the slow designs.
+:mod:`.noise` judge it, :mod:`.watch` watches it once in (its trial: :mod:`.trial`),
+:mod:`.hold` and :mod:`.sea` decide when tones or a shaping are wanted, :mod:`.jobs` runs
+the slow designs.
 """
 
 from __future__ import annotations
