@@ -198,9 +198,9 @@ def _stretches(log: _Log, *, sea: bool = False) -> list[tuple[int, int, bool]]:
     return out
 
 
-def test_a_notch_on_a_delayed_loop_is_taken_out_in_time_and_not_tried_again() -> None:
+def test_a_change_on_a_delayed_loop_is_taken_out_in_time_and_not_tried_again() -> None:
     """The issue's 0.05 Hz tone with two samples of unmodelled delay at Ts 1 s (57 deg,
-    unstable, on the one-shot trial): a change whose loop grows past 16 x the power
+    unstable, on main's one-shot trial): every change whose loop grows past 16 x the power
     before it (4 x the capped reference) is out within the stated 30 s of that, once the
     watch has started (16 s); over 6000 s at one trim the harm is not retried more often
     than the back-off allows; the last 1000 s are within 1.25 x the central loop's error
