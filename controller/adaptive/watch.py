@@ -249,12 +249,11 @@ class Watch:
         return None
 
 
-def bound_blocks(rule: WatchRule) -> int:
-    """The stated bound (blocks after the settling) within which the CUSUM finds a loop
-    whose error power is ``cap * rho`` or more times the last good power: a step of at
-    least ``0.5 (cap (rho - 1) - ln rho)`` per block crosses ``h`` in this many."""
-    step = 0.5 * (rule.cap * rule.rho * (1.0 - 1.0 / rule.rho) - math.log(rule.rho))
-    return math.floor(rule.h / step) + 1
+def bound_blocks(rule: WatchRule, ratio: float) -> int:
+    """The stated bound (blocks from the watch's start) within which the CUSUM finds an
+    error power steadily ``ratio`` times the reference (at most ``cap`` times the power
+    before the change): ``ceil(h / (0.5 (ratio (1 - 1/rho) - ln rho)))``."""
+    return math.ceil(rule.detection_blocks(ratio))
 
 
 class BanBook:

@@ -76,12 +76,13 @@ def test_a_tie_is_no_harm_and_a_new_set_lifts_the_bans() -> None:
     """A tone set whose error power is within harm_tolerance (5 %) of the power before is
     kept (notches on real tones beside a larger one not yet found); 20 % worse is taken
     out and barred; a new tone in the set lifts the bar (the verdict held for the set it
-    judged)."""
+    judged). No hold after the harm here (``tone_hold_s`` 0): the new tone is taken at
+    once."""
 
     w = tone_w(0.1, 1.0)
     for worse, tripped in ((1.02, 0), (1.2, 1)):
         a = make_rs(robust(1.0), freq_hz=None, adaptive=True).ctrl
-        a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0)
+        a.guards = AdaptiveGuards(max_rate_per_s=0.02, harm_window_s=20.0, tone_hold_s=0.0)
         assert a.install_tones((Tone(w, math.radians(0.5), 100.0),))
         a.watch = _on_trial(a, a.clock + 1, a.clock + 6, 1e-4, (w,))
         for _ in range(10):

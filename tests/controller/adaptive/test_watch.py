@@ -75,25 +75,26 @@ def test_a_steady_fourfold_power_is_found_within_the_stated_blocks(ts_s: float) 
             break
     assert found is not None
     blocks = (found - w.since + 1) / block
-    assert blocks == math.ceil(H / (0.25 * 4.0 - 0.5 * math.log(2.0)))
-    assert bound_blocks(WatchRule()) <= 2  # past cap * rho times the power: two blocks
+    assert blocks == math.ceil(H / (0.25 * 4.0 - 0.5 * math.log(2.0))) == 15
+    assert bound_blocks(WatchRule(), 4.0) == blocks
+    assert bound_blocks(WatchRule(), 2.0) == 60 and bound_blocks(WatchRule(), 8.0) == 6
 
 
 def test_a_stronger_disturbance_lifts_the_reference_but_not_past_the_cap() -> None:
     """The error doubling because the disturbance estimate's power doubled is no harm;
-    the reference follows the disturbance up to 16 x only (a growing instability lifts
+    the reference follows the disturbance up to 4 x only (a growing instability lifts
     the estimate with it)."""
     w = _watch()
     assert w.reference(2.0) == pytest.approx(2.0)
     assert w.reference(0.1) == pytest.approx(1.0)  # never below the power before
-    assert w.reference(1e9) == pytest.approx(16.0)
+    assert w.reference(1e9) == pytest.approx(4.0)
     assert all(w.observe(k, math.sqrt(2.0), 2.0) is None for k in range(1, 5000))
 
 
 def test_the_growth_test_finds_an_instability_the_reference_follows() -> None:
     """A loop growing by 5 % a sample with the disturbance estimate growing along (the
     reference then grows too, to its cap): the envelope's growth is found while the error
-    is still below cap * rho times the power before, where the CUSUM alone would wait."""
+    is still below 4 x 4 times the power before, where the CUSUM alone would wait."""
     w = _watch()
     why, k, env = None, 0, 0.0
     while why is None and k < 2000:
@@ -101,7 +102,7 @@ def test_the_growth_test_finds_an_instability_the_reference_follows() -> None:
         env = 0.5 * math.exp(0.05 * (k - 10))
         why = w.observe(k, env * math.sin(0.7 * k), env * env / 0.125)
     assert why is not None and "growing" in why
-    assert env * env / 2 < 16.0 * 2.0
+    assert env * env / 2 < 4.0 * 4.0
 
 
 def test_bans_back_off_per_band_and_a_new_model_ends_them() -> None:
