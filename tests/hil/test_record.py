@@ -147,6 +147,7 @@ def test_on_simulated_time_a_full_queue_waits_and_loses_nothing(tmp_path: Path) 
     assert dropped > 0 and dropped + logged == n
 
 
+@pytest.mark.wallclock
 def test_a_stuck_writer_costs_the_loop_one_bounded_wait(tmp_path: Path) -> None:
     """When the writer is stuck (a disk that blocks), the first put that finds the queue
     full waits ``block_s`` and gives up; later puts drop at once until the writer has logged

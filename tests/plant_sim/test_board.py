@@ -216,6 +216,7 @@ def test_a_silent_controller_trips_the_lockstep_watchdog() -> None:
         pair.close()
 
 
+@pytest.mark.wallclock
 def test_a_babbling_bus_does_not_stall_the_lockstep_period() -> None:
     """Frames that answer nothing (a babbling node; in bus-off, every setpoint) arrive
     faster than the lockstep timeout: each period still passes at its timeout."""
@@ -250,6 +251,7 @@ def test_a_babbling_bus_does_not_stall_the_lockstep_period() -> None:
         pair.close()
 
 
+@pytest.mark.wallclock
 def test_realtime_clock_follows_wall_time_times_the_speed() -> None:
     """The real-time clock: 2 s of simulated time at speed 20 take about 0.1 s of wall time."""
     import time

@@ -25,6 +25,9 @@ from tests.helpers.mav import CUSTOM, do_set_mode, drain, pair
 from tests.helpers.procs import HIL
 from tests.helpers.systemd import FakeSystemd
 
+#: real processes on wall time, systemd-analyze, install.sh: one at a time
+pytestmark = pytest.mark.wallclock
+
 
 def test_hil_run_under_a_systemd_stand_in_pings_until_stopped(tmp_path: Path) -> None:
     """The real process with the environment systemd gives a Type=notify unit:

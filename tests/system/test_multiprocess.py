@@ -22,7 +22,10 @@ from hil import netns
 from tests.helpers.procs import HIL, Output
 
 OK, WHY = netns.available()
-pytestmark = pytest.mark.skipif(not OK, reason=f"needs a private network namespace: {WHY}")
+pytestmark = [
+    pytest.mark.skipif(not OK, reason=f"needs a private network namespace: {WHY}"),
+    pytest.mark.wallclock,
+]
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
 
 

@@ -58,7 +58,7 @@ def _socketcan_ready() -> tuple[bool, str]:
 
 
 OK, WHY = _socketcan_ready()
-pytestmark = pytest.mark.skipif(not OK, reason=WHY)
+pytestmark = [pytest.mark.skipif(not OK, reason=WHY), pytest.mark.wallclock]
 SLOW = 600.0  # seconds: a software-emulated guest is many times slower than the host
 
 

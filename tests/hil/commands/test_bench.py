@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from hil import netns
 from hil.cli import main
 from hil.commands.bench import bench_can
@@ -24,6 +26,7 @@ def test_bench_controller_prints_the_json_keys(tmp_path: Path) -> None:
     assert b["paper_redesigns"] >= 9000 and b["paper_p99_us"] > 0
 
 
+@pytest.mark.wallclock
 def test_bench_can_reports_its_keys(tmp_path: Path) -> None:
     res = bench_can(runs=2, cycles=300, udp_runs=1)
     assert res["virtual_cycles_per_s"] > 0 and res["frames_per_cycle"] >= 2.0

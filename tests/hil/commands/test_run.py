@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil.cli import main
@@ -51,6 +52,7 @@ def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> No
         rig.close()
 
 
+@pytest.mark.wallclock
 def test_the_real_process_survives_a_nan_packet_and_ignores_foreign_targets(
     tmp_path: Path,
 ) -> None:

@@ -74,6 +74,7 @@ def test_failsafe_on_board_fault_is_reported_and_latched() -> None:
         rig.close()
 
 
+@pytest.mark.wallclock
 def test_malformed_mavlink_flood_does_not_cost_the_realtime_loop_its_deadlines() -> None:
     rig = Rig(clock="realtime", period_s=0.1)
     stop = threading.Event()
@@ -453,6 +454,7 @@ def test_a_recv_that_raises_is_counted_failsafe_follows_and_the_bus_is_reopened(
         rig.close()
 
 
+@pytest.mark.wallclock
 def test_watchdog_is_fed_only_while_the_control_loop_runs(tmp_path: Path) -> None:
     """The loop stalls inside a tick while the MAVLink thread goes on: the pings stop
     for exactly that long, and every ping comes from the loop's thread."""

@@ -75,6 +75,7 @@ def _reports(text: str) -> list[tuple[str, int]]:
     return [(kind, int(n)) for kind, n in (line.split() for line in text.splitlines())]
 
 
+@pytest.mark.wallclock
 def test_sigkill_at_random_moments_never_leaves_a_broken_file(tmp_path: Path) -> None:
     """A real crash: a writer process rewriting the file as fast as it can, reporting
     each write before it starts and after it is done, is killed 15 times, each time once
@@ -313,6 +314,7 @@ def test_a_failed_write_is_reported_and_the_loop_goes_on(tmp_path: Path) -> None
         v.crash()
 
 
+@pytest.mark.wallclock
 def test_sigkill_right_after_an_operators_param_set_keeps_the_change(tmp_path: Path) -> None:
     """The real process: PARAM_SET over MAVLink, answered, then SIGKILL at once; the
     next start has the value (an answered PARAM_SET is on disk before the answer)."""
