@@ -96,3 +96,48 @@ def test_no_scheme_flag_and_no_threads_in_the_controller() -> None:
         text = path.read_text()
         assert "self.robust" not in text, path
         assert "ThreadPoolExecutor" not in text and "import threading" not in text, path
+
+
+#: Calls that start a long-lived process or a network namespace: a test that makes one
+#: waits on wall time beside it, so it must be marked ``wallclock`` (tests/conftest.py).
+PROCESS_STARTERS = frozenset({"Popen", "private_namespace", "bench_can"})
+
+
+def _is_wallclock_mark(node: ast.expr) -> bool:
+    """``pytest.mark.wallclock``, alone or in a list."""
+    if isinstance(node, ast.List | ast.Tuple):
+        return any(_is_wallclock_mark(e) for e in node.elts)
+    return isinstance(node, ast.Attribute) and node.attr == "wallclock"
+
+
+def _starts_a_process(fn: ast.FunctionDef) -> bool:
+    for node in ast.walk(fn):
+        if isinstance(node, ast.Call):
+            f = node.func
+            name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", "")
+            if name in PROCESS_STARTERS:
+                return True
+    return False
+
+
+def test_every_test_that_starts_a_process_or_a_namespace_is_marked_wallclock() -> None:
+    """Run in parallel (scripts/check), such tests share one worker and run one at a
+    time; a test that starts one unmarked would run beside another and slow both."""
+    unmarked = []
+    for path in sorted((ROOT / "tests").rglob("test_*.py")):
+        tree = _tree(path)
+        module_marked = any(
+            isinstance(node, ast.Assign)
+            and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in node.targets)
+            and _is_wallclock_mark(node.value)
+            for node in tree.body
+        )
+        for node in tree.body:
+            if not isinstance(node, ast.FunctionDef) or not node.name.startswith("test"):
+                continue
+            marked = module_marked or any(_is_wallclock_mark(d) for d in node.decorator_list)
+            if _starts_a_process(node) and not marked:
+                unmarked.append(f"{path.relative_to(ROOT)}::{node.name}")
+    assert not unmarked, "start a process or namespace but are not marked wallclock: " + (
+        ", ".join(unmarked)
+    )
