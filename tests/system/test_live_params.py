@@ -28,7 +28,10 @@ from protocols.codec import Decoder, PitchState, SliderSetpoint, SliderStatus, f
 from tests.helpers.procs import HIL
 
 OK, WHY = netns.available()
-pytestmark = pytest.mark.skipif(not OK, reason=f"needs a private network namespace: {WHY}")
+pytestmark = [
+    pytest.mark.skipif(not OK, reason=f"needs a private network namespace: {WHY}"),
+    pytest.mark.wallclock,
+]
 
 PERIOD_S = 0.1
 MAX_GAP_S = 0.25

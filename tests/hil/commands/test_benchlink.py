@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from hil.commands.benchlink import SOURCES_MAX, datagrams, source, vm_rss_mb
 from hil.ground.mav import split_packets
 from hil.onboard.canforward import CanForwarding
@@ -35,6 +37,7 @@ def _bench(tmp_path: Path, sources: int) -> dict[str, object]:
     return res
 
 
+@pytest.mark.wallclock
 def test_growth_is_bounded_and_does_not_depend_on_the_sources(tmp_path: Path) -> None:
     small, large = _bench(tmp_path, 1000), _bench(tmp_path, 10000)
     queue_bound = GroundLink.TEXT_QUEUE + 64 + CanForwarding.CLIENTS_MAX * 64

@@ -10,6 +10,7 @@ import threading
 import time
 
 import can
+import pytest
 from pymavlink.dialects.v20 import all as mavlink
 
 from controller.adaptive import Background
@@ -58,6 +59,7 @@ def _landed(rig: Rig) -> list[str]:
     return [e.text for e in rig.loop.sup.events if e.text.endswith("in force")]
 
 
+@pytest.mark.wallclock
 def test_redesigns_asked_at_10_hz_never_stop_the_setpoints() -> None:
     """RS at 10 Hz in real time while a ground station sends a PARAM_SET that redesigns
     every 0.1 s (poles, RS's tone, the reference) for 20 s, and on until one has landed:
