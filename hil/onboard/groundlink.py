@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import struct
 import threading
 import time
 from collections import Counter, deque
@@ -69,6 +70,14 @@ class Param:
             raise ValueError(f"parameter name {self.name!r} is longer than 16 characters")
 
 
+def _real32(x: float) -> float:
+    """``x`` as MAVLink's REAL32 carries it (``x`` itself past REAL32's range)."""
+    try:
+        return float(struct.unpack("<f", struct.pack("<f", x))[0])
+    except OverflowError:
+        return x
+
+
 @dataclass(slots=True)
 class ParamStore:
     """Named parameters in a fixed order (PARAM_VALUE's index)."""
@@ -83,20 +92,27 @@ class ParamStore:
     def get(self, name: str) -> Param | None:
         return next((p for p in self.params if p.name == name), None)
 
-    def _admit(self, name: str, value: float) -> tuple[Param | None, str]:
+    def _admit(self, name: str, value: float) -> tuple[Param | None, str, float]:
+        """(the parameter, "", the value to apply) or (None, the reason, value). PARAM_SET
+        carries a REAL32: a limit sent as one (RS_TONE_HZ 1e-4 arrives as 9.99999975e-05)
+        is the limit, not a value outside it."""
         p = self.get(name)
         if p is None:
-            return None, f"no parameter {name}"
+            return None, f"no parameter {name}", value
         if p.readonly:
-            return None, f"{name} is read-only"
+            return None, f"{name} is read-only", value
+        if math.isfinite(value):
+            for lim in (p.lo, p.hi):
+                if math.isfinite(lim) and _real32(value) == _real32(lim):
+                    value = lim
         if not math.isfinite(value) or not p.lo <= value <= p.hi:
-            return None, f"{name} {value:g} outside [{p.lo:g}, {p.hi:g}]"
-        return p, ""
+            return None, f"{name} {value:g} outside [{p.lo:g}, {p.hi:g}]", value
+        return p, "", value
 
     def set(self, name: str, value: float) -> tuple[bool, str]:
         """Range-checked set, applied before it returns; (changed, reason). A parameter's
         slow check (:attr:`Param.prepare`) runs off the lock."""
-        p, why = self._admit(name, value)
+        p, why, value = self._admit(name, value)
         if p is None:
             return False, why
         try:
@@ -114,7 +130,7 @@ class ParamStore:
         """A PARAM_SET from the ground: (accepted so far, reason, pending). A parameter
         with :attr:`Param.request` is pending (its outcome comes at a later tick, to
         :meth:`landed`); any other is :meth:`set` at once."""
-        p, why = self._admit(name, value)
+        p, why, value = self._admit(name, value)
         if p is None:
             return False, why, False
         if p.request is None:

@@ -10,6 +10,7 @@ import tracemalloc
 from collections import Counter
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -292,6 +293,27 @@ def test_parameters_are_range_checked() -> None:
     finally:
         veh.link.close()
         gcs.close()
+
+
+def test_a_limit_sent_as_real32_is_the_limit_and_a_value_past_it_is_refused() -> None:
+    """PARAM_SET carries a REAL32: 1e-4 and 0.9 arrive a hair below themselves, and an
+    operator who sends a parameter's documented minimum must get it, exactly."""
+    from hil.onboard.groundlink import Param, ParamStore
+
+    got: list[float] = []
+    store = ParamStore()
+    store.add(Param("RS_TONE_HZ", 0.05, 1e-4, 0.5, apply=got.append))
+    store.add(Param("RLS_LAMBDA", 0.99, 0.9, 1.0, apply=got.append))
+    as_sent = float(np.float32(1e-4))
+    assert as_sent < 1e-4  # the case: below the limit by the REAL32's rounding
+    assert store.set("RS_TONE_HZ", as_sent) == (True, "")
+    assert store.set("RLS_LAMBDA", float(np.float32(0.9))) == (True, "")
+    assert got == [1e-4, 0.9]  # the limits themselves, not the rounded values
+    ok, why = store.set("RS_TONE_HZ", float(np.float32(0.99e-4)))  # past it by 1 %
+    assert not ok and "outside" in why
+    ok, why = store.set("RLS_LAMBDA", float(np.nextafter(np.float32(1.0), np.float32(2.0))))
+    assert not ok and "outside" in why
+    assert got == [1e-4, 0.9]
 
 
 # --- strangers: bounded state, bounded answers ----------------------------------------------
