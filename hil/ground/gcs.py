@@ -36,6 +36,8 @@ class GroundStation:
     attitude: Any = None
     texts: list[str] = field(default_factory=list)
     backlog: deque[Any] = field(default_factory=deque)  # received, not yet looked at
+    #: the chunked STATUSTEXT being put together: (its id, the last chunk_seq taken)
+    chunk: tuple[int, int] = (0, -1)
 
     @classmethod
     def open(cls, url: str, *, key_file: str | None = None, system_id: int = 255) -> GroundStation:
@@ -56,7 +58,13 @@ class GroundStation:
             self.attitude = msg
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-            self.texts.append(text.rstrip("\x00"))
+            text = text.rstrip("\x00")
+            cid, seq = int(getattr(msg, "id", 0) or 0), int(getattr(msg, "chunk_seq", 0) or 0)
+            if cid and seq > 0 and self.chunk == (cid, seq - 1) and self.texts:
+                self.texts[-1] += text  # the next chunk of the text being put together
+            else:
+                self.texts.append(text)
+            self.chunk = (cid, seq) if cid else (0, -1)
 
     def pump(self, timeout_s: float, until: Any = None) -> Any:
         """Receive for up to ``timeout_s``; return the first message ``until(msg)`` accepts.

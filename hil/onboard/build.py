@@ -127,7 +127,7 @@ class _MavlinkSetup:
 
 #: How often an unsigned vehicle says so over MAVLink (s).
 UNSIGNED_WARNING_PERIOD_S = 60.0
-#: What it says (a STATUSTEXT holds 50 characters).
+#: What it says (one STATUSTEXT: 50 characters, so no chunks).
 UNSIGNED_WARNING = "MAVLink signing off: commands not authenticated"
 
 

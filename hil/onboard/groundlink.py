@@ -256,6 +256,8 @@ class GroundLink:
     #: counted and summarised in one line when the bucket refills (critical ones pass).
     TEXT_RATE_HZ = 2.0
     TEXT_BURST = 10.0
+    #: the most chunks one STATUSTEXT is sent in (a reason of up to 199 bytes)
+    TEXT_CHUNKS_MAX = 4
     #: STATUSTEXTs waiting to be sent (from other threads) at most: the oldest goes.
     TEXT_QUEUE = 32
     #: CAN forwarding's limits (hil.onboard.canforward.CanForwarding)
@@ -315,6 +317,7 @@ class GroundLink:
         self._answers = TokenBucket(self.ANSWER_RATE_HZ, self.ANSWER_BURST, now)
         self._text_bucket = TokenBucket(self.TEXT_RATE_HZ, self.TEXT_BURST, now)
         self._texts_held = 0  # suppressed since the last summary
+        self._text_id = 0  # the last chunked STATUSTEXT's id
         self._last_service = now
         self.last_rx = now
 
@@ -343,11 +346,20 @@ class GroundLink:
         self._emit_text(severity, text)
 
     def _emit_text(self, severity: str, text: str) -> None:
-        self.link.send(
-            mavlink.MAVLink_statustext_message(
-                SEVERITY.get(severity, mavlink.MAV_SEVERITY_INFO), text[:50].encode(), 0, 0
+        """One STATUSTEXT, or a text longer than 50 bytes in chunks as MAVLink 2 sends it
+        (a non-zero ``id``, ``chunk_seq`` from 0, the last chunk shorter than 50 bytes: an
+        empty one after a text of a whole number of chunks); at most
+        :attr:`TEXT_CHUNKS_MAX` chunks, so a reason is never cut at 50 characters."""
+        sev = SEVERITY.get(severity, mavlink.MAV_SEVERITY_INFO)
+        raw = text.encode()[: 50 * self.TEXT_CHUNKS_MAX - 1]
+        if len(raw) <= 50:
+            self.link.send(mavlink.MAVLink_statustext_message(sev, raw, 0, 0))
+            return
+        self._text_id = self._text_id % 0xFFFF + 1  # 1..65535: 0 means "not chunked"
+        for seq, at in enumerate(range(0, len(raw) + 1, 50)):
+            self.link.send(
+                mavlink.MAVLink_statustext_message(sev, raw[at : at + 50], self._text_id, seq)
             )
-        )
 
     def _heartbeat(self, tm: Telemetry) -> None:
         status = mavlink.MAV_STATE_CRITICAL if tm.failsafe else mavlink.MAV_STATE_ACTIVE

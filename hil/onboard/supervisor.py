@@ -32,6 +32,10 @@ from protocols.modes import MODE_BY_NAME, Mode
 
 __all__ = ["MODE_BY_NAME", "Event", "Mode", "Supervisor", "SupervisorConfig", "TickResult"]
 
+#: the longest event text: what four STATUSTEXT chunks carry (the ground link sends a
+#: longer reason in MAVLink 2's chunks, not cut at one message's 50 characters)
+EVENT_TEXT_MAX = 199
+
 
 @dataclass(slots=True)
 class Event:
@@ -285,7 +289,7 @@ class Supervisor(Tunables):
         self._emit(t_s, severity, text)
 
     def _emit(self, t_s: float, severity: str, text: str) -> None:
-        ev = Event(t_s, severity, text[:50])
+        ev = Event(t_s, severity, text[:EVENT_TEXT_MAX])
         self.events.append(ev)
         if self.on_event is not None:
             self.on_event(ev)

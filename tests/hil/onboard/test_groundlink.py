@@ -316,6 +316,41 @@ def test_a_limit_sent_as_real32_is_the_limit_and_a_value_past_it_is_refused() ->
     assert got == [1e-4, 0.9]
 
 
+@pytest.mark.parametrize("length", [50, 100, 120, 400])
+def test_a_long_statustext_goes_in_chunks_that_the_ground_station_puts_together(
+    length: int,
+) -> None:
+    """A refusal's reason is not cut at STATUSTEXT's 50 bytes: MAVLink 2's chunks (one
+    id, chunk_seq from 0, the last shorter than 50), at most four, put together again."""
+    from hil.ground.gcs import GroundStation
+
+    text = "".join(chr(ord("a") + i % 26) for i in range(length))
+    veh, gcs = pair()
+    try:
+        veh.gl.statustext("warning", text)
+        got = gather(gcs, veh, "STATUSTEXT")
+        for _ in range(5):
+            veh.service(1)
+            got += [m for m in gcs.poll() if m.get_type() == "STATUSTEXT"]
+        # (an unsigned vehicle also says so now and then: not this text's)
+        chunks = [m for m in got if m.id != 0 or m.text == text]
+        ids = {m.id for m in chunks}
+        if length <= 50:
+            assert [m.id for m in chunks] == [0] and chunks[0].text == text
+        else:
+            assert len(ids) == 1 and 0 not in ids
+            assert [m.chunk_seq for m in chunks] == list(range(len(chunks)))
+            assert len(chunks) == min(length // 50 + 1, GroundLink.TEXT_CHUNKS_MAX)
+            assert len(chunks[-1].text.rstrip("\x00")) < 50
+        station = GroundStation(gcs)
+        for m in chunks:
+            station.absorb(m)
+        assert station.texts == [text[: 50 * GroundLink.TEXT_CHUNKS_MAX - 1]]
+    finally:
+        veh.link.close()
+        gcs.close()
+
+
 # --- strangers: bounded state, bounded answers ----------------------------------------------
 
 
