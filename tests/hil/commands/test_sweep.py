@@ -62,10 +62,16 @@ def test_a_missed_target_exits_0_unless_strict_and_a_failed_run_exits_1(
         "tones = [{ hz = 0.05, deg = 1.0 }]\n"
     )
     out = tmp_path / "o.json"
+    # a bar no controller meets, so the plumbing is tested whatever the adaptive one does
+    # on a short run (it used to lean on the adaptive RS losing to PID in 300 s)
+    from hil.study import targets
+
+    monkeypatch.setattr(targets, "ES_RATIO_MAX", 1e-6)
+    monkeypatch.setattr(targets, "ES_EQUAL_DEG", -1e9)  # no "as good as PID" either
     assert main(["sweep", str(f), "--jobs", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     (sc,) = doc["scenarios"]
-    assert sc["targets"]["missed"] == ["es_vs_pid"] and sc["targets"]["ratio"] > 1.05
+    assert sc["targets"]["missed"] == ["es_vs_pid"] and sc["targets"]["ratio"] > 1e-6
     assert doc["summary"]["targets"]["missed"] == 1
     assert [m["name"] for m in doc["summary"]["target_misses"]] == ["short"]
     text = capsys.readouterr().out
