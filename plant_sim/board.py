@@ -28,6 +28,7 @@ from protocols.codec import (
     FAULT_CODES,
     FAULT_EFFECTS,
     FAULTS,
+    SILENT_SENSOR_FAULTS,
     BoardHeartbeat,
     Decoder,
     FaultInject,
@@ -123,6 +124,11 @@ class BoardCore:
     _rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     _acc: float = 0.0  # the pitch integrated since the last sample (pitch_filter "mean")
     _acc_s: float = 0.0
+    _last_true: tuple[float, float] | None = None  # (t, true pitch) at the last sample
+    #: silent faults waiting for their start: (start s, name, parameter)
+    scheduled: list[tuple[float, str, float | None]] = field(default_factory=list)
+    _silent_t0: dict[str, float] = field(default_factory=dict)  # when each began
+    _frozen_value: float | None = None
 
     def __post_init__(self) -> None:
         self.x = trim(self.params, math.radians(self.cfg.theta0_deg))
@@ -139,14 +145,58 @@ class BoardCore:
             self.faults[name] = FAULT_DEFAULT_PARAM.get(name, 0.0) if not param else param
             if name == "pitch_stuck":
                 self._stuck_value = None
+            if name in SILENT_SENSOR_FAULTS:
+                self._silent_t0[name] = self.t_s
+                if name == "silent_frozen":
+                    self._frozen_value = None
             if name == "bus_off":  # a bus-off that the controller's restart-ms ends
                 span = self.faults[name]
                 self._bus_off_until = self.t_s + span if span > 0 else math.inf
         else:
             self.faults.pop(name, None)
 
+    def schedule_fault(self, name: str, param: float | None, *, at_s: float) -> None:
+        """Switch fault ``name`` on at simulated time ``at_s`` (at once if it has passed)."""
+        _validate_fault(name)
+        if not math.isfinite(at_s) or at_s < 0:
+            raise BoardError(f"fault {name}: the start time must be a finite number >= 0")
+        if at_s <= self.t_s + 1e-9:
+            self.set_fault(name, True, param)
+            return
+        self.scheduled.append((at_s, name, param))
+        self.scheduled.sort(key=lambda x: x[0])
+
+    def _start_scheduled(self) -> None:
+        while self.scheduled and self.scheduled[0][0] <= self.t_s + 1e-9:
+            _, name, param = self.scheduled.pop(0)
+            self.set_fault(name, True, param)
+
+    def _silent(self, y: float) -> float:
+        """The silent sensor faults' effect on the reported pitch (rad)."""
+        f = self.faults
+        if "silent_bias" in f:
+            y += math.radians(f["silent_bias"])
+        if "silent_drift" in f:
+            since = self.t_s - self._silent_t0.get("silent_drift", self.t_s)
+            y += math.radians(f["silent_drift"]) / 60.0 * since
+        if "silent_frozen" in f:
+            if self._frozen_value is None:
+                self._frozen_value = y
+            y = self._frozen_value
+        return y
+
+    def true_rate(self) -> float:
+        """The pitch rate the vehicle has now, the output disturbance's included
+        (rad/s): what a rate gyro on the hull measures (a central difference of the
+        disturbance over 1 ms)."""
+        h = 1e-3
+        t = self.t_s
+        return self.x[1] + (self.disturbance(t + h) - self.disturbance(t - h)) / (2 * h)
+
     def fault_code(self) -> int:
-        return min((FAULT_CODES[n] for n in self.faults), default=0)
+        """The status's FaultCode: the lowest active fault's code (a silent one never shows)."""
+        codes = (FAULT_CODES[n] for n in self.faults if n not in SILENT_SENSOR_FAULTS)
+        return min(codes, default=0)
 
     def _plant_params(self) -> GliderParams:
         lim = self.params.slider
@@ -165,9 +215,14 @@ class BoardCore:
     def sample(self) -> PitchState | None:
         """The sensor's reading now as a frame (None: the sensor sends nothing)."""
         self.seq = (self.seq + 1) % 256
-        y = self.true_pitch()
+        y = true = self.true_pitch()
+        rate = self.true_rate()
         if self.cfg.pitch_filter == "mean" and self._acc_s > 0:
             y = self._acc / self._acc_s
+            if self._last_true is not None and self.t_s > self._last_true[0]:
+                # the rate averaged over the same period as the pitch
+                rate = (true - self._last_true[1]) / (self.t_s - self._last_true[0])
+        self._last_true = (self.t_s, true)
         self._acc = self._acc_s = 0.0
         if self.cfg.noise_deg > 0:
             y += math.radians(self.cfg.noise_deg) * float(self._rng.standard_normal())
@@ -184,8 +239,8 @@ class BoardCore:
             if self._stuck_value is None:
                 self._stuck_value = y
             y = self._stuck_value
-        y = min(max(y, -1.31), 1.31)
-        rate = min(max(self.x[1], -0.5), 0.5)
+        y = min(max(self._silent(y), -1.31), 1.31)
+        rate = min(max(rate, -0.5), 0.5)
         return PitchState(
             pitch_rad=y, rate_rad_s=rate, seq=self.seq, sample_time_ms=int(self.t_s * 1000) % 65536
         )
@@ -234,6 +289,7 @@ class BoardCore:
                 self._acc_s += h
             self._release()
         self._watchdog()
+        self._start_scheduled()
         if "bus_off" in self.faults and self.t_s >= self._bus_off_until - 1e-9:
             self.faults.pop("bus_off")
 
@@ -246,7 +302,7 @@ class BoardCore:
             at_min=self.x[2] <= lim.travel_min_m + 1e-9,
             at_max=self.x[2] >= lim.travel_max_m - 1e-9,
             watchdog_fault=self.watchdog_tripped,
-            sensor_fault=any(n.startswith("pitch_") for n in self.faults),
+            sensor_fault=any(n.startswith("pitch_") for n in self.faults),  # silent_*: never
             slider_fault="slider_stuck" in self.faults or "slider_slow" in self.faults,
             bus_fault="can_error" in self.faults or "bus_off" in self.faults,
             fault_code=self.fault_code(),

@@ -59,8 +59,26 @@ FAULT_EFFECTS: dict[str, tuple[str, float | None]] = {
         " simulated time (0: until cleared; the kernel's restart-ms), then CAN_ERR_RESTARTED",
         None,
     ),
+    "silent_frozen": (
+        "silent: the pitch repeats the value it had when the fault began; the rate, the"
+        " frames and the status stay good",
+        None,
+    ),
+    "silent_bias": (
+        "silent: the pitch steps by `param` deg (up) when the fault begins; the status says"
+        " nothing",
+        2.0,
+    ),
+    "silent_drift": (
+        "silent: the pitch drifts up by `param` deg/min from when the fault began; the"
+        " status says nothing",
+        6.0,
+    ),
 }
 FAULTS = tuple(FAULT_EFFECTS)
+#: Faults the board does not report (SLIDER_STATUS SensorFault stays clear): only the
+#: vehicle's own checks can see them.
+SILENT_SENSOR_FAULTS = ("silent_frozen", "silent_bias", "silent_drift")
 FAULT_CODES = {name: i + 1 for i, name in enumerate(FAULTS)}
 
 
@@ -483,3 +501,15 @@ def wire_pitch(y_rad: float) -> float:
     )
     assert isinstance(ps, PitchState)
     return ps.pitch_rad
+
+
+def wire_rates(rate_rad_s: Any) -> Any:
+    """The pitch rates the controller decodes from an array of rates (the DBC's
+    PitchRate scale and range, vectorised for offline runs)."""
+    import numpy as np
+
+    msg, _did, _limits = _layout(PitchState.NAME)
+    sig = msg.get_signal_by_name(PitchState.SIGNALS["rate_rad_s"])
+    lo, hi = signal_range(PitchState, "rate_rad_s")
+    scale = float(sig.scale)
+    return np.clip(np.round(np.clip(rate_rad_s, lo, hi) / scale) * scale, lo, hi)

@@ -43,6 +43,9 @@ class SimResult:
     a_est_deg: FloatArray
     u_trim_m: float
     extra: dict[str, float] = field(default_factory=dict)
+    #: the pitch rate at each sample, the disturbance's included (rad/s): what a rate
+    #: gyro measures (for "mean", averaged over the period like the pitch)
+    rate: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
 def _divides(d: float, h: float) -> bool:
@@ -98,6 +101,9 @@ def simulate(
     sl = np.empty(n * m + 1)
     u_out = np.empty(n)
     y_out = np.empty(n)
+    rate_out = np.empty(n)
+    t_s = np.arange(n, dtype=float) * ts_s
+    dist_rate = ((disturbance(t_s + 1e-3) - disturbance(t_s - 1e-3)) / 2e-3).tolist()
     f_est = np.full(n, np.nan)
     a_est = np.full(n, np.nan)
     x = x0
@@ -118,8 +124,10 @@ def simulate(
         if mean and k > 0:  # the period's average, trapezoid on the fine grid
             seg = th[j - m : j + 1] + dist[j - m : j + 1]
             y = float(0.5 * (seg[0] + seg[-1]) + seg[1:-1].sum()) / m
+            rate_out[k] = float(seg[-1] - seg[0]) / ts_s
         else:
             y = x[0] + dist_l[j]
+            rate_out[k] = x[1] + dist_rate[k]
         if measure is not None:
             y = measure(y)
         u = controller.step(ref_l[j], y)
@@ -149,4 +157,5 @@ def simulate(
         f_est_hz=f_est,
         a_est_deg=a_est,
         u_trim_m=x0[2],
+        rate=rate_out,
     )

@@ -33,6 +33,7 @@ from hil.config import ConfigError
 from hil.controllers import Controller, LoopSetup, ScheduledRS, make_impid, make_pid, make_rs
 from hil.study import metrics
 from hil.study.scenarios import REF_DEG, Disturbance, Tone, WaveSpectrum
+from hil.study.sensor import sensor_trips
 from hil.study.sim import SimResult, simulate
 from plant_sim.glider import GliderParams, ModelError, trim
 from protocols.codec import wire_pitch
@@ -622,6 +623,7 @@ def run_one(spec: ScenarioSpec, kind: str) -> dict[str, Any]:
         "rate_limited_frac": float(
             np.mean(np.abs(np.diff(res.u)) >= 0.999 * lim.speed_max_m_s * spec.ts_s)
         ),
+        **sensor_trips(res, setup),  # the silent-fault check on a healthy sensor: 0 trips
     }
     if isinstance(ctrl, IMPID):
         tuning = make_impid(setup, tuple(sorted({t.freq_hz for t in spec.tones})))[1]
