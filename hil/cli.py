@@ -283,8 +283,9 @@ def _add_plant(sub: Any) -> None:
         "--fault",
         action="append",
         default=[],
-        metavar="NAME[=PARAM]",
-        help=f"start with a fault on (repeatable): {FAULT_NAMES}",
+        metavar="NAME[=PARAM][@START_S]",
+        help="a fault on from the start, or from START_S s of simulated time (repeatable;"
+        f" silent_bias=DEG, silent_drift=DEG_PER_MIN: the status says nothing): {FAULT_NAMES}",
     )
     p.add_argument(
         "--noise-deg", type=non_negative, default=0.0, help="pitch sensor noise, std (deg)"

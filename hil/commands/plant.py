@@ -24,10 +24,12 @@ from hil.study.scenarios import scenario_disturbance
 from plant_sim.board import FAULTS, BoardConfig, BoardCore, BoardError, BoardNode
 
 
-def _parse_faults(items: list[str]) -> dict[str, float | None]:
-    out: dict[str, float | None] = {}
+def _parse_faults(items: list[str]) -> dict[str, tuple[float | None, float]]:
+    """``NAME[=PARAM][@START_S]`` items: name -> (parameter or None, start time s)."""
+    out: dict[str, tuple[float | None, float]] = {}
     for item in items:
-        name, _, param = item.partition("=")
+        spec, _, at = item.partition("@")
+        name, _, param = spec.partition("=")
         if name not in FAULTS:
             raise ConfigError(f"--fault {name!r} is not a known fault ({', '.join(FAULTS)})")
         try:
@@ -36,7 +38,13 @@ def _parse_faults(items: list[str]) -> dict[str, float | None]:
             raise ConfigError(f"--fault {item!r}: the parameter is not a number") from exc
         if value is not None and not (math.isfinite(value) and value >= 0):
             raise ConfigError(f"--fault {item!r}: the parameter must be a finite number >= 0")
-        out[name] = value
+        try:
+            start_s = float(at) if at else 0.0
+        except ValueError as exc:
+            raise ConfigError(f"--fault {item!r}: the start time is not a number") from exc
+        if not (math.isfinite(start_s) and start_s >= 0):
+            raise ConfigError(f"--fault {item!r}: the start time must be a finite number >= 0")
+        out[name] = (value, start_s)
     return out
 
 
@@ -58,9 +66,9 @@ def main(args: argparse.Namespace) -> int:
     faults = _parse_faults(args.fault)
     dist = scenario_disturbance(args.case, args.freq_hz)
     core = BoardCore(cfg_file.glider, bcfg, disturbance=lambda t: float(dist.at(np.array([t]))[0]))
-    for name, param in faults.items():
+    for name, (param, start_s) in faults.items():
         try:
-            core.set_fault(name, True, param)
+            core.schedule_fault(name, param, at_s=start_s)
         except (BoardError, ValueError) as exc:
             raise ConfigError(f"--fault {name}: {exc}") from exc
     bus = open_bus(args, cfg_file.can)

@@ -36,7 +36,7 @@ from hil.onboard.build import build_loop
 from hil.onboard.supervisor import Mode
 from hil.record import Recorder
 from plant_sim.board import BoardConfig, BoardCore, BoardNode
-from protocols.codec import FAULT_EFFECTS, FAULTS
+from protocols.codec import FAULT_EFFECTS, FAULTS, SILENT_SENSOR_FAULTS
 
 TS_S = 0.1
 #: A clean stretch: one mode, no fault, for at least this long (s of loop time).
@@ -57,6 +57,14 @@ SILENT_FAULTS = frozenset({"pitch_off", "pitch_garbage", "pitch_intermittent", "
 #: (loop's wait for a sample, board's wait for a setpoint), wall s: normally, and while
 #: the board is silent.
 WAITS_S = {False: (0.05, 0.2), True: (0.01, 0.01)}
+#: The stated time (s, at Ts = 0.1 s) from a silent sensor fault's start to FAILSAFE
+#: (docs/operations.md, "Silent sensor faults"); for a frozen value the soak, as an
+#: operator would, asks for a manoeuvre (the reference 3 deg on) when it begins, since a
+#: frozen value is seen once the vehicle turns.
+SILENT_BOUNDS_S = {"silent_frozen": 5.0, "silent_bias": 1.0, "silent_drift": 20.0}
+#: A sensor-check trip this long after every fault has cleared is a false trip (s): the
+#: clearing itself (a bias removed, a drift reset) is a real jump of the reading.
+FAULT_QUIET_S = 30.0
 
 
 def rss_mb() -> float:
@@ -110,6 +118,14 @@ class Soak:
         self._recorder: Recorder | None = None
         self._rows: list[tuple[float, int, bool, float]] = []  # t, mode, clean, |e| (sampled)
         self._rss: list[tuple[float, float]] = []  # (loop s, MB): one a simulated hour
+        #: silent faults injected while a controller mode was in force, not yet judged:
+        #: (name, start s); and the judged ones' detection times and the late ones
+        self._silent_open: list[tuple[str, float]] = []
+        self.silent: dict[str, Any] = {"judged": 0, "detect_s": {}, "late": []}
+        #: the sensor check's trips with no fault on for FAULT_QUIET_S before: false trips
+        self.sensor_false_trips = 0
+        self._trips_seen = 0
+        self._fault_last_s = -math.inf
 
     def run(self, progress: Any = None) -> dict[str, Any]:
         cfg = load(None)
@@ -194,6 +210,8 @@ class Soak:
             # ticks between schedule checks: a minute of loop time; 5 s while the board
             # is silent, so the short waits end soon after the fault does
             chunk = 50 if silent else 600
+            if self._silent_open:  # a silent sensor fault is being judged: look often
+                chunk = 5
             try:
                 loop.run(ticks=chunk)
             except Exception as exc:
@@ -205,6 +223,8 @@ class Soak:
                 self._rss.append((t, rss_mb()))
             if half is None and t >= 0.5 * end_s:
                 half = (t, rss_mb())
+            self._judge_silent(loop, t)
+            self._count_false_trips(loop, t - chunk * TS_S, bool(core.faults))
             clean = not core.faults and t - self._last_event_s >= SETTLE_S - 1e-6
             tm = loop.snapshot()
             self._rows.append((t, tm.mode, clean, abs(core.true_pitch() - loop.sup.reference_rad)))
@@ -212,12 +232,23 @@ class Soak:
                 if t >= until:
                     core.set_fault(name, False)
                     del fault_until[name]
+                    self._fault_last_s = t
                     self._last_event_s = t
             if t >= next_fault:
                 name = self.rng.choice(SOAK_FAULTS)
                 default = FAULT_EFFECTS[name][1]
                 span = self.rng.uniform(10.0, 120.0)
                 param = span if name == "bus_off" else default
+                if name in SILENT_SENSOR_FAULTS:
+                    span = max(span, 2 * SILENT_BOUNDS_S[name])  # long enough to be judged
+                    if tm.mode != int(Mode.FAILSAFE):
+                        self._silent_open.append((name, t))
+                        if name == "silent_frozen":
+                            ref = loop.sup.reference_rad + math.radians(3.0)
+                            with contextlib.suppress(ValueError):  # a refusal: no manoeuvre
+                                loop.sup.set_operator_reference(
+                                    ref if ref < math.radians(40.0) else ref - math.radians(6.0)
+                                )
                 core.set_fault(name, True, param)
                 if name != "bus_off":
                     fault_until[name] = t + span
@@ -244,6 +275,38 @@ class Soak:
             if progress is not None:
                 progress(min(t, end_s), end_s)
         return self._report(loop, rss0, half, time.perf_counter() - t_wall)
+
+    def _count_false_trips(self, loop: Any, chunk_start_s: float, faulty: bool) -> None:
+        """Trips of the sensor check in a stretch with no fault on, nor for
+        FAULT_QUIET_S before it, are false trips (the soak shows 0)."""
+        new = loop.sup.sensor_trips - self._trips_seen
+        self._trips_seen = loop.sup.sensor_trips
+        if faulty:
+            self._fault_last_s = loop.t_s
+        elif new and chunk_start_s > self._fault_last_s + FAULT_QUIET_S:
+            self.sensor_false_trips += new
+
+    def _judge_silent(self, loop: Any, t: float) -> None:
+        """A silent sensor fault started in a controller mode must end in FAILSAFE within
+        its stated time: the first FAILSAFE event after its start, or late."""
+        still: list[tuple[str, float]] = []
+        for name, t0 in self._silent_open:
+            bound = SILENT_BOUNDS_S[name]
+            hit = next(
+                (e.t_s for e in loop.sup.events if e.t_s >= t0 - 1e-9 and "FAILSAFE" in e.text),
+                None,
+            )
+            if hit is None and t - t0 <= bound + 1e-6:
+                still.append((name, t0))
+                continue
+            self.silent["judged"] += 1
+            took = None if hit is None else round(hit - t0, 3)
+            worst = self.silent["detect_s"].get(name)
+            if took is not None and (worst is None or took > worst):
+                self.silent["detect_s"][name] = took
+            if took is None or took > bound + 1e-6:
+                self.silent["late"].append({"fault": name, "t_s": round(t0, 1), "took_s": took})
+        self._silent_open = still
 
     def _param(self, loop: Any) -> bool:
         """One PARAM_SET, valid or not; whether it was accepted."""
@@ -322,6 +385,15 @@ class Soak:
             "exception_messages": escaped[:20],
             "missed_ticks": loop.stats.missed_ticks,
             "health_trips": loop.sup.health_trips,
+            "sensor_trips": loop.sup.sensor_trips,
+            "sensor_false_trips": self.sensor_false_trips,
+            "silent_faults": {
+                "judged": self.silent["judged"],
+                "bounds_s": SILENT_BOUNDS_S,
+                "detect_s_max": self.silent["detect_s"],
+                "late": self.silent["late"][:20],
+                "late_count": len(self.silent["late"]),
+            },
             "can_drops": dict(loop.link.decoder.drops),
             "mavlink_drops": dict(ground.link.drops) if ground is not None else {},
             "rss_start_mb": rss0,
@@ -371,6 +443,12 @@ def main(args: argparse.Namespace) -> int:
         )
         + f"; recorder {'on' if doc['recording'] else 'off'}); wall {doc['wall_s']:.0f} s"
     )
+    sf = doc["silent_faults"]
+    c.print(
+        f"silent sensor faults judged {sf['judged']}, late {sf['late_count']};"
+        f" slowest detection (s) {sf['detect_s_max']}; sensor check trips {doc['sensor_trips']}"
+        f" ({doc['sensor_false_trips']} with no fault on)"
+    )
     for mode, es in doc["es_deg_by_mode"].items():
         verdict = "OVER" if mode in doc["es_over_bound"] else "ok"
         c.print(
@@ -384,6 +462,9 @@ def main(args: argparse.Namespace) -> int:
 
 
 def verdict_code(doc: dict[str, Any]) -> int:
-    """1 when anything escaped or a mode other than FAILSAFE tracked worse than
-    ES_BOUND_DEG over a clean stretch: the soak judges what the vehicle did."""
-    return 0 if doc["exceptions"] == 0 and not doc["es_over_bound"] else 1
+    """1 when anything escaped, a mode other than FAILSAFE tracked worse than
+    ES_BOUND_DEG over a clean stretch, or a silent sensor fault was not in FAILSAFE
+    within its stated time: the soak judges what the vehicle did."""
+    late = doc.get("silent_faults", {}).get("late_count", 0)
+    bad = late or doc.get("sensor_false_trips", 0)
+    return 0 if doc["exceptions"] == 0 and not doc["es_over_bound"] and not bad else 1

@@ -91,6 +91,9 @@ def print_table(doc: dict[str, Any]) -> None:
         f" {summary['failed_runs']} failed; {fmt(summary['runs_per_s'], 1)} runs/s"
         f" with {where}; wall {summary['wall_s']:.1f} s"
     )
+    for t in summary.get("sensor_tripped", [])[:MAX_MARKED_ROWS]:
+        console.print(f"sensor check tripped on a healthy sensor: {t['name']} ({t['controller']})")
+    console.print(f"sensor check: {summary.get('sensor_trips', 0)} runs tripped (must be 0)")
 
 
 def select_groups(
@@ -138,4 +141,5 @@ def main(args: argparse.Namespace) -> int:
 
         files = sweep_report.write(Path(args.report), doc)
         console.print(f"wrote {len(files)} files to {args.report} (open index.html)")
-    return 0
+    # a silent-fault check that trips on a healthy sensor fails the sweep, as CI needs
+    return 1 if doc["summary"].get("sensor_trips") else 0

@@ -22,6 +22,7 @@ from controller.adaptive import AdaptiveRS, Background
 from controller.design import tone_w
 from controller.pid import PID
 from controller.poly import DesignError
+from controller.sensorcheck import PitchCheck, check_config
 from hil.config import SupervisorConfig
 from hil.controllers import LoopSetup, ModeController, PIDMode, ScheduledRS, make_pid, make_rs
 from hil.onboard.paramcheck import Verdict, check_pid, check_reference, check_rs
@@ -88,11 +89,17 @@ class Supervisor:
     #: notch's search): inline by default; the onboard loop gives its own executor
     #: (:meth:`use_background`)
     background: Background = field(default_factory=Background)
+    #: the silent-sensor-fault check (controller.sensorcheck): a trip is a failsafe
+    sensor_check: PitchCheck | None = None
+    sensor_trips: int = 0
 
     def __post_init__(self) -> None:
         x0 = self.setup.x0()
         self.last_command_m = x0[2]
         self._build()
+        if self.sensor_check is None:
+            plant = self.setup.plant()
+            self.sensor_check = PitchCheck(check_config(self.setup.ts_s, plant.a, plant.b, plant.d))
 
     def _build(self) -> None:
         """Every controller that can be designed at this period; a mode whose design
@@ -396,6 +403,7 @@ class Supervisor:
         if sample is not None and math.isfinite(sample.pitch_rad):
             self.last_sample_t_s = t_s
             self.last_pitch_rad = sample.pitch_rad
+        self._check_sensor(t_s, sample)
         switched = False
         if self.auto_mode is not None and sample is not None:
             self.request_mode(int(self.auto_mode), t_s)
@@ -435,6 +443,21 @@ class Supervisor:
         return TickResult(
             command_m=u, mode=self.mode, failsafe_reason=self.failsafe_reason, switched=switched
         )
+
+    def _check_sensor(self, t_s: float, sample: PitchState | None) -> None:
+        """The silent-fault check on this tick's sample (a gap restarts it); a trip is
+        a failsafe, said once in a STATUSTEXT naming the check. Real-time path."""
+        check = self.sensor_check
+        if check is None:
+            return
+        if sample is None:
+            check.restart()
+            return
+        trip = check.step(sample.pitch_rad, sample.rate_rad_s, self.last_command_m)
+        if trip is not None:
+            self.sensor_trips += 1
+            if self.mode != Mode.FAILSAFE:
+                self._enter_failsafe(t_s, f"sensor: {trip.text}")
 
     def after_command(self, t_s: float) -> None:
         """The RS controller's learning for the sample just commanded (see :meth:`tick`).

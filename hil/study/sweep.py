@@ -724,10 +724,14 @@ def summarise(scenarios: list[dict[str, Any]]) -> dict[str, Any]:
     """Counts per controller, and where the adaptive controller is worse than PID."""
     per: dict[str, dict[str, Any]] = {}
     marked: list[dict[str, Any]] = []
+    tripped: list[dict[str, Any]] = []
     failed = 0
     for sc in scenarios:
         res = sc["results"]
         for kind, r in res.items():
+            if r.get("sensor_trips"):  # a healthy sensor taken for a faulty one
+                first = r.get("sensor_first_trip") or {}
+                tripped.append({"name": sc["name"], "controller": kind, **first})
             row = per.setdefault(kind, {"runs": 0, "stable": 0, "failed": 0, "es_deg": []})
             row["runs"] += 1
             if "failed" in r:
@@ -746,6 +750,8 @@ def summarise(scenarios: list[dict[str, Any]]) -> dict[str, Any]:
         row["es_p90_deg"] = float(np.percentile(es, 90)) if es.size else None
         out[kind] = row
     out["adaptive_worse_or_unstable"] = marked
+    out["sensor_trips"] = len(tripped)  # runs where the silent-fault check tripped: 0
+    out["sensor_tripped"] = tripped
     return out
 
 

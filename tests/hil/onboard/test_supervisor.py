@@ -339,3 +339,65 @@ def test_rs_modes_never_trip_across_the_paper_range_and_at_minus_45(mode: Mode) 
     assert rig.sup.mode == mode and rig.sup.health_trips == 0
     assert abs(math.degrees(rig.core.true_pitch()) + 45.0) < 2.0
     assert worst < 2.0
+
+
+# --- silent sensor faults (issue 22): the board says nothing, the vehicle sees them ---------
+
+#: The stated detection bounds at Ts = 0.1 s (docs/operations.md, "Silent sensor faults").
+SILENT_BOUNDS_S = {"silent_frozen": 5.0, "silent_bias": 1.0, "silent_drift": 20.0}
+SILENT_CHECK = {"silent_frozen": "frozen", "silent_bias": "vs rate", "silent_drift": "vs rate"}
+
+
+@pytest.mark.parametrize("fault", sorted(SILENT_BOUNDS_S))
+@pytest.mark.parametrize("mode", [Mode.PID, Mode.RS, Mode.ADAPTIVE_RS], ids=lambda m: m.name)
+def test_a_silent_sensor_fault_ends_in_failsafe_within_the_stated_time(
+    mode: Mode, fault: str
+) -> None:
+    """Frozen, a 2 deg bias step, a 6 deg/min drift: frames valid, SensorFault clear; the
+    vehicle is in FAILSAFE within the stated time with one STATUSTEXT naming the check.
+    A frozen value is seen once the vehicle turns, so the operator asks for 3 deg more."""
+    rig = LoopRig(period_s=0.1, noise_deg=0.005)
+    rig.core.disturbance = lambda t: math.radians(1.0) * math.cos(2 * math.pi * 0.05 * t)
+    sup = rig.loop.sup
+    try:
+        sup.auto_mode = mode
+        rig.loop.run(ticks=600)
+        assert sup.mode == mode, sup.failsafe_reason
+        t0 = rig.loop.t_s
+        rig.core.set_fault(fault, True, {"silent_bias": 2.0, "silent_drift": 6.0}.get(fault))
+        if fault == "silent_frozen":
+            sup.set_operator_reference(sup.reference_rad + math.radians(3.0))
+        bound = SILENT_BOUNDS_S[fault]
+        while sup.mode != Mode.FAILSAFE and rig.loop.t_s - t0 < bound + 30.0:
+            rig.loop.run(ticks=1)
+            assert not rig.core.status().sensor_fault  # the board says nothing
+        took = rig.loop.t_s - t0
+        assert sup.mode == Mode.FAILSAFE and took <= bound + 1e-6, (took, sup.failsafe_reason)
+        texts = [e.text for e in sup.events if "sensor:" in e.text]
+        assert len(texts) == 1 and SILENT_CHECK[fault] in texts[0], texts
+        assert rig.loop.link.decoder.drops.get("bad_crc", 0) == 0  # the frames stayed valid
+    finally:
+        rig.close()
+
+
+def test_a_clean_run_with_a_large_reference_change_and_a_strong_sea_does_not_trip() -> None:
+    """Healthy sensor, Hs 3 deg sea at 8 s, noise, and the reference swung -17 -> +17 deg
+    and back: the silent-fault check never trips, in each controller mode."""
+    from hil.study.scenarios import WaveSpectrum
+
+    sea = WaveSpectrum(hs_deg=3.0, peak_period_s=8.0)
+    for mode in (Mode.PID, Mode.ADAPTIVE_RS):
+        rig = LoopRig(period_s=0.1, noise_deg=0.02)
+        rig.core.disturbance = lambda t: float(sea.at(np.array([t]))[0])
+        sup = rig.loop.sup
+        try:
+            sup.auto_mode = mode
+            rig.loop.run(ticks=400)
+            sup.set_reference(math.radians(17.0))
+            rig.loop.run(ticks=900)
+            sup.set_reference(math.radians(-17.0))
+            rig.loop.run(ticks=900)
+            assert sup.sensor_trips == 0, [e.text for e in sup.events]
+            assert not any("sensor:" in e.text for e in sup.events)
+        finally:
+            rig.close()
