@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 __all__ = ["CHECKS", "PitchCheck", "PitchCheckConfig", "Trip"]
@@ -232,7 +232,7 @@ class PitchCheck:
 
 
 def check_config(
-    ts_s: float, a: Sequence[float], b: Sequence[float], d: int, **overrides: float
+    ts_s: float, a: Iterable[float], b: Iterable[float], d: int, **overrides: float
 ) -> PitchCheckConfig:
     """A :class:`PitchCheckConfig` for the sampled model ``(a, b, d)`` at ``ts_s``."""
     return PitchCheckConfig(

@@ -337,3 +337,44 @@ def test_the_board_reports_the_average_when_asked() -> None:
     # a 1 Hz tone sampled at 1 Hz: the instant sees its phase every time, the mean ~nothing
     assert abs(np.mean(ys["none"]) - THETA0) > math.radians(0.2)
     assert abs(np.mean(ys["mean"]) - THETA0) < math.radians(0.01)
+
+
+def test_silent_sensor_faults_change_the_pitch_and_nothing_the_board_reports() -> None:
+    """Frozen, a bias step and a drift, each from a scheduled time: the pitch changes as
+    stated while SensorFault and FaultCode stay clear and the rate stays the hull's."""
+    for name, param in (("silent_frozen", None), ("silent_bias", 2.0), ("silent_drift", 6.0)):
+        c = core(period_s=0.1)
+        c.disturbance = lambda t: math.radians(1.0) * math.sin(2 * math.pi * 0.05 * t)
+        c.schedule_fault(name, param, at_s=1.0)
+        before = []
+        for _ in range(10):
+            before.append(c.sample())
+            c.advance(0.1)
+        assert name not in c.faults or c.t_s >= 1.0 - 1e-9
+        after = []
+        for _ in range(600):  # 60 s
+            after.append(c.sample())
+            st = c.status()
+            assert not st.sensor_fault and st.fault_code == 0
+            c.advance(0.1)
+        assert name in c.faults
+        ref = c.true_pitch()
+        got = after[-1]
+        assert got is not None
+        if name == "silent_frozen":
+            assert len({f.pitch_rad for f in after if f is not None}) == 1
+            assert abs(got.rate_rad_s) > 0.001  # the wave still turns the hull
+        elif name == "silent_bias":
+            prev = c.true_pitch()  # one period later than the sample; the tone is slow
+            assert got.pitch_rad - prev == pytest.approx(math.radians(2.0), abs=2e-3)
+        else:
+            # 6 deg/min over the 59.9 s since the fault began
+            assert got.pitch_rad - ref == pytest.approx(math.radians(5.99), abs=3e-3)
+
+
+def test_the_pitch_rate_is_the_reported_pitchs_rate_the_waves_included() -> None:
+    c = core(period_s=0.1)
+    c.disturbance = lambda t: math.radians(1.0) * math.sin(2 * math.pi * 0.05 * t)
+    f = c.sample()
+    assert f is not None
+    assert f.rate_rad_s == pytest.approx(math.radians(1.0) * 2 * math.pi * 0.05, rel=1e-4)

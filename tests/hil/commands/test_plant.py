@@ -55,3 +55,10 @@ def test_plant_command_writes_a_raw_can_log(tmp_path: Path) -> None:
 def test_plant_refuses_an_unknown_fault(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["plant", "--fault", "pitch_sideways", "--duration-s", "0.1"]) == 2
     assert "pitch_sideways" in capsys.readouterr().err
+
+
+def test_plant_refuses_a_bad_fault_start_time(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["plant", "--fault", "silent_bias=2@soon", "--duration-s", "0.1"]) == 2
+    assert "start time" in capsys.readouterr().err
+    assert main(["plant", "--fault", "silent_drift=6@-1", "--duration-s", "0.1"]) == 2
+    assert "start time" in capsys.readouterr().err

@@ -1,0 +1,69 @@
+"""The silent-fault pitch check on synthetic samples: each check trips on its fault and
+not on a healthy signal (a tone, noise, the rate's quantisation)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.sensorcheck import PitchCheck, PitchCheckConfig
+
+TS = 0.1
+
+
+def _run(fault: str, *, n: int = 1200, at: int = 600) -> list[tuple[int, str]]:
+    """A 1 deg tone at 0.05 Hz with 0.01 deg of noise; the fault from sample ``at``."""
+    check = PitchCheck(PitchCheckConfig(ts_s=TS))
+    rng = np.random.default_rng(1)
+    amp, w = math.radians(1.0), 2 * math.pi * 0.05
+    trips: list[tuple[int, str]] = []
+    frozen = None
+    for k in range(n):
+        t = k * TS
+        y = amp * math.sin(w * t) + math.radians(0.01) * rng.standard_normal()
+        rate = round(amp * w * math.cos(w * t) / 1e-3) * 1e-3  # the wire's 0.001 rad/s
+        if k >= at:
+            if fault == "bias":
+                y += math.radians(2.0)
+            elif fault == "drift":
+                y += math.radians(6.0) / 60.0 * (t - at * TS)
+            elif fault == "frozen":
+                frozen = y if frozen is None else frozen
+                y = frozen
+        trip = check.step(y, rate, 0.0)
+        if trip is not None:
+            trips.append((k, trip.check))
+    return trips
+
+
+def test_a_healthy_tone_with_noise_and_a_quantised_rate_never_trips() -> None:
+    assert _run("none") == []
+
+
+@pytest.mark.parametrize(
+    ("fault", "check", "within_s"),
+    [("bias", "rate", 0.2), ("drift", "rate", 20.0), ("frozen", "frozen", 5.0)],
+)
+def test_each_silent_fault_trips_its_check_in_time(fault: str, check: str, within_s: float) -> None:
+    trips = _run(fault)
+    assert trips, "no trip"
+    k, name = trips[0]
+    assert name == check and 600 <= k <= 600 + within_s / TS, trips[:3]
+
+
+def test_a_gap_or_a_value_not_finite_restarts_the_warm_up() -> None:
+    check = PitchCheck(PitchCheckConfig(ts_s=TS, warmup_s=1.0))
+    for _ in range(20):
+        assert check.step(0.0, 0.0, 0.0) is None
+    assert check.step(math.nan, 0.0, 0.0) is None
+    assert check.step(math.radians(5.0), 0.0, 0.0) is None  # a new start, not a step
+    assert check.step(math.radians(5.0), 0.0, 0.0) is None
+
+
+def test_a_bad_configuration_is_refused() -> None:
+    with pytest.raises(ValueError, match="ts_s"):
+        PitchCheckConfig(ts_s=0.0)
+    with pytest.raises(ValueError, match="a\\[0\\]"):
+        PitchCheckConfig(ts_s=TS, a=(2.0,))
