@@ -27,8 +27,12 @@ def test_a_short_soak_has_no_exceptions_and_reports_its_keys(tmp_path: Path) -> 
         "es_deg_by_mode",
         "es_bound_deg",
         "es_over_bound",
+        "silent_faults",
+        "sensor_trips",
+        "sensor_false_trips",
     ):
         assert key in doc, key
+    assert doc["sensor_false_trips"] == 0 and doc["silent_faults"]["late_count"] == 0
     assert doc["exceptions"] == 0, doc["exception_messages"]
     assert doc["cycles"] >= 3600  # 0.1 h at Ts = 0.1 s
     assert doc["junk"]["can_frames"] > 10 and doc["junk"]["mavlink_datagrams"] > 10
