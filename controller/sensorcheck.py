@@ -22,9 +22,11 @@ the loop sent, with no clock and no I/O (one :meth:`PitchCheck.step` per sample)
   the prediction's terms (the model error of another hull, an unmodelled delay, a large
   step scale with the motion).
 
-After a trip the check re-arms (its sums cleared, its scales kept), so a fault that
-persists trips again. A sample missing or not finite restarts the differences and
-the warm-up.
+The first ``warmup_s`` of samples are not judged (the scales learn the healthy
+residual). After a trip the check re-arms (its sums cleared, its scales kept), so a fault
+that persists trips again. A sample missing or not finite restarts the differences (and
+the model's histories) but not the warm-up once it has passed: the scales are kept, so a
+fault that begins just after a lost sample is judged from the next pair of samples.
 
 References
 ----------
@@ -65,7 +67,7 @@ class PitchCheckConfig:
     rate_motion_gain: float = 0.5
     scale_gain: float = 4.0
     scale_tau_s: float = 30.0
-    #: samples are judged only this long after a (re)start
+    #: samples are judged only this long after the first start (not again after a gap)
     warmup_s: float = 20.0
 
     def __post_init__(self) -> None:
@@ -113,7 +115,7 @@ class PitchCheck:
     trips: int = 0
     #: per check, the largest statistic / threshold seen on a judged sample (1: a trip)
     peaks: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CHECKS, 0.0))
-    _n: int = 0  # consecutive good samples since the last (re)start
+    _n: int = 0  # good samples since the start (a gap does not clear it)
     _y: float = math.nan
     _w: float = math.nan
     _cum: float = 0.0
@@ -131,8 +133,8 @@ class PitchCheck:
         self._du = deque(maxlen=len(self.cfg.b) + self.cfg.d)
 
     def restart(self) -> None:
-        """Forget the differences (a gap in the samples): the warm-up starts again."""
-        self._n = 0
+        """Forget the differences (a gap in the samples, or a trip): the scales and the
+        warm-up already done are kept."""
         self._y = self._w = self._u = math.nan
         self._cum = 0.0
         self._run, self._run_motion = 0, 0.0
@@ -158,7 +160,8 @@ class PitchCheck:
             return None
         self._dy.appendleft(dy)
         self._du.appendleft(du)
-        self._n += 1
+        if self._n * cfg.ts_s < cfg.warmup_s:  # bounded: counts only the warm-up
+            self._n += 1
         trip = self._judge(dy, e, dw, rate_rad_s)
         if trip is not None:
             self.trips += 1

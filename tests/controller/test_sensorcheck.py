@@ -53,13 +53,33 @@ def test_each_silent_fault_trips_its_check_in_time(fault: str, check: str, withi
     assert name == check and 600 <= k <= 600 + within_s / TS, trips[:3]
 
 
-def test_a_gap_or_a_value_not_finite_restarts_the_warm_up() -> None:
+def test_a_gap_or_a_value_not_finite_restarts_the_differences() -> None:
     check = PitchCheck(PitchCheckConfig(ts_s=TS, warmup_s=1.0))
     for _ in range(20):
         assert check.step(0.0, 0.0, 0.0) is None
     assert check.step(math.nan, 0.0, 0.0) is None
     assert check.step(math.radians(5.0), 0.0, 0.0) is None  # a new start, not a step
     assert check.step(math.radians(5.0), 0.0, 0.0) is None
+
+
+def test_a_bias_step_just_after_a_lost_sample_trips_at_once() -> None:
+    """A lost sample does not blind the check for another warm-up: its scales are kept,
+    so a bias that begins with the next samples is judged from the next pair."""
+    check = PitchCheck(PitchCheckConfig(ts_s=TS))
+    amp, w = math.radians(1.0), 2 * math.pi * 0.05
+    trips: list[int] = []
+    for k in range(600):
+        t = k * TS
+        y = amp * math.sin(w * t)
+        rate = round(amp * w * math.cos(w * t) / 1e-3) * 1e-3
+        if k == 300:
+            check.restart()  # the supervisor's tick with no sample
+            continue
+        if k >= 302:
+            y += math.radians(2.0)
+        if check.step(y, rate, 0.0) is not None:
+            trips.append(k)
+    assert trips and trips[0] == 302, trips[:3]
 
 
 def test_a_bad_configuration_is_refused() -> None:
