@@ -401,3 +401,32 @@ def test_a_clean_run_with_a_large_reference_change_and_a_strong_sea_does_not_tri
             assert not any("sensor:" in e.text for e in sup.events)
         finally:
             rig.close()
+
+
+
+def test_a_sample_lost_between_two_that_arrive_is_a_gap_not_a_silent_fault() -> None:
+    """A loaded link loses a sample now and then with no tick left empty (the board ran
+    a period ahead, as the soak's board does when the loop is late): the pitch then moved
+    two periods while the rate's integral covers one. The check reads the frames' sample
+    times and takes that as a gap, so a 34 deg turn at Ts = 0.1 s with every third
+    sample lost does not trip it (it did: "pitch vs rate 3.60 deg")."""
+    ts = 0.1
+    params = GliderParams()
+    core = BoardCore(params, BoardConfig(period_s=ts, watchdog_s=2.5 * ts))
+    sup = Supervisor(LoopSetup(params, ts, THETA0))
+    t = 0.0
+    for k in range(1800):
+        if k == 2:
+            sup.request_mode(int(Mode.PID), t)
+        if k == 600:
+            sup.set_reference(math.radians(17.0))
+        if k > 600 and k % 3 == 0:
+            core.advance(ts)  # this period's sample never reaches the vehicle
+        sample = core.sample()
+        sup.on_status(core.status())
+        res = sup.tick(t, sample)
+        core.on_setpoint(SliderSetpoint(res.command_m, core.seq, int(res.mode)))
+        core.advance(ts)
+        t += ts
+    assert sup.mode == Mode.PID, sup.failsafe_reason
+    assert sup.sensor_trips == 0
