@@ -403,7 +403,6 @@ def test_a_clean_run_with_a_large_reference_change_and_a_strong_sea_does_not_tri
             rig.close()
 
 
-
 def test_a_sample_lost_between_two_that_arrive_is_a_gap_not_a_silent_fault() -> None:
     """A loaded link loses a sample now and then with no tick left empty (the board ran
     a period ahead, as the soak's board does when the loop is late): the pitch then moved
