@@ -127,6 +127,7 @@ class PitchCheck:
     _dy: deque[float] = field(default_factory=deque)
     _du: deque[float] = field(default_factory=deque)
     _u: float = math.nan
+    _ms: int | None = None  # the last sample's time (ms, wraps at 65536)
 
     def __post_init__(self) -> None:
         self._dy = deque(maxlen=len(self.cfg.a))
@@ -141,9 +142,21 @@ class PitchCheck:
         self._dy.clear()
         self._du.clear()
 
-    def step(self, pitch_rad: float, rate_rad_s: float, command_m: float) -> Trip | None:
-        """One sample: its pitch and rate, and the last command sent before it (the
-        model's input). Returns the first check that failed, or None. Real-time path."""
+    def step(
+        self, pitch_rad: float, rate_rad_s: float, command_m: float, sample_ms: int | None = None
+    ) -> Trip | None:
+        """One sample: its pitch and rate, the last command sent before it (the model's
+        input) and, if known, the sample's time on the sensor's clock (ms, wrapping at
+        65536 as the frame's SampleTime does). Returns the first check that failed, or
+        None. Real-time path.
+
+        Two samples whose times are not one period apart (one lost between them, or one
+        repeated) are a gap: the pitch moved over another span than the rate's integral."""
+        if sample_ms is not None:
+            last, self._ms = self._ms, sample_ms
+            period_ms = 1000.0 * self.cfg.ts_s
+            if last is None or abs((sample_ms - last) % 65536 - period_ms) > 0.5 * period_ms:
+                self.restart()
         if not (
             math.isfinite(pitch_rad) and math.isfinite(rate_rad_s) and math.isfinite(command_m)
         ):

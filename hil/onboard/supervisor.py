@@ -92,7 +92,6 @@ class Supervisor:
     #: the silent-sensor-fault check (controller.sensorcheck): a trip is a failsafe
     sensor_check: PitchCheck | None = None
     sensor_trips: int = 0
-    _check_ms: int | None = None  # the last checked sample's board time (ms, wraps)
 
     def __post_init__(self) -> None:
         x0 = self.setup.x0()
@@ -451,18 +450,12 @@ class Supervisor:
         check = self.sensor_check
         if check is None:
             return
-        last_ms, self._check_ms = self._check_ms, None if sample is None else sample.sample_time_ms
         if sample is None:
             check.restart()
             return
-        # a sample lost or repeated between two that arrive (the board's clock, which
-        # the frame carries, did not move by one period) is a gap for the differences
-        period_ms = 1000.0 * check.cfg.ts_s
-        if last_ms is None or abs((sample.sample_time_ms - last_ms) % 65536 - period_ms) > (
-            0.5 * period_ms
-        ):
-            check.restart()
-        trip = check.step(sample.pitch_rad, sample.rate_rad_s, self.last_command_m)
+        trip = check.step(
+            sample.pitch_rad, sample.rate_rad_s, self.last_command_m, sample.sample_time_ms
+        )
         if trip is not None:
             self.sensor_trips += 1
             if self.mode != Mode.FAILSAFE:
