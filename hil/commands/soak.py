@@ -22,6 +22,7 @@ import random
 import socket
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -122,9 +123,10 @@ class Soak:
         #: (name, start s); and the judged ones' detection times and the late ones
         self._silent_open: list[tuple[str, float]] = []
         self.silent: dict[str, Any] = {"judged": 0, "detect_s": {}, "late": []}
-        #: the sensor check's trips with no fault on for FAULT_QUIET_S before: false trips
+        #: FAILSAFEs the sensor check entered from a controller mode with no fault on, nor
+        #: for FAULT_QUIET_S before: false trips (its re-trips in FAILSAFE change nothing)
         self.sensor_false_trips = 0
-        self._trips_seen = 0
+        self._trip_seen_s = -math.inf  # the time of the last sensor FAILSAFE event counted
         self._fault_last_s = -math.inf
 
     def run(self, progress: Any = None) -> dict[str, Any]:
@@ -277,10 +279,13 @@ class Soak:
         return self._report(loop, rss0, half, time.perf_counter() - t_wall)
 
     def _count_false_trips(self, loop: Any, chunk_start_s: float, faulty: bool) -> None:
-        """Trips of the sensor check in a stretch with no fault on, nor for
-        FAULT_QUIET_S before it, are false trips (the soak shows 0)."""
-        new = loop.sup.sensor_trips - self._trips_seen
-        self._trips_seen = loop.sup.sensor_trips
+        """FAILSAFEs entered by the sensor check in a stretch with no fault on, nor for
+        FAULT_QUIET_S before it, are false trips (the soak shows 0). A re-trip while the
+        vehicle is already in FAILSAFE is not one: it sends nothing and moves nothing (the
+        check re-arms so that a fault that persists trips again once a mode is resumed)."""
+        times = sensor_failsafes(loop.sup.events, self._trip_seen_s)
+        new = len(times)
+        self._trip_seen_s = max(times, default=self._trip_seen_s)
         if faulty:
             self._fault_last_s = loop.t_s
         elif new and chunk_start_s > self._fault_last_s + FAULT_QUIET_S:
@@ -459,6 +464,12 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, doc)
     return verdict_code(doc)
+
+
+def sensor_failsafes(events: Iterable[Any], after_s: float) -> list[float]:
+    """The times of the FAILSAFEs the sensor check entered after ``after_s`` (one event
+    each: a re-trip in FAILSAFE emits none)."""
+    return [e.t_s for e in events if e.t_s > after_s and e.text.startswith("FAILSAFE: sensor:")]
 
 
 def verdict_code(doc: dict[str, Any]) -> int:

@@ -59,3 +59,20 @@ def test_a_destabilised_pid_stretch_fails_the_soak() -> None:
     assert doc["es_deg_by_mode"]["PID"]["max"] > doc["es_bound_deg"] == 3.0
     assert doc["es_over_bound"] == ["PID"]
     assert verdict_code(doc) == 1
+
+
+def test_only_a_failsafe_the_sensor_check_entered_counts_as_its_trip() -> None:
+    # the check re-arms after a trip and trips again while the vehicle is in FAILSAFE:
+    # those re-trips emit nothing, so only the FAILSAFE itself is a (false) trip
+    from hil.commands.soak import sensor_failsafes
+    from hil.onboard.supervisor import Event
+
+    events = [
+        Event(10.0, "critical", "FAILSAFE: sensor: pitch vs rate 1.99 deg"),
+        Event(12.0, "info", "mode FAILSAFE -> PID"),
+        Event(15.0, "critical", "FAILSAFE: pitch sensor stale"),
+        Event(20.0, "critical", "FAILSAFE: sensor: pitch frozen vs rate 0.32 deg"),
+    ]
+    assert sensor_failsafes(events, -1.0) == [10.0, 20.0]
+    assert sensor_failsafes(events, 10.0) == [20.0]
+    assert sensor_failsafes(events, 20.0) == []
