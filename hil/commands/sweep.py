@@ -96,6 +96,9 @@ def print_table(doc: dict[str, Any]) -> None:
         f" {summary['failed_runs']} failed; {fmt(summary['runs_per_s'], 1)} runs/s"
         f" with {where}; wall {summary['wall_s']:.1f} s"
     )
+    for t in summary.get("sensor_tripped", [])[:MAX_MARKED_ROWS]:
+        console.print(f"sensor check tripped on a healthy sensor: {t['name']} ({t['controller']})")
+    console.print(f"sensor check: {summary.get('sensor_trips', 0)} runs tripped (must be 0)")
 
 
 def print_targets(summary: dict[str, Any]) -> None:
@@ -168,7 +171,8 @@ def _specs(args: argparse.Namespace) -> list[sweep.ScenarioSpec]:
 
 def main(args: argparse.Namespace) -> int:
     """0 when every run completed (target misses included: CI does not fail on them yet),
-    1 when a run failed, or with ``--strict`` when a scenario misses a target."""
+    1 when a run failed, the silent-fault check tripped on a healthy sensor, or with
+    ``--strict`` when a scenario misses a target."""
     check_output_file(args.json, "--json")
     check_output_dir(args.report, "--report")
     specs = select_groups(
@@ -194,6 +198,8 @@ def main(args: argparse.Namespace) -> int:
     summary = doc["summary"]
     if summary["failed_runs"]:
         console.print(f"{summary['failed_runs']} run(s) failed (their messages are in the JSON)")
+        return 1
+    if summary.get("sensor_trips"):  # a silent-fault check that trips on a healthy sensor
         return 1
     if getattr(args, "strict", False) and summary["targets"]["missed"]:
         console.print(f"--strict: {summary['targets']['missed']} scenario(s) miss a target")

@@ -33,6 +33,7 @@ from hil.config import ConfigError
 from hil.controllers import Controller, LoopSetup, ScheduledRS, make_impid, make_pid, make_rs
 from hil.study import metrics, targets
 from hil.study.scenarios import REF_DEG, Disturbance, Tone, Wander, WaveSpectrum
+from hil.study.sensor import sensor_trips
 from hil.study.sim import SimResult, simulate
 from hil.study.targets import ES_EQUAL_DEG
 from plant_sim.glider import GliderParams, ModelError, trim
@@ -715,6 +716,7 @@ def run_one(spec: ScenarioSpec, kind: str) -> dict[str, Any]:
         "rate_limited_frac": float(
             np.mean(np.abs(np.diff(res.u)) >= 0.999 * lim.speed_max_m_s * spec.ts_s)
         ),
+        **sensor_trips(res, setup),  # the silent-fault check on a healthy sensor: 0 trips
     }
     if isinstance(ctrl, IMPID):
         tuning = make_impid(setup, tuple(sorted({t.freq_hz for t in spec.tones})))[1]
@@ -817,10 +819,14 @@ def summarise(scenarios: list[dict[str, Any]]) -> dict[str, Any]:
     """Counts per controller, and where the adaptive controller is worse than PID."""
     per: dict[str, dict[str, Any]] = {}
     marked: list[dict[str, Any]] = []
+    tripped: list[dict[str, Any]] = []
     failed = 0
     for sc in scenarios:
         res = sc["results"]
         for kind, r in res.items():
+            if r.get("sensor_trips"):  # a healthy sensor taken for a faulty one
+                first = r.get("sensor_first_trip") or {}
+                tripped.append({"name": sc["name"], "controller": kind, **first})
             row = per.setdefault(kind, {"runs": 0, "stable": 0, "failed": 0, "es_deg": []})
             row["runs"] += 1
             if "failed" in r:
@@ -840,6 +846,8 @@ def summarise(scenarios: list[dict[str, Any]]) -> dict[str, Any]:
         out[kind] = row
     out["adaptive_worse_or_unstable"] = marked
     out["targets"], out["target_misses"] = targets.summarise(scenarios)
+    out["sensor_trips"] = len(tripped)  # runs where the silent-fault check tripped: 0
+    out["sensor_tripped"] = tripped
     return out
 
 
