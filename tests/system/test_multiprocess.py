@@ -127,8 +127,14 @@ def test_board_run_gcs_and_mavproxy_then_sigkill_puts_the_board_safe(tmp_path: P
         try:
             # our own ground station: status, mode, parameter
             gcs = [*HIL, "gcs", "--url", "udpin:127.0.0.1:14550", "--timeout-s", "10"]
+            # the first answer waits for the vehicle's start-up (imports, the design worker):
+            # 10 s was too short on a loaded machine; the vehicle's timing is not asserted here
+            first = [*HIL, "gcs", "--url", "udpin:127.0.0.1:14550", "--timeout-s", "60"]
             st = subprocess.run(
-                netns.in_namespace(ns, [*gcs, "status"]), capture_output=True, text=True, timeout=60
+                netns.in_namespace(ns, [*first, "status"]),
+                capture_output=True,
+                text=True,
+                timeout=90,
             )
             assert st.returncode == 0, st.stdout + st.stderr
             assert json.loads(st.stdout)["mode"] == "FAILSAFE"
