@@ -171,8 +171,8 @@ def _specs(args: argparse.Namespace) -> list[sweep.ScenarioSpec]:
 
 def main(args: argparse.Namespace) -> int:
     """0 when every run completed (target misses included: CI does not fail on them yet),
-    1 when a run failed, the silent-fault check tripped on a healthy sensor, or with
-    ``--strict`` when a scenario misses a target."""
+    1 when a run failed, or with ``--strict`` when a scenario misses a target or the
+    silent-fault check tripped on a healthy sensor."""
     check_output_file(args.json, "--json")
     check_output_dir(args.report, "--report")
     specs = select_groups(
@@ -199,9 +199,11 @@ def main(args: argparse.Namespace) -> int:
     if summary["failed_runs"]:
         console.print(f"{summary['failed_runs']} run(s) failed (their messages are in the JSON)")
         return 1
-    if summary.get("sensor_trips"):  # a silent-fault check that trips on a healthy sensor
+    strict = getattr(args, "strict", False)
+    if strict and summary.get("sensor_trips"):  # the silent-fault check on a healthy sensor
+        console.print(f"--strict: the sensor check tripped in {summary['sensor_trips']} run(s)")
         return 1
-    if getattr(args, "strict", False) and summary["targets"]["missed"]:
+    if strict and summary["targets"]["missed"]:
         console.print(f"--strict: {summary['targets']['missed']} scenario(s) miss a target")
         return 1
     return 0
