@@ -12,7 +12,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from pymavlink.dialects.v20 import all as mavlink
 
@@ -28,13 +28,19 @@ class GcsError(RuntimeError):
 class GroundStation:
     """The client side: one MavLink plus what it has heard."""
 
+    TEXTS_MAX: ClassVar[int] = 256
+    #: distinct NAMED_VALUE_FLOAT names kept (the vehicle sends about ten; a stranger on the
+    #: link cannot grow the table past this: a new name beyond it is not kept)
+    NAMES_MAX: ClassVar[int] = 256
+
     link: MavLink
     target_system: int = 0
     target_component: int = 0
     heartbeat: Any = None
     named: dict[str, float] = field(default_factory=dict)
     attitude: Any = None
-    texts: list[str] = field(default_factory=list)
+    #: the STATUSTEXTs heard, the newest TEXTS_MAX (a long watch keeps a bounded history)
+    texts: deque[str] = field(default_factory=lambda: deque(maxlen=GroundStation.TEXTS_MAX))
     backlog: deque[Any] = field(default_factory=deque)  # received, not yet looked at
     #: the chunked STATUSTEXT being put together: (its id, the last chunk_seq taken)
     chunk: tuple[int, int] = (0, -1)
@@ -53,7 +59,9 @@ class GroundStation:
             self.target_system, self.target_component = msg.get_srcSystem(), msg.get_srcComponent()
         elif kind == "NAMED_VALUE_FLOAT":
             name = msg.name if isinstance(msg.name, str) else msg.name.decode()
-            self.named[name.rstrip("\x00")] = float(msg.value)
+            name = name.rstrip("\x00")
+            if name in self.named or len(self.named) < self.NAMES_MAX:
+                self.named[name] = float(msg.value)
         elif kind == "ATTITUDE":
             self.attitude = msg
         elif kind == "STATUSTEXT":

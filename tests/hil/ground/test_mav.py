@@ -415,3 +415,24 @@ def test_a_full_disk_under_the_tlog_is_counted_and_the_log_resumes_in_a_new_file
     finally:
         link.close()
         sink.close()
+
+
+def test_what_a_ground_station_keeps_of_what_it_hears_is_bounded() -> None:
+    """A long watch, or a stranger sending texts and named values with ever new names,
+    grows the ground station by a bounded amount: the newest texts, and the names first
+    heard up to the limit (a known name keeps updating)."""
+    from pymavlink.dialects.v20 import all as mavlink
+
+    from hil.ground.gcs import GroundStation
+
+    station = GroundStation(link=None)  # type: ignore[arg-type]  # absorb needs no link
+    for i in range(3 * GroundStation.TEXTS_MAX):
+        station.absorb(mavlink.MAVLink_statustext_message(6, f"text {i}".encode()))
+    assert len(station.texts) == GroundStation.TEXTS_MAX
+    assert station.texts[-1] == f"text {3 * GroundStation.TEXTS_MAX - 1}"
+    for i in range(3 * GroundStation.NAMES_MAX):
+        station.absorb(mavlink.MAVLink_named_value_float_message(0, f"N{i}".encode(), float(i)))
+    assert len(station.named) == GroundStation.NAMES_MAX
+    station.absorb(mavlink.MAVLink_named_value_float_message(0, b"N0", 42.0))
+    assert station.named["N0"] == 42.0
+    assert f"N{GroundStation.NAMES_MAX}" not in station.named

@@ -345,7 +345,7 @@ def test_a_long_statustext_goes_in_chunks_that_the_ground_station_puts_together(
         station = GroundStation(gcs)
         for m in chunks:
             station.absorb(m)
-        assert station.texts == [text[: 50 * GroundLink.TEXT_CHUNKS_MAX - 1]]
+        assert list(station.texts) == [text[: 50 * GroundLink.TEXT_CHUNKS_MAX - 1]]
     finally:
         veh.link.close()
         gcs.close()
