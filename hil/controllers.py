@@ -5,7 +5,7 @@ glider's parameters, the period, the trim, the central poles); :func:`make_rs`
 and :func:`make_pid` build the RS (fixed, adaptive or central) and PID
 controllers from it; :func:`make_impid` the internal-model PID for known tones (the
 fair baseline of the sweep). :class:`ScheduledRS` re-linearises the adaptive RS when
-the reference moves (gain scheduling).
+the reference moves (gain scheduling; after a restart, once the pitch has reached it).
 """
 
 from __future__ import annotations
@@ -181,13 +181,19 @@ class LoopSetup:
         return trim(self.params, self.theta0_rad)
 
 
+#: the trim held after a restart is the pitch's, within the operator's reference range
+HOLD_LIMIT_RAD = math.radians(45.0)
+
+
 class ScheduledRS:
     """An :class:`AdaptiveRS` whose model is re-linearised when the reference moves.
 
     The glider's linearisation depends on the trim (the slider position that
     holds a pitch), so when the pitch reference changes by more than
     ``schedule_tol_rad`` the model, the central controller and the installed
-    internal model are redesigned at the new trim (gain scheduling).
+    internal model are redesigned at the new trim (gain scheduling). After a restart
+    (:meth:`reset`) the trim of the pitch there is held until the pitch has come within
+    ``schedule_tol_rad`` of the reference.
 
     With a background executor (the vehicle) the new trim's central loop is designed
     off the loop (a second or more of CPU) and installed at a tick boundary, the tick
@@ -209,6 +215,9 @@ class ScheduledRS:
         self.schedule_failures = 0  #: new trims whose design could not be started
         self.schedule_error = ""  #: why the last one could not
         self._job: Job | None = None  # a trim's central loop under way
+        #: the trim held since a restart until the pitch reaches the reference (None:
+        #: the schedule follows the reference)
+        self.hold_rad: float | None = None
 
     @property
     def theta_rad(self) -> float:
@@ -227,12 +236,22 @@ class ScheduledRS:
         self._acts += 1
         if self._job is not None:
             self._land()
-        if abs(r - self._theta) > self.schedule_tol_rad and self._job is None:
+        at = self._operating_point(r, y)
+        if abs(at - self._theta) > self.schedule_tol_rad and self._job is None:
             if self.scheduler.inline:
-                self.schedule(r)
+                self.schedule(at)
             else:
-                self._start(r)
+                self._start(at)
         return self.ctrl.act(r, y)
+
+    def _operating_point(self, r: float, y: float) -> float:
+        """The trim the model should be linearised at: the reference's, except after a
+        restart (:meth:`reset`), when the trim of the pitch at the restart is held until
+        the pitch has come within ``schedule_tol_rad`` of the reference, and the schedule
+        hands over to the reference's once (see :meth:`reset` for why)."""
+        if self.hold_rad is not None and abs(y - r) <= self.schedule_tol_rad:
+            self.hold_rad = None  # arrived: the reference's trim is the plant's
+        return r if self.hold_rad is None else self.hold_rad
 
     def _start(self, r: float) -> None:
         """Start the design at the trim of ``r``; a worker that cannot take it (a broken
@@ -279,8 +298,28 @@ class ScheduledRS:
         self.ctrl.learn()
 
     def reset(self, *, y0: float, u0: float) -> None:
-        """A bumpless restart from the steady state (y0, u0)."""
+        """A bumpless restart from the steady state (y0, u0), on the model at the trim of
+        the pitch ``y0`` (held within +-45 deg) until the pitch reaches the reference.
+
+        A mode entered far from its reference (from FAILSAFE, the pitch still swinging
+        from the release; from PID) used to swap in at its first act the model and
+        central design of the reference's trim. At Ts = 0.1 s the designs at +-30..45 deg
+        have up to 30 times the feedback of those at -17..17 deg (sum |R0| 0.057 at -45,
+        0.041 at 45, 0.002-0.005 at -17..17); the restart's histories say the plant is
+        at rest where it is moving, and with that gain the first commands run into the
+        slider's rate limit, where the loop locks into a cycle (-0.010, -0.008, -0.006,
+        -0.008 m) and the pitch stays 30-60 deg off. Linearly that loop is stable
+        (modulus margin 0.41-0.63, 17-19 samples of delay margin on the models at the
+        pitch), and entered from rest at the same pitch it settles: the restart's
+        transient through the rate limit finds the cycle. The design at the pitch is the
+        plant's own and cool: it carries the transient, and the hand-over is made at a
+        small error, where the reference's design runs in its linear range. On the
+        vehicle's real-time path (a few assignments): the held trim's design is started
+        at the next act, off the loop."""
         self.ctrl.reset(y0=y0, u0=u0)
+        if math.isfinite(y0):
+            lim = HOLD_LIMIT_RAD
+            self.hold_rad = min(max(y0, -lim), lim)
 
     @property
     def fault(self) -> str:
