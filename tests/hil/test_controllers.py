@@ -104,6 +104,45 @@ def test_an_rs_mode_entered_far_from_its_reference_settles_on_it(ts_s: float, mo
             assert abs(rig.error_deg()) < 1.0, (*where, rig.error_deg())
 
 
+_LIMIT_CYCLE = pytest.mark.xfail(
+    strict=True,
+    reason="a running step into -45 deg at Ts 0.1 s: the reference's design takes the whole "
+    "transient and the slider ends in a small cycle at its rate limit about the reference "
+    "(the health monitor hands RS to PID, 'at rate limit 50%'); not fixed on this branch",
+)
+
+
+@pytest.mark.parametrize(
+    ("ts_s", "step_deg"),
+    [
+        (0.1, (-45.0, 45.0)),
+        pytest.param(0.1, (45.0, -45.0), marks=_LIMIT_CYCLE),
+        (0.1, (-17.0, 45.0)),
+        pytest.param(0.1, (0.0, -45.0), marks=_LIMIT_CYCLE),
+        (1.0, (-45.0, 45.0)),
+        (1.0, (45.0, -45.0)),
+        (1.0, (-17.0, 45.0)),
+        (1.0, (0.0, -45.0)),
+    ],
+)
+def test_a_reference_step_in_rs_settles_across_the_range(
+    ts_s: float, step_deg: tuple[float, float]
+) -> None:
+    """RS entered at the first reference, settled, then the reference stepped across the
+    operator's range: the mode kept and the pitch within 1 deg 200 s after the step (on
+    main the steps from +-45 deg at Ts 0.1 s start from an entry that never settled)."""
+    rig = copy.deepcopy(_fresh(ts_s))
+    rig.run(0.5)
+    rig.sup.set_reference(math.radians(step_deg[0]))
+    rig.enter("RS")
+    rig.run(150.0)
+    assert abs(rig.error_deg()) < 1.0, ("before the step", rig.error_deg())
+    rig.sup.set_reference(math.radians(step_deg[1]))
+    rig.run(200.0)
+    assert rig.mode == "RS", (rig.mode, list(rig.sup.events)[-2:])
+    assert abs(rig.error_deg()) < 1.0, rig.error_deg()
+
+
 def test_the_schedule_holds_the_restart_trim_until_the_pitch_arrives() -> None:
     """After a restart the model stays at the trim of the pitch there until the pitch is
     within the schedule's tolerance of the reference, then follows the reference; without
