@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.design import Plant, loop_delay_margin
+from controller.memo import memoised
 from controller.pid import PID, PIDGains, pid_as_rst, tune_pid
 from controller.poly import FloatArray, delay, evaluate, mul, roots
 from controller.poly import add as padd
@@ -282,6 +283,7 @@ def _slowest(plant: Plant, gains: PIDGains, terms: tuple[Resonance, ...]) -> flo
     return float(np.max(np.abs(roots(padd(mul(plant.a, s), mul(delay(plant.d), plant.b, r))))))
 
 
+@memoised(32)
 def design_impid(
     plant: Plant,
     ws: tuple[float, ...],
@@ -291,7 +293,8 @@ def design_impid(
 ) -> tuple[PIDGains, IMPIDTuning]:
     """The internal-model PID for the tones ``ws``: over the PID parts tuned for each
     modulus margin of :data:`PID_MARGINS`, the one whose loop with its resonant terms
-    (:func:`tune_impid`) has the fastest slowest pole, every tone placed first."""
+    (:func:`tune_impid`) has the fastest slowest pole, every tone placed first. Kept per
+    process by its arguments (:mod:`controller.memo`; the caller gets a copy)."""
     best: tuple[int, float, PIDGains, IMPIDTuning] | None = None
     for m in PID_MARGINS:
         gains = tune_pid(plant, min_modulus_margin=m)

@@ -24,6 +24,7 @@ import scipy.optimize
 import scipy.signal
 
 from controller.design import Plant, delay_margin_s, output_sensitivity
+from controller.memo import memoised
 from controller.poly import FloatArray, delay, integrator, mul, roots
 from controller.poly import add as padd
 
@@ -181,6 +182,7 @@ def _closed_loop(plant: Plant, r: FloatArray, s: FloatArray) -> FloatArray:
     return padd(mul(plant.a, s), mul(delay(plant.d), plant.b, r))
 
 
+@memoised(64)
 def tune_pid(
     plant: Plant, *, min_modulus_margin: float = 0.5, horizon_s: float = 300.0
 ) -> PIDGains:
@@ -188,7 +190,8 @@ def tune_pid(
     modulus margin of at least ``min_modulus_margin`` (|Syp| <= 1/margin).
 
     A deterministic Nelder-Mead search from a pendulum-based starting point; the
-    same robustness demand as the RS design, so the comparison is fair.
+    same robustness demand as the RS design, so the comparison is fair. A pure function
+    of its arguments: kept per process (:mod:`controller.memo`), computed once per input.
     """
     ts = plant.ts_s
     n = int(horizon_s / ts)

@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from controller.memo import memoised
 from controller.poly import FloatArray, delay, evaluate, mul
 
 
@@ -189,6 +190,7 @@ def violations(syp: np.ndarray, w: FloatArray, *, ms: float, tau_samples: float)
     return w[over[np.argsort(-excess[over])][:40]]
 
 
+@memoised(64)
 def shape(
     a: ArrayLike,
     b: ArrayLike,
@@ -202,7 +204,8 @@ def shape(
     spec: ShapingSpec | None = None,
 ) -> Shaped:
     """The shaping Q0 for the central design ``(S0, P0)``; no shaping (with the reason)
-    when the problem has no solution or the solver fails. Never raises."""
+    when the problem has no solution or the solver fails. Never raises. Kept per process
+    by its arguments (:mod:`controller.memo`): the same central design is shaped once."""
     sp = spec or ShapingSpec()
     fixed = tuple(float(v) for v in mul((1.0, -1.0), hr))
     pole = math.exp(-sp.laguerre_rate_rad_s * ts_s)

@@ -537,6 +537,19 @@ def _add_sweep(sub: Any) -> None:
         help="instead of a file, draw N held-out scenarios of the wrong-model class from SEED"
         " (group 'held out'; run once, at the end: docs/robustness.md)",
     )
+    w.add_argument(
+        "--tune-cache",
+        metavar="DIR",
+        default="runs/tune-cache",
+        help="the folder the workers share the PID and IMPID tunings in, each tuned once"
+        " ('off': none, each process tunes for itself)",
+    )
+    w.add_argument(
+        "--no-design-cache",
+        action="store_true",
+        help="compute every design afresh, in memory and on disk (as HIL_DESIGN_CACHE=off):"
+        " the oracle the cached results are checked against",
+    )
     w.set_defaults(command_module="sweep")
 
 

@@ -28,10 +28,11 @@ from controller.adaptive import (
 from controller.adaptive.base import CentralDesigner
 from controller.adaptive.jobs import Job
 from controller.design import Plant, PoleSpec, central_poles, tone_w
-from controller.impid import IMPID, IMPIDTuning, design_impid
+from controller.impid import IMPID, IMPIDTuning
 from controller.intersample import Intersample
-from controller.pid import PID, PIDGains, tune_pid
+from controller.pid import PID, PIDGains
 from controller.tones import TrackerConfig
+from hil.tunecache import designed_impid, tuned_pid
 from plant_sim.glider import GliderParams, State, trim
 from plant_sim.linear import discrete_model, linearise
 
@@ -360,31 +361,22 @@ def make_rs(
 
 
 def make_pid(setup: LoopSetup, gains: PIDGains | None = None) -> PID:
-    """The PID baseline: ``gains`` as given, or tuned on the linear model."""
+    """The PID baseline: ``gains`` as given, or tuned on the linear model (kept in memory
+    and, with ``HIL_TUNE_CACHE``, on disk: :mod:`hil.tunecache`)."""
     plant = setup.plant()
     x0 = setup.x0()
     lim = setup.params.slider
-    g = gains or tune_pid(plant)
+    g = gains or tuned_pid(plant)
     return PID(g, setup.ts_s, u_min=lim.travel_min_m, u_max=lim.travel_max_m, u0=x0[2], y0=x0[0])
-
-
-_IMPID: dict[tuple[bytes, ...], tuple[PIDGains, IMPIDTuning]] = {}
 
 
 def make_impid(setup: LoopSetup, freqs_hz: tuple[float, ...]) -> tuple[IMPID, IMPIDTuning]:
     """The internal-model PID told the true tones (Hz): a resonant term at each, tuned
     with its PID part to 6 dB and one sample (:func:`controller.impid.design_impid`;
-    designs cached, a bounded few per process)."""
+    designs kept in memory and, with ``HIL_TUNE_CACHE``, on disk: :mod:`hil.tunecache`)."""
     plant = setup.plant()
     ws = tuple(sorted(tone_w(f, setup.ts_s) for f in freqs_hz))
-    key = (plant.a.tobytes(), plant.b.tobytes(), bytes([plant.d % 256]), np.asarray(ws).tobytes())
-    got = _IMPID.get(key)
-    if got is None:
-        got = design_impid(plant, ws)
-        if len(_IMPID) >= 32:
-            _IMPID.pop(next(iter(_IMPID)))
-        _IMPID[key] = got
-    gains, tuning = got
+    gains, tuning = designed_impid(plant, ws)
     x0 = setup.x0()
     lim = setup.params.slider
     ctrl = IMPID(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import gc
 import json
 import math
@@ -125,7 +126,10 @@ def bench_controller(
     baseline = run(False, "robust")
     phase(f"paper's adaptive step (redesign every sample), {samples} samples")
     paper = run(True, "paper")
+    phase("one redesign: the central shaping's convex solve, afresh and from the cache")
+    redesign = bench_redesign(ts_s=ts_s)
     return {
+        **redesign,
         **adaptive,
         "worst_median_us": worst["median_us"],
         "worst_p99_us": worst["p99_us"],
@@ -146,6 +150,44 @@ def bench_controller(
         "paper_redesigns": paper["redesigns"],
         "target_p99_us": 100.0,
         "ts_s": ts_s,
+    }
+
+
+def bench_redesign(*, ts_s: float = 1.0, repeats: int = 3) -> dict[str, Any]:
+    """One redesign's convex solve: the central design's sensitivity shaping at ``ts_s``
+    (:func:`controller.shaping.shape`, the SOCP with its finer-grid checks), computed
+    afresh ``repeats`` times (``redesign_solve_ms``, median and max), then as the design
+    cache answers it (``redesign_cached_us``: the same inputs again)."""
+    from controller.design import central_design
+    from controller.memo import uncached
+    from controller.pid import pid_noise_gain
+    from controller.shaping import ShapingSpec, shape
+
+    setup = LoopSetup(GliderParams(), ts_s, math.radians(-17.0))
+    plant = setup.plant()
+    p0 = setup.p0(plant)
+    s0, r0, _ = central_design(plant, p0, hr=setup.hr)
+    base = ShapingSpec()
+    gain = pid_noise_gain(plant)
+    spec = dataclasses.replace(base, noise_max=(base.noise_vs_pid or 1.0) * gain)
+    args = (plant.a, plant.b, plant.d, plant.ts_s, r0, s0, p0)
+    fresh_ms = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        got = uncached(shape)(*args, hr=setup.hr, spec=spec)  # the design, never the cache
+        fresh_ms.append((time.perf_counter_ns() - t0) / 1e6)
+    shape(*args, hr=setup.hr, spec=spec)  # into the cache
+    hit_ns = []
+    for _ in range(20):
+        t0 = time.perf_counter_ns()
+        again = shape(*args, hr=setup.hr, spec=spec)
+        hit_ns.append(time.perf_counter_ns() - t0)
+    return {
+        "redesign_solve_ms": float(np.median(fresh_ms)),
+        "redesign_solve_max_ms": float(np.max(fresh_ms)),
+        "redesign_cached_us": float(np.median(hit_ns)) / 1e3,
+        "redesign_status": got.status,
+        "redesign_cache_identical": again == got,
     }
 
 
@@ -525,6 +567,16 @@ def main(args: argparse.Namespace) -> int:
             str(redesigns),
         )
     console.print(tab)
+    one = Table(title="one redesign: the central shaping's convex solve (Ts 1 s)")
+    for col in ("", "afresh median (ms)", "afresh max (ms)", "from the cache (us)"):
+        one.add_column(col, justify="right")
+    one.add_row(
+        "central shaping",
+        f"{res['redesign_solve_ms']:.1f}",
+        f"{res['redesign_solve_max_ms']:.1f}",
+        f"{res['redesign_cached_us']:.1f}",
+    )
+    console.print(one)
     verdict = "meets" if res["p99_us"] < res["target_p99_us"] else "MISSES"
     console.print(
         f"max {res['max_us']:.1f} us; ratio {res['ratio_median']:.2f};"

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -169,6 +171,36 @@ def _specs(args: argparse.Namespace) -> list[sweep.ScenarioSpec]:
     return sweep.load(args.scenarios)
 
 
+@contextlib.contextmanager
+def design_caches(tune_cache: str | None, *, off: bool) -> Iterator[None]:
+    """The design caches for this sweep and its worker processes (which inherit the
+    environment): the tunings' folder (``HIL_TUNE_CACHE``; None or "off": none), or every
+    cache off (``HIL_DESIGN_CACHE=off``; an ``off`` already in the environment stands);
+    the environment as it was afterwards."""
+    from controller.memo import SWITCH
+    from hil.tunecache import FOLDER_ENV
+
+    want: dict[str, str | None] = {
+        FOLDER_ENV: None if tune_cache in (None, "off") or off else str(tune_cache)
+    }
+    if off:  # otherwise the environment's own switch stands
+        want[SWITCH] = "off"
+    before = {k: os.environ.get(k) for k in want}
+    try:
+        for k, v in want.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def main(args: argparse.Namespace) -> int:
     """0 when every run completed (target misses included: CI does not fail on them yet),
     1 when a run failed, or with ``--strict`` when a scenario misses a target or the
@@ -185,7 +217,10 @@ def main(args: argparse.Namespace) -> int:
 
         specs = [dataclasses.replace(s, method=args.method) for s in specs]
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
-    doc = run(specs, jobs=jobs, scheduler=args.scheduler)
+    with design_caches(
+        getattr(args, "tune_cache", None), off=getattr(args, "no_design_cache", False)
+    ):
+        doc = run(specs, jobs=jobs, scheduler=args.scheduler)
     print_table(doc)
     if args.json:
         _write_json(args.json, doc)

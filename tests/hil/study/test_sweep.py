@@ -3,6 +3,7 @@ the executors (joblib, Dask), the verdict, the shipped scenario files."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -403,3 +404,43 @@ def test_the_counts_the_docs_give_are_the_parsers() -> None:
 
     assert f"({len(specs)} scenarios, {runs} scenario-runs)" in text("docs/robustness.md")
     assert f'"monte carlo"`: {len(ci)} of {len(specs)} scenarios' in text("README.md")
+
+
+# --- the design caches ------------------------------------------------------------------------
+
+
+def test_the_design_caches_leave_every_row_of_a_sample_of_the_sweep_unchanged(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A sample of the robustness file (every controller, three rates, a delay; shortened
+    to 400 s) run with every design cache off (the oracle), then on twice
+    (filling, then answering from memory and from the shared folder): the same rows, to
+    the bit, and the caches were used."""
+    from controller import memo
+    from hil import tunecache
+
+    specs = sweep.load(ROOT / "configs/sweeps/robustness.toml")
+    by_name = {s.name: s for s in specs}
+    names = [
+        "rate x tone: ts_s=1.0 tones=0.05Hz/1.0deg",
+        "rate x tone: ts_s=0.5 tones=0.3Hz/1.0deg",
+        "delay: ts_s=0.2 delay_s=0.2 tones=0.05Hz/1.0deg",
+    ]
+    assert all(n in by_name for n in names), sorted(by_name)[:20]
+    sample = [dataclasses.replace(by_name[n], duration_s=400.0) for n in names]
+
+    def rows() -> str:
+        return json.dumps([sweep.run_scenario(s) for s in sample], sort_keys=True)
+
+    monkeypatch.setenv(tunecache.FOLDER_ENV, str(tmp_path / "tunings"))
+    memo.clear_all()
+    tunecache.forget()
+    monkeypatch.setenv(memo.SWITCH, "off")
+    oracle = rows()
+    assert not (tmp_path / "tunings").exists()
+    monkeypatch.delenv(memo.SWITCH)
+    assert rows() == oracle
+    hits = memo.MEMOS["controller.pid.tune_pid"].hits
+    assert hits > 0 and len(list((tmp_path / "tunings").iterdir())) >= 5
+    tunecache.forget()  # as a new worker: the tunings from the folder
+    assert rows() == oracle
