@@ -51,16 +51,18 @@ def enabled() -> bool:
 
 def _encode(v: Any, out: list[bytes]) -> None:
     # each value is tagged with its type, so 1, 1.0, True and "1" give different keys
+    if isinstance(v, np.generic) and not isinstance(v, np.bool_ | np.float64):
+        v = np.asarray(v)  # a numpy scalar keeps its dtype (float32 is not float64)
     if v is None:
         out.append(b"N")
     elif isinstance(v, bool | np.bool_):
         out.append(b"B1" if v else b"B0")
-    elif isinstance(v, int | np.integer):
+    elif isinstance(v, int):
         s = str(int(v)).encode()
         out.append(b"I%d:" % len(s) + s)
-    elif isinstance(v, float | np.floating):
+    elif isinstance(v, float):  # np.float64 too: the same bits
         out.append(b"F" + struct.pack("<d", float(v)))
-    elif isinstance(v, complex | np.complexfloating):
+    elif isinstance(v, complex):
         out.append(b"C" + struct.pack("<dd", v.real, v.imag))
     elif isinstance(v, str):
         s = v.encode()

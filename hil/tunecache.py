@@ -66,10 +66,13 @@ def folder() -> Path | None:
 @functools.cache
 def code_stamp() -> str:
     """What a tuning depends on besides its arguments: the design modules' source and the
-    numeric libraries' versions."""
+    numeric libraries' versions ("" when the source cannot be read: no disk cache then)."""
     h = hashlib.sha256()
-    for mod in (pid, impid, design, poly, memo):
-        h.update(inspect.getsource(mod).encode())
+    try:
+        for mod in (pid, impid, design, poly, memo):
+            h.update(inspect.getsource(mod).encode())
+    except (OSError, TypeError):
+        return ""
     h.update(f"{np.__version__} {scipy.__version__} {platform.python_version()}".encode())
     return h.hexdigest()
 
@@ -194,7 +197,7 @@ def _cached(kind: str, args: tuple[Any, ...], compute: Any) -> Any:
     found, value = _MEM.get(key)
     if found:
         return value
-    where = folder()
+    where = folder() if code_stamp() else None
     path = where / f"{kind}-{key}.json" if where is not None else None
     value = _read(path, key, kind) if path is not None else None
     if value is None:

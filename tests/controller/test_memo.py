@@ -35,6 +35,7 @@ def test_the_key_holds_every_bit_and_type_of_the_arguments() -> None:
     assert k("f", a) != k("f", a.reshape(2, 1))  # the shape
     assert len({k("f", 1), k("f", 1.0), k("f", True), k("f", "1")}) == 4
     assert k("f", 0.0) != k("f", -0.0)
+    assert k("f", np.float64(0.1)) == k("f", 0.1) != k("f", np.float32(0.1))
     assert k("f", (1, 2)) != k("f", [1, 2]) != k("f", (1, (2,)))
     assert k("f", 1) != k("g", 1)
     assert k("f", ShapingSpec()) == k("f", ShapingSpec())
