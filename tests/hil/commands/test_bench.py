@@ -24,6 +24,10 @@ def test_bench_controller_prints_the_json_keys(tmp_path: Path) -> None:
     assert b["worst_redesigns"] >= 9000  # every sample redesigned: the worst path measured
     assert b["tones_installed"] == 3 and b["redesigns"] < b["worst_redesigns"]
     assert b["paper_redesigns"] >= 9000 and b["paper_p99_us"] > 0
+    # one redesign's convex solve, afresh and from the design cache (the same design)
+    assert b["redesign_solve_ms"] > 0 and b["redesign_status"].startswith("optimal")
+    assert b["redesign_cache_identical"] is True
+    assert b["redesign_cached_us"] < 1e3 * b["redesign_solve_ms"]
 
 
 @pytest.mark.wallclock
