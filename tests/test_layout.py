@@ -91,11 +91,27 @@ def test_no_module_reaches_into_another_modules_private_names(path: Path) -> Non
 
 def test_no_scheme_flag_and_no_threads_in_the_controller() -> None:
     """One class per scheme (no ``if self.robust``), and the pure maths starts no
-    thread: background jobs run on an executor its owner injects."""
+    thread: background jobs run on an executor its owner injects. A lock is allowed (a
+    cache the owner's threads share, controller/memo.py) and so are the types of the
+    injected executor; nothing else of threading or concurrent.futures is."""
     for path in sorted((ROOT / "controller").rglob("*.py")):
         text = path.read_text()
         assert "self.robust" not in text, path
-        assert "ThreadPoolExecutor" not in text and "import threading" not in text, path
+        assert "ThreadPoolExecutor" not in text, path
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+                assert not any(n.split(".")[0] in ("threading", "_thread") for n in names), (
+                    path,
+                    names,
+                )
+                assert "concurrent.futures" not in names, path
+            elif isinstance(node, ast.ImportFrom) and node.module in ("threading", "_thread"):
+                got = {a.name for a in node.names}
+                assert got <= {"Lock", "RLock"}, (path, got)
+            elif isinstance(node, ast.ImportFrom) and node.module == "concurrent.futures":
+                got = {a.name for a in node.names}  # the injected executor's types only
+                assert got <= {"Executor", "Future"}, (path, got)
 
 
 #: Calls that start a long-lived process or a network namespace: a test that makes one
