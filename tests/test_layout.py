@@ -100,7 +100,7 @@ def test_no_scheme_flag_and_no_threads_in_the_controller() -> None:
 
 #: Calls that start a long-lived process or a network namespace: a test that makes one
 #: waits on wall time beside it, so it must be marked ``wallclock`` (tests/conftest.py).
-PROCESS_STARTERS = frozenset({"Popen", "private_namespace", "bench_can"})
+PROCESS_STARTERS = frozenset({"Popen", "private_namespace", "plant_and_vehicle", "bench_can"})
 
 
 def _is_wallclock_mark(node: ast.expr) -> bool:
