@@ -157,17 +157,21 @@ def plant_and_vehicle(
     prefix: str,
     plant: Sequence[str] = ("--clock", "realtime", "--period-s", "0.1"),
     vehicle: Sequence[str] | None = None,
+    board_priority: int | None = None,
 ) -> Iterator[Pair]:
     """A fresh private namespace with ``hil plant`` (udp_multicast, logging to
     ``tmp/board.log``, its summary in ``tmp/board.json``, with the arguments ``plant``)
     and then the vehicle (``hil`` with the arguments ``vehicle``; default ``hil run`` with
     :func:`vehicle_config`), both stopped (SIGTERM, then SIGKILL) and the namespace removed
     when the block ends, however it ends. The vehicle's output goes to ``tmp/vehicle.*``,
-    the board's to ``tmp/board.*``."""
+    the board's to ``tmp/board.*``. With ``board_priority`` the board runs under
+    SCHED_FIFO at that priority (``chrt``; a real board's clock does not wait for a loaded
+    machine, and several real-time pairs on two cores otherwise see stale samples)."""
     tmp.mkdir(parents=True, exist_ok=True)
     if vehicle is None:
         vehicle = ["run", "--config", str(vehicle_config(tmp))]
     board_argv = [
+        *([] if board_priority is None else ["chrt", "-f", str(board_priority)]),
         *HIL,
         "plant",
         "--interface",

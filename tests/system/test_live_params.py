@@ -13,8 +13,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +23,7 @@ import pytest
 
 from hil import netns
 from protocols.codec import Decoder, PitchState, SliderSetpoint, SliderStatus, frame_id
-from tests.helpers.procs import HIL
+from tests.helpers.procs import Pair, plant_and_vehicle, vehicle_config
 
 OK, WHY = netns.available()
 pytestmark = [
@@ -80,17 +78,6 @@ class Stretch:
     what: str
 
 
-def _config(tmp: Path, port: int) -> Path:
-    cfg = tmp / "run.toml"
-    cfg.write_text(
-        '[can]\ninterface = "udp_multicast"\nchannel = "239.74.163.2"\n'
-        f'[loop]\nperiod_s = {PERIOD_S}\nclock = "realtime"\nrealtime_priority = 10\n'
-        f'[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:{port}"\n'
-        f'tlog = "{tmp / "run.tlog"}"\n'
-    )
-    return cfg
-
-
 #: the operator, inside the namespace: hil gcs's own client (GroundStation), connected once,
 #: flies the plan and prints each step's wall-clock stretch as JSON
 DRIVER = """
@@ -99,7 +86,7 @@ from hil.ground.gcs import GroundStation
 from protocols.modes import MODE_BY_NAME
 plan, restored, tol, hold = json.loads(sys.argv[1])
 gs = GroundStation.open("udpin:127.0.0.1:14550")
-gs.connect(30)
+gs.connect(120)  # the vehicle's start-up on a loaded machine
 ref = gs.param_get("PITCH_REF_DEG", 10)
 
 
@@ -118,7 +105,10 @@ def settle(target, within, limit_s, steady_s=3.0):
 
 
 # the plan starts from PID holding the reference (FAILSAFE parked the slider meanwhile)
-assert gs.set_mode(int(MODE_BY_NAME["PID"]), 10)[0]
+end = time.monotonic() + 60  # refused while the board's samples are not yet arriving
+while not (ok := gs.set_mode(int(MODE_BY_NAME["PID"]), 10))[0] and time.monotonic() < end:
+    gs.pump(0.5)
+assert ok[0], ok
 assert settle(ref, 2.0, 90), "PID never reached the reference"
 mode, out = "PID", []
 for want, name, value in plan:
@@ -126,7 +116,7 @@ for want, name, value in plan:
         ok, why = gs.set_mode(int(MODE_BY_NAME[want]), 10)
         assert ok, why
         mode = want
-    before = gs.param_get(name, 10)
+    before = gs.param_get(name, 10) if name in restored else None
     t0 = time.time()
     ok, got, why = gs.param_set(name, value, 10)
     step = dict(t0=t0, mode=mode, name=name, value=value, ok=ok, why=why, ref=ref)
@@ -150,28 +140,13 @@ print(json.dumps(out))
 """
 
 
-def _fly_the_plan(ns: str) -> list[dict[str, object]]:
+def _fly_the_plan(pair: Pair) -> list[dict[str, object]]:
     """Every step of :data:`PLAN` through the operator's client; the stretches to judge."""
     plan = json.dumps([list(PLAN), list(RESTORED), PITCH_TOL_DEG, HOLD_S])
-    got = subprocess.run(
-        netns.in_namespace(ns, [sys.executable, "-c", DRIVER, plan]),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert got.returncode == 0, got.stdout[-2000:] + got.stderr[-4000:]
-    return list(json.loads(got.stdout.strip().splitlines()[-1]))
-
-
-def _gcs(ns: str, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        netns.in_namespace(
-            ns, [*HIL, "gcs", "--url", "udpin:127.0.0.1:14550", "--timeout-s", "30", *args]
-        ),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    drv = pair.python(DRIVER, plan)
+    out, err = drv.communicate(timeout=600)
+    assert drv.returncode == 0, out[-2000:] + err[-4000:] + pair.vehicle_output()
+    return list(json.loads(out.strip().splitlines()[-1]))
 
 
 def test_every_parameter_at_its_limits_live_keeps_the_pitch_and_the_setpoints(
@@ -184,49 +159,22 @@ def test_every_parameter_at_its_limits_live_keeps_the_pitch_and_the_setpoints(
     the return to the reference (until the pitch has been within 2 deg of it for 3 s).
     On main the pole changes froze the loop for seconds (the board's watchdog parked the
     slider) and PID_KD -1 was taken."""
-    log = tmp_path / "board.log"
-    board_json = tmp_path / "board.json"
     started = time.monotonic()
-    with netns.private_namespace("petrel-params") as ns:
-        board = subprocess.Popen(
-            netns.in_namespace(
-                ns,
-                [
-                    *HIL,
-                    "plant",
-                    "--interface",
-                    "udp_multicast",
-                    "--clock",
-                    "realtime",
-                    "--period-s",
-                    str(PERIOD_S),
-                    "--duration-s",
-                    "1e9",
-                    "--log",
-                    str(log),
-                    "--json",
-                    str(board_json),
-                ],
-            ),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-        run = subprocess.Popen(
-            netns.in_namespace(ns, [*HIL, "run", "--config", str(_config(tmp_path, 14550))]),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-        try:
-            st = _gcs(ns, "status")
-            assert st.returncode == 0, st.stdout + st.stderr
-            steps = _fly_the_plan(ns)
-            st = _gcs(ns, "status")
-            t_end = time.time()
-        finally:
-            run.terminate()
-            run.wait(timeout=30)
-            board.terminate()
-            board.wait(timeout=30)
+    cfg = vehicle_config(tmp_path, loop="realtime_priority = 10\n")  # 10 Hz: PERIOD_S
+    plant = ["--clock", "realtime", "--period-s", str(PERIOD_S)]
+    with plant_and_vehicle(
+        tmp_path,
+        prefix="petrel-params",
+        plant=plant,
+        vehicle=["run", "--config", str(cfg)],
+        board_priority=10,
+    ) as pair:
+        st = pair.gcs("status")
+        assert st.returncode == 0, st.stdout + st.stderr
+        steps = _fly_the_plan(pair)
+        st = pair.gcs("status")
+        t_end = time.time()
+    log = pair.board_log
     wall_s = time.monotonic() - started
     for step in steps:
         print(step["mode"], step["name"], step["value"], step["ok"], step["why"])

@@ -19,7 +19,7 @@ import can
 import pytest
 
 from hil import netns
-from tests.helpers.procs import HIL, Output
+from tests.helpers.procs import HIL, Output, plant_and_vehicle
 
 OK, WHY = netns.available()
 pytestmark = [
@@ -81,140 +81,94 @@ class Console:
         return self.output.join()
 
 
-def _config(tmp: Path, port: int) -> Path:
-    cfg = tmp / "run.toml"
-    cfg.write_text(
-        '[can]\ninterface = "udp_multicast"\nchannel = "239.74.163.2"\n'
-        '[loop]\nperiod_s = 0.1\nclock = "realtime"\n'
-        f'[mavlink]\nsigning = "off"\nurl = "udpout:127.0.0.1:{port}"\n'
-        f'tlog = "{tmp / "run.tlog"}"\n'
-    )
-    return cfg
-
-
 def test_board_run_gcs_and_mavproxy_then_sigkill_puts_the_board_safe(tmp_path: Path) -> None:
-    log = tmp_path / "board.log"
-    board_json = tmp_path / "board.json"
-    with netns.private_namespace("petrel-mp") as ns:
-        board = subprocess.Popen(
+    with plant_and_vehicle(tmp_path, prefix="petrel-mp") as pair:
+        ns, run, log, board_json = pair.ns, pair.vehicle, pair.board_log, pair.board_json
+        # our own ground station: status, mode, parameter
+        gcs = [*HIL, "gcs", "--url", "udpin:127.0.0.1:14550", "--timeout-s", "10"]
+        # the first answer waits for the vehicle's start-up (imports, the design worker):
+        # 10 s was too short on a loaded machine; the vehicle's timing is not asserted here
+        first = [*HIL, "gcs", "--url", "udpin:127.0.0.1:14550", "--timeout-s", "60"]
+        st = subprocess.run(
+            netns.in_namespace(ns, [*first, "status"]),
+            capture_output=True,
+            text=True,
+            timeout=90,
+        )
+        assert st.returncode == 0, st.stdout + st.stderr
+        assert json.loads(st.stdout)["mode"] == "FAILSAFE"
+        mode = subprocess.run(
+            netns.in_namespace(ns, [*gcs, "mode", "PID"]),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert mode.returncode == 0 and "ACCEPTED" in mode.stdout, mode.stdout
+        bad = subprocess.run(
+            netns.in_namespace(ns, [*gcs, "param", "set", "PITCH_REF_DEG", "99"]),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert bad.returncode == 1 and "refused" in bad.stdout
+        # a real MAVProxy switches the mode and sets a parameter
+        script = "long DO_SET_MODE 1 3\n"
+        proc = subprocess.Popen(
             netns.in_namespace(
                 ns,
                 [
-                    *HIL,
-                    "plant",
-                    "--interface",
-                    "udp_multicast",
-                    "--clock",
-                    "realtime",
-                    "--period-s",
-                    "0.1",
-                    "--duration-s",
-                    "1e9",
-                    "--log",
-                    str(log),
-                    "--json",
-                    str(board_json),
+                    MAVPROXY,
+                    "--master=udpin:127.0.0.1:14550",
+                    f"--state-basedir={tmp_path / 'mavproxy'}",
                 ],
             ),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )
-        run = subprocess.Popen(
-            netns.in_namespace(ns, [*HIL, "run", "--config", str(_config(tmp_path, 14550))]),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+        console = Console(proc)
+        # an operator types the next line once MAVProxy has answered the last one
+        console.wait_for(r"Received \d+ parameters", 60)
+        console.type(script)
+        console.wait_for(r"DO_SET_MODE: ACCEPTED", 30)
+        console.type("param set PITCH_REF_DEG -12\n")
+        # MAVProxy shows its cache, updated when the vehicle's PARAM_VALUE comes
+        # back: ask again after each answer until it shows the new value
+        shown = r"PITCH_REF_DEG\s+-?\d"
+        for _ in range(100):
+            answers = console.count(shown)
+            console.type("param show PITCH_REF_DEG\n")
+            console.wait_for(shown, 30, times=answers + 1)
+            if console.count(r"PITCH_REF_DEG\s+-12"):
+                break
+        out = console.close()
+        assert re.search(r"PITCH_REF_DEG\s+-12", out), out[-2000:]
+        get = subprocess.run(
+            netns.in_namespace(ns, [*gcs, "param", "get", "PITCH_REF_DEG"]),
+            capture_output=True,
+            text=True,
+            timeout=60,
         )
-        try:
-            # our own ground station: status, mode, parameter
-            gcs = [*HIL, "gcs", "--url", "udpin:127.0.0.1:14550", "--timeout-s", "10"]
-            # the first answer waits for the vehicle's start-up (imports, the design worker):
-            # 10 s was too short on a loaded machine; the vehicle's timing is not asserted here
-            first = [*HIL, "gcs", "--url", "udpin:127.0.0.1:14550", "--timeout-s", "60"]
-            st = subprocess.run(
-                netns.in_namespace(ns, [*first, "status"]),
-                capture_output=True,
-                text=True,
-                timeout=90,
-            )
-            assert st.returncode == 0, st.stdout + st.stderr
-            assert json.loads(st.stdout)["mode"] == "FAILSAFE"
-            mode = subprocess.run(
-                netns.in_namespace(ns, [*gcs, "mode", "PID"]),
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-            assert mode.returncode == 0 and "ACCEPTED" in mode.stdout, mode.stdout
-            bad = subprocess.run(
-                netns.in_namespace(ns, [*gcs, "param", "set", "PITCH_REF_DEG", "99"]),
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-            assert bad.returncode == 1 and "refused" in bad.stdout
-            # a real MAVProxy switches the mode and sets a parameter
-            script = "long DO_SET_MODE 1 3\n"
-            proc = subprocess.Popen(
-                netns.in_namespace(
-                    ns,
-                    [
-                        MAVPROXY,
-                        "--master=udpin:127.0.0.1:14550",
-                        f"--state-basedir={tmp_path / 'mavproxy'}",
-                    ],
-                ),
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-            console = Console(proc)
-            # an operator types the next line once MAVProxy has answered the last one
-            console.wait_for(r"Received \d+ parameters", 60)
-            console.type(script)
-            console.wait_for(r"DO_SET_MODE: ACCEPTED", 30)
-            console.type("param set PITCH_REF_DEG -12\n")
-            # MAVProxy shows its cache, updated when the vehicle's PARAM_VALUE comes
-            # back: ask again after each answer until it shows the new value
-            shown = r"PITCH_REF_DEG\s+-?\d"
-            for _ in range(100):
-                answers = console.count(shown)
-                console.type("param show PITCH_REF_DEG\n")
-                console.wait_for(shown, 30, times=answers + 1)
-                if console.count(r"PITCH_REF_DEG\s+-12"):
-                    break
-            out = console.close()
-            assert re.search(r"PITCH_REF_DEG\s+-12", out), out[-2000:]
-            get = subprocess.run(
-                netns.in_namespace(ns, [*gcs, "param", "get", "PITCH_REF_DEG"]),
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-            assert "PITCH_REF_DEG = -12" in get.stdout, out[-2000:] + get.stdout
-            st = subprocess.run(
-                netns.in_namespace(ns, [*gcs, "status"]), capture_output=True, text=True, timeout=60
-            )
-            assert json.loads(st.stdout)["mode"] == "ADAPTIVE_RS"
-            # SIGKILL the controller: the board's watchdog must take over. A listener on
-            # the bus says when the board reports it (then the board may be stopped).
-            listener = subprocess.Popen(
-                netns.in_namespace(ns, [sys.executable, "-c", WATCHDOG_LISTENER]),
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-            assert listener.stdout is not None
-            assert listener.stdout.readline().strip() == "listening"
-            run.send_signal(signal.SIGKILL)
-            run.wait(timeout=10)
-            heard, _ = listener.communicate(timeout=60)
-            assert listener.returncode == 0 and "watchdog" in heard, heard
-        finally:
-            if run.poll() is None:
-                run.kill()
-            board.send_signal(signal.SIGTERM)
-            board.wait(timeout=20)
+        assert "PITCH_REF_DEG = -12" in get.stdout, out[-2000:] + get.stdout
+        st = subprocess.run(
+            netns.in_namespace(ns, [*gcs, "status"]), capture_output=True, text=True, timeout=60
+        )
+        assert json.loads(st.stdout)["mode"] == "ADAPTIVE_RS"
+        # SIGKILL the controller: the board's watchdog must take over. A listener on
+        # the bus says when the board reports it (then the board may be stopped).
+        listener = subprocess.Popen(
+            netns.in_namespace(ns, [sys.executable, "-c", WATCHDOG_LISTENER]),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        assert listener.stdout is not None
+        assert listener.stdout.readline().strip() == "listening"
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=10)
+        heard, _ = listener.communicate(timeout=60)
+        assert listener.returncode == 0 and "watchdog" in heard, heard
     res = json.loads(board_json.read_text())
     assert res["watchdog_tripped"]
     frames = list(can.LogReader(str(log)))
@@ -245,58 +199,15 @@ def test_board_and_controller_processes_over_udp_multicast_in_a_private_netns(
     tmp_path: Path,
 ) -> None:
     out = tmp_path / "client.json"
-    board_json = tmp_path / "board.json"
-    with netns.private_namespace("petrel-test") as ns:
-        board = subprocess.Popen(
-            netns.in_namespace(
-                ns,
-                [
-                    *HIL,
-                    "plant",
-                    "--interface",
-                    "udp_multicast",
-                    "--clock",
-                    "lockstep",
-                    "--duration-s",
-                    "1e9",
-                    "--lockstep-timeout-s",
-                    "0.05",
-                    "--fault",
-                    "pitch_intermittent=0.2",
-                    "--json",
-                    str(board_json),
-                ],
-            ),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-        try:
-            client = subprocess.run(
-                netns.in_namespace(
-                    ns,
-                    [
-                        *HIL,
-                        "lockstep",
-                        "--interface",
-                        "udp_multicast",
-                        "--samples",
-                        "300",
-                        "--timeout-s",
-                        "0.3",
-                        "--max-timeouts",
-                        "200",
-                        "--json",
-                        str(out),
-                    ],
-                ),
-                capture_output=True,
-                text=True,
-                timeout=120,
-            )
-        finally:
-            board.terminate()
-            board.wait(timeout=20)
-    assert client.returncode == 0, client.stderr
+    plant = ["--clock", "lockstep", "--lockstep-timeout-s", "0.05"]
+    plant += ["--fault", "pitch_intermittent=0.2"]
+    client = ["lockstep", "--interface", "udp_multicast", "--samples", "300"]
+    client += ["--timeout-s", "0.3", "--max-timeouts", "200", "--json", str(out)]
+    with plant_and_vehicle(tmp_path, prefix="petrel-test", plant=plant, vehicle=client) as pair:
+        client_rc = pair.vehicle.wait(timeout=120)  # the client stops after its samples
+        why = pair.vehicle_output()
+    board, board_json = pair.board, pair.board_json
+    assert client_rc == 0, why
     res = json.loads(out.read_text())
     assert res["samples"] == 300
     # a lossy link: samples were lost, each loss counted, and nothing crashed
