@@ -98,7 +98,16 @@ def print_table(doc: dict[str, Any]) -> None:
     )
     for t in summary.get("sensor_tripped", [])[:MAX_MARKED_ROWS]:
         console.print(f"sensor check tripped on a healthy sensor: {t['name']} ({t['controller']})")
-    console.print(f"sensor check: {summary.get('sensor_trips', 0)} runs tripped (must be 0)")
+    console.print(
+        f"sensor check: {summary.get('sensor_trips', 0)} false trips on stable runs (must be 0)"
+    )
+    unstable = summary.get("sensor_tripped_unstable", [])
+    for t in unstable[:MAX_MARKED_ROWS]:
+        console.print(
+            f"sensor check tripped on a run that diverged: {t['name']} ({t['controller']})"
+        )
+    if unstable:
+        console.print(f"sensor check: {len(unstable)} trips on runs that diverged (a true fault)")
 
 
 def print_targets(summary: dict[str, Any]) -> None:
@@ -172,7 +181,8 @@ def _specs(args: argparse.Namespace) -> list[sweep.ScenarioSpec]:
 def main(args: argparse.Namespace) -> int:
     """0 when every run completed (target misses included: CI does not fail on them yet),
     1 when a run failed, or with ``--strict`` when a scenario misses a target or the
-    silent-fault check tripped on a healthy sensor."""
+    silent-fault check tripped on a healthy sensor in a run that stayed stable (a trip on
+    a run that diverged is the loop's fault, reported apart)."""
     check_output_file(args.json, "--json")
     check_output_dir(args.report, "--report")
     specs = select_groups(
@@ -201,7 +211,9 @@ def main(args: argparse.Namespace) -> int:
         return 1
     strict = getattr(args, "strict", False)
     if strict and summary.get("sensor_trips"):  # the silent-fault check on a healthy sensor
-        console.print(f"--strict: the sensor check tripped in {summary['sensor_trips']} run(s)")
+        console.print(
+            f"--strict: the sensor check tripped in {summary['sensor_trips']} stable run(s)"
+        )
         return 1
     if strict and summary["targets"]["missed"]:
         console.print(f"--strict: {summary['targets']['missed']} scenario(s) miss a target")

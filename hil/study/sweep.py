@@ -820,13 +820,18 @@ def summarise(scenarios: list[dict[str, Any]]) -> dict[str, Any]:
     per: dict[str, dict[str, Any]] = {}
     marked: list[dict[str, Any]] = []
     tripped: list[dict[str, Any]] = []
+    tripped_unstable: list[dict[str, Any]] = []
     failed = 0
     for sc in scenarios:
         res = sc["results"]
         for kind, r in res.items():
-            if r.get("sensor_trips"):  # a healthy sensor taken for a faulty one
+            if r.get("sensor_trips"):
                 first = r.get("sensor_first_trip") or {}
-                tripped.append({"name": sc["name"], "controller": kind, **first})
+                # on a run that stayed stable a healthy sensor was taken for a faulty one
+                # (a false trip); on one that diverged the loop itself failed, and the
+                # check seeing it is no fault of the check's
+                into = tripped if r.get("stable") else tripped_unstable
+                into.append({"name": sc["name"], "controller": kind, **first})
             row = per.setdefault(kind, {"runs": 0, "stable": 0, "failed": 0, "es_deg": []})
             row["runs"] += 1
             if "failed" in r:
@@ -846,8 +851,10 @@ def summarise(scenarios: list[dict[str, Any]]) -> dict[str, Any]:
         out[kind] = row
     out["adaptive_worse_or_unstable"] = marked
     out["targets"], out["target_misses"] = targets.summarise(scenarios)
-    out["sensor_trips"] = len(tripped)  # runs where the silent-fault check tripped: 0
+    out["sensor_trips"] = len(tripped)  # false trips: stable runs where the check tripped: 0
     out["sensor_tripped"] = tripped
+    out["sensor_trips_unstable"] = len(tripped_unstable)  # on runs that diverged
+    out["sensor_tripped_unstable"] = tripped_unstable
     return out
 
 

@@ -87,6 +87,36 @@ def test_a_missed_target_exits_0_unless_strict_and_a_failed_run_exits_1(
     assert json.loads(out.read_text())["summary"]["failed_runs"] == 2
 
 
+def test_strict_fails_on_a_sensor_trip_of_a_stable_run_not_of_one_that_diverged(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The same trip of the check on PID's run: with the sweep's own verdict "unstable"
+    it is the loop's true fault, reported apart and --strict passes; with "stable" it is a
+    false trip and --strict exits 1. On main both exited 1."""
+    from hil.study import sweep
+
+    f = tmp_path / "t.toml"
+    f.write_text('[[scenario]]\nname = "s"\nduration_s = 60.0\ncontrollers = ["pid"]\n')
+    trip = {"t_s": 30.0, "check": "rate", "text": "pitch vs rate 3.00 deg"}
+    monkeypatch.setattr(
+        sweep,
+        "sensor_trips",
+        lambda res, setup: {"sensor_trips": 1, "sensor_first_trip": trip, "sensor_peaks": {}},
+    )
+    out = tmp_path / "o.json"
+    monkeypatch.setattr(sweep, "stability", lambda res, params, ts_s: (False, "diverged"))
+    assert main(["sweep", str(f), "--jobs", "1", "--strict", "--json", str(out)]) == 0
+    summary = json.loads(out.read_text())["summary"]
+    assert summary["sensor_trips"] == 0 and summary["sensor_trips_unstable"] == 1
+    text = capsys.readouterr().out
+    assert "tripped on a run that diverged: s (pid)" in text
+    monkeypatch.setattr(sweep, "stability", lambda res, params, ts_s: (True, ""))
+    assert main(["sweep", str(f), "--jobs", "1", "--strict", "--json", str(out)]) == 1
+    summary = json.loads(out.read_text())["summary"]
+    assert summary["sensor_trips"] == 1 and summary["sensor_trips_unstable"] == 0
+    assert "--strict: the sensor check tripped in 1 stable run(s)" in capsys.readouterr().out
+
+
 def test_heldout_replaces_the_file_and_one_of_them_is_needed(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:

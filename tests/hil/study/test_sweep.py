@@ -330,6 +330,33 @@ def test_a_scenario_that_raises_is_reported_and_the_others_finish(
     assert summary["failed_runs"] == 1 and summary["pid"]["stable"] == 2
 
 
+def test_a_sensor_trip_counts_as_false_only_on_a_run_that_stayed_stable() -> None:
+    """PID diverging on a hull where PID itself is unstable trips the check truly: that
+    trip is reported apart (``sensor_trips_unstable``), not as a false trip of the check
+    (``sensor_trips``, which ``--strict`` fails on). On main both counted as false."""
+    trip = {"t_s": 12.3, "check": "rate", "text": "pitch vs rate 3.00 deg"}
+
+    def run(stable: bool, trips: int) -> dict[str, Any]:
+        why = "" if stable else "diverged"
+        return {"stable": stable, "unstable_because": why, "es_deg": 1.0,
+                "sensor_trips": trips, "sensor_first_trip": trip if trips else None}  # fmt: skip
+
+    done = [
+        {"name": "soft hull", "group": "hull", "results": {"pid": run(False, 2),
+                                                           "adaptive": run(True, 0)}},
+        {"name": "noisy", "group": "noise", "results": {"pid": run(True, 1),
+                                                        "adaptive": run(True, 0)}},
+        {"name": "clean", "group": "noise", "results": {"pid": run(True, 0)}},
+    ]  # fmt: skip
+    summary = sweep.summarise(done)
+    assert summary["sensor_trips"] == 1
+    assert summary["sensor_tripped"] == [{"name": "noisy", "controller": "pid", **trip}]
+    assert summary["sensor_trips_unstable"] == 1
+    assert summary["sensor_tripped_unstable"] == [
+        {"name": "soft hull", "controller": "pid", **trip}
+    ]
+
+
 def test_the_verdict_marks_worse_but_not_rounding() -> None:
     ok = {"stable": True, "unstable_because": ""}
     assert sweep.verdict({"pid": {**ok, "es_deg": 0.5}, "adaptive": {**ok, "es_deg": 0.6}})
