@@ -197,15 +197,11 @@ def test_each_silent_fault_in_each_mode_ends_in_failsafe_within_its_stated_time(
         for mode, names in runs:
             tmp = tmp_path / f"{mode}-{names[0]}"
             tmp.mkdir()
-            # the loop thread at a real-time priority, as the board: six pairs on two cores
-            loop = f'initial_mode = "{mode}"\nrealtime_priority = 10\n'
-            cfg = vehicle_config(tmp, loop=loop)
+            cfg = vehicle_config(tmp, loop=f'initial_mode = "{mode}"\n')
             vehicle = ["run", "--config", str(cfg)]
             pairs.append(
                 stack.enter_context(
-                    plant_and_vehicle(
-                        tmp, prefix="petrel-sf", plant=plant, vehicle=vehicle, board_priority=10
-                    )
+                    plant_and_vehicle(tmp, prefix="petrel-sf", plant=plant, vehicle=vehicle)
                 )
             )
         drivers = [
