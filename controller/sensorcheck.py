@@ -14,7 +14,11 @@ the loop sent, with no clock and no I/O (one :meth:`PitchCheck.step` per sample)
   settles at ``rho leak_tau_s``, a frozen value accumulates the turn it misses. Trips when
   ``|sum|`` exceeds ``rate_threshold_rad`` plus ``scale_gain`` times the running mean of
   ``|e|`` (what the rate leaves unexplained when all is well: noise, the rate's
-  quantisation, a disturbance near Nyquist).
+  quantisation, a disturbance near Nyquist). A sample whose rate, or its predecessor's,
+  is at the wire's limit (``rate_wire_max_rad_s``: the frame carries at most +-0.5 rad/s,
+  and a failsafe's swing or a fast turn exceeds it) adds nothing: the clipped rate's
+  integral says nothing about the pitch's change, and judging it tripped on healthy
+  sensors (FAILSAFE's release swings at 0.8 rad/s).
 * ``model`` (pitch against the model's prediction from the commands): the one-step
   innovation of the differenced model ``A(q^-1) dy = q^-d B(q^-1) du`` (offsets of
   another trim cancel). Trips when it exceeds ``model_threshold_rad`` plus
@@ -69,15 +73,26 @@ class PitchCheckConfig:
     scale_tau_s: float = 30.0
     #: samples are judged only this long after the first start (not again after a gap)
     warmup_s: float = 20.0
+    #: the largest rate the frame carries (rad/s; the DBC's PitchRate range): a rate at it
+    #: is clipped, and the rate check passes over that sample
+    rate_wire_max_rad_s: float = 0.5
+    #: how close to that limit a rate counts as clipped (half the signal's 0.001 quantum)
+    rate_wire_tol_rad_s: float = 5e-4
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.ts_s) and self.ts_s > 0):
             raise ValueError("ts_s must be > 0")
-        for name in ("leak_tau_s", "scale_tau_s", "frozen_motion_rad"):
+        for name in ("leak_tau_s", "scale_tau_s", "frozen_motion_rad", "rate_wire_max_rad_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0")
-        for name in ("rate_threshold_rad", "model_threshold_rad", "scale_gain", "warmup_s"):
+        for name in (
+            "rate_threshold_rad",
+            "model_threshold_rad",
+            "scale_gain",
+            "warmup_s",
+            "rate_wire_tol_rad_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0")
@@ -167,6 +182,8 @@ class PitchCheck:
         dy = 0.0 if first else pitch_rad - self._y
         e = 0.0 if first else dy - 0.5 * cfg.ts_s * (rate_rad_s + self._w)
         dw = 0.0 if first else abs(rate_rad_s - self._w)
+        at_limit = cfg.rate_wire_max_rad_s - cfg.rate_wire_tol_rad_s
+        clipped = abs(rate_rad_s) >= at_limit or abs(self._w) >= at_limit
         du = 0.0 if math.isnan(self._u) else command_m - self._u
         self._y, self._w, self._u = pitch_rad, rate_rad_s, command_m
         if first:
@@ -175,14 +192,16 @@ class PitchCheck:
         self._du.appendleft(du)
         if self._n * cfg.ts_s < cfg.warmup_s:  # bounded: counts only the warm-up
             self._n += 1
-        trip = self._judge(dy, e, dw, rate_rad_s)
+        trip = self._judge(dy, e, dw, rate_rad_s, clipped=clipped)
         if trip is not None:
             self.trips += 1
             self.restart()
             self._y, self._w, self._u = pitch_rad, rate_rad_s, command_m
         return trip
 
-    def _judge(self, dy: float, e: float, dw: float, rate_rad_s: float) -> Trip | None:
+    def _judge(
+        self, dy: float, e: float, dw: float, rate_rad_s: float, *, clipped: bool = False
+    ) -> Trip | None:
         cfg = self.cfg
         ts = cfg.ts_s
         judged = self._n * ts >= cfg.warmup_s
@@ -195,7 +214,7 @@ class PitchCheck:
         leak = math.exp(-ts / cfg.leak_tau_s)
         self._motion = leak * self._motion + ts * dw
         if judged:  # the sum starts once the scales have learnt the healthy residual
-            self._cum = leak * self._cum + e
+            self._cum = leak * self._cum + (0.0 if clipped else e)
         innov, motion = self._innovation()
         k = ts / cfg.scale_tau_s
         rate_lim = (
@@ -228,7 +247,8 @@ class PitchCheck:
             trip = Trip("model", abs(innov), model_lim)
         # the scales learn only from samples that passed (a fault does not widen them)
         if trip is None:
-            self._rate_scale += k * (min(abs(e), rate_lim) - self._rate_scale)
+            if not clipped:
+                self._rate_scale += k * (min(abs(e), rate_lim) - self._rate_scale)
             if innov is not None:
                 self._model_scale += k * (min(abs(innov), model_lim) - self._model_scale)
         return trip

@@ -28,7 +28,7 @@ from hil.controllers import LoopSetup, ModeController, PIDMode, ScheduledRS, mak
 from hil.onboard import redesign
 from hil.onboard.paramcheck import Verdict, check_pid, check_reference
 from hil.onboard.redesign import POLE_FIELDS
-from protocols.codec import PitchState, SliderStatus
+from protocols.codec import PitchState, SliderStatus, signal_range
 from protocols.modes import MODE_BY_NAME, Mode
 
 __all__ = ["MODE_BY_NAME", "Event", "Mode", "Supervisor", "SupervisorConfig", "TickResult"]
@@ -241,7 +241,15 @@ class Supervisor(Tunables):
         self._build()
         if self.sensor_check is None:
             plant = self.setup.plant()
-            self.sensor_check = PitchCheck(check_config(self.setup.ts_s, plant.a, plant.b, plant.d))
+            self.sensor_check = PitchCheck(
+                check_config(
+                    self.setup.ts_s,
+                    plant.a,
+                    plant.b,
+                    plant.d,
+                    rate_wire_max_rad_s=signal_range(PitchState, "rate_rad_s")[1],
+                )
+            )
 
     def _build(self) -> None:
         """Every controller that can be designed at this period; a mode whose design

@@ -13,13 +13,16 @@ from typing import Any
 from controller.sensorcheck import PitchCheck, check_config
 from hil.controllers import LoopSetup
 from hil.study.sim import SimResult
-from protocols.codec import wire_rates
+from protocols.codec import PitchState, signal_range, wire_rates
 
 
 def pitch_check(setup: LoopSetup) -> PitchCheck:
     """The vehicle's check for the model ``setup`` designs on (its start trim)."""
     plant = setup.plant()
-    return PitchCheck(check_config(setup.ts_s, plant.a, plant.b, plant.d))
+    wire_max = signal_range(PitchState, "rate_rad_s")[1]  # the frame's PitchRate range
+    return PitchCheck(
+        check_config(setup.ts_s, plant.a, plant.b, plant.d, rate_wire_max_rad_s=wire_max)
+    )
 
 
 def sensor_trips(res: SimResult, setup: LoopSetup) -> dict[str, Any]:

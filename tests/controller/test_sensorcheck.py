@@ -87,3 +87,42 @@ def test_a_bad_configuration_is_refused() -> None:
         PitchCheckConfig(ts_s=0.0)
     with pytest.raises(ValueError, match="a\\[0\\]"):
         PitchCheckConfig(ts_s=TS, a=(2.0,))
+
+
+def _swing(check: PitchCheck, bias_from: int | None = None) -> list[tuple[int, str]]:
+    """30 s of a gentle tone, then a release swing (a decaying 0.25 Hz oscillation, its
+    rate up to 1 rad/s, as a failsafe's release makes) that the wire's PitchRate clips at
+    +-0.5 rad/s; an optional 2 deg bias from sample ``bias_from`` (after the swing)."""
+    trips: list[tuple[int, str]] = []
+    w = 2 * math.pi * 0.25
+    for k in range(1800):
+        t = k * TS
+        if t < 30.0:
+            y = math.radians(1.0) * math.sin(0.3 * t)
+            rate = math.radians(1.0) * 0.3 * math.cos(0.3 * t)
+        else:
+            s = t - 30.0
+            amp = 0.64 * math.exp(-s / 15.0)  # rad: w * amp = 1 rad/s at the start
+            y = amp * math.sin(w * s)
+            rate = amp * (w * math.cos(w * s) - math.sin(w * s) / 15.0)
+        rate = min(max(round(rate / 1e-3) * 1e-3, -0.5), 0.5)  # the wire: quantum and range
+        if bias_from is not None and k >= bias_from:
+            y += math.radians(2.0)
+        trip = check.step(y, rate, 0.0)
+        if trip is not None:
+            trips.append((k, trip.check))
+    return trips
+
+
+def test_a_turn_faster_than_the_wire_carries_does_not_trip_the_rate_check() -> None:
+    """The frame's rate is clipped at +-0.5 rad/s; a healthy sensor swinging at up to
+    1 rad/s (a failsafe's release) is not a fault: the clipped samples are not judged.
+    Before, the clipped integral fell behind the pitch and the rate check tripped ("pitch
+    vs rate 4.84 deg" on PID engaged during a failsafe's swing). A bias after the swing
+    is still seen at once. (The model check is set aside: these samples have no model.)"""
+    cfg = PitchCheckConfig(ts_s=TS, model_threshold_rad=100.0)
+    assert _swing(PitchCheck(cfg)) == []
+    # (after the turn has left the check's motion term: it widens the threshold for a
+    # while, docs/operations.md "Silent sensor faults")
+    with_bias = _swing(PitchCheck(cfg), bias_from=1700)
+    assert with_bias and with_bias[0][1] == "rate" and 1700 <= with_bias[0][0] <= 1702, with_bias
