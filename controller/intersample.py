@@ -41,6 +41,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
+from controller.memo import memoised
+
 SENSORS = ("none", "mean")
 
 
@@ -137,3 +139,13 @@ class Intersample:
         if u is None:
             u = -complex(np.mean(np.conj(h[1:]) * rot[1:])) / float(np.mean(np.abs(h[1:]) ** 2))
         return float(np.max(np.abs(rot + h * u)))
+
+
+@memoised(32)
+def intersample_model(
+    a: ArrayLike, b: ArrayLike, c: ArrayLike, ts_s: float, *, sensor: str = "none"
+) -> Intersample:
+    """:class:`Intersample` for ``(A, B, C)`` at ``ts_s``, made once per exact input (its
+    65 matrix exponentials cost 0.5-0.9 s, and every controller a sweep builds on the
+    same hull and rate asks for the same one): a copy, which the caller may use freely."""
+    return Intersample(a, b, c, ts_s, sensor=sensor)

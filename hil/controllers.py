@@ -29,7 +29,7 @@ from controller.adaptive.base import CentralDesigner
 from controller.adaptive.jobs import Job
 from controller.design import Plant, PoleSpec, central_poles, tone_w
 from controller.impid import IMPID, IMPIDTuning
-from controller.intersample import Intersample
+from controller.intersample import Intersample, intersample_model
 from controller.pid import PID, PIDGains
 from controller.tones import TrackerConfig
 from hil.tunecache import designed_impid, tuned_pid
@@ -172,7 +172,7 @@ class LoopSetup:
             return None
         th = self.theta0_rad if theta_rad is None else theta_rad
         m = linearise(self.params, th)
-        return Intersample(m.a, m.b, m.c, self.ts_s, sensor=self.pitch_filter)
+        return intersample_model(m.a, m.b, m.c, self.ts_s, sensor=self.pitch_filter)
 
     def p0(self, plant: Plant) -> FloatArray:
         """The central closed-loop poles for ``plant``."""

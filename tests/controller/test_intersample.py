@@ -79,3 +79,39 @@ def test_the_least_squares_command_halves_the_ripple_in_a_brute_force_simulation
     assert ls.max() <= it.ripple(w) * 1.01
     # the samples' error is kappa: its amplitude over the run
     assert np.max(np.abs(ls_s)) == pytest.approx(abs(it.kappa(w)), rel=0.05)
+
+
+def test_the_intersample_model_is_made_once_per_input_and_handed_out_as_a_copy(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A sweep builds many controllers on one hull and rate: the 65 exponentials are made
+    once, each caller gets its own copy (its kappa memory its own), and the result is the
+    fresh one's to the bit; with the caches off every call makes it afresh."""
+    from controller import intersample as mod
+    from controller.memo import clear_all
+
+    m, _ = continuous(1.0)
+    made: list[int] = []
+    real_init = mod.Intersample.__init__
+
+    def counting(self: object, *a: object, **k: object) -> None:
+        made.append(1)
+        real_init(self, *a, **k)  # type: ignore[arg-type]
+
+    clear_all()
+    monkeypatch.setattr(mod.Intersample, "__init__", counting)
+    one = mod.intersample_model(m.a, m.b, m.c, 1.0)
+    two = mod.intersample_model(m.a, m.b, m.c, 1.0)
+    assert len(made) == 1 and one is not two
+    w = tone_w(0.05, 1.0)
+    one.kappa(w)
+    assert w not in two._kappas  # a copy: one caller's memory is not another's
+    monkeypatch.setattr(mod.Intersample, "__init__", real_init)
+    direct = mod.Intersample(m.a, m.b, m.c, 1.0)
+    assert direct.kappa(w) == two.kappa(w)
+    monkeypatch.setenv("HIL_DESIGN_CACHE", "off")
+    monkeypatch.setattr(mod.Intersample, "__init__", counting)
+    mod.intersample_model(m.a, m.b, m.c, 1.0)
+    mod.intersample_model(m.a, m.b, m.c, 1.0)
+    assert len(made) == 3
+    clear_all()
