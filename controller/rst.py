@@ -52,6 +52,10 @@ class _History:
         for i in range(len(self._buf)):
             self._buf[i] = value
 
+    def values(self) -> tuple[float, ...]:
+        """The history, newest first."""
+        return tuple(self._buf)
+
 
 def _tup(x: ArrayLike) -> tuple[float, ...]:
     if isinstance(x, tuple) and all(type(v) is float for v in x):
@@ -280,6 +284,12 @@ class YoulaRST:
         """The fixed numerator factor the bank in force applies to its states."""
         r = self._res
         return None if r is None else r.fixed
+
+    def memory(self) -> tuple[float, ...]:
+        """The law's memories: the measurement, command and observer histories (newest
+        first) and the last observer output, what a replay's state hash covers. Not on
+        the real-time path's command (after it: a few microseconds)."""
+        return (*self._y.values(), *self._u.values(), *self._w.values(), self.last_w)
 
     def reset(self, *, y0: float, u0: float) -> None:
         """Re-initialise every history to the steady state (y0, u0): a bumpless start."""

@@ -397,9 +397,40 @@ def _add_run(sub: Any) -> None:
         metavar="FILE",
         default=None,
         help="write the exit summary here too (default: summary.json beside the recording,"
-        " when recording to a file)",
+        " when recording to a file, or in --out)",
+    )
+    r.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="run folder: the configuration and parameters at start, the tick record"
+        " (hil replay reads it), the tlog and the summary (default: none)",
     )
     r.set_defaults(command_module="run")
+
+
+def _add_replay(sub: Any) -> None:
+    p = _cmd(
+        sub,
+        "replay",
+        help="a run folder's ticks fed back through the controller, compared exactly",
+        description="Rebuilds the supervisor and controllers from a run folder (hil run"
+        " --out, hil demo), runs them single-threaded on the logged inputs in logged order"
+        " (background designs installed at the logged ticks, parameter changes and mode"
+        " requests at theirs) and compares every tick's command with the logged one. Exit"
+        " 0 when identical, 1 when a command or state hash differs, 2 for a folder that is"
+        " incomplete or from another software version.",
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", help="the run folder")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="a what-if: this configuration's tables laid over the folder's (e.g."
+        ' [adaptive] method = "paper"); exact only up to the first differing command',
+    )
+    _json_flag(p, "ticks_compared, max_abs_diff, first_difference")
+    p.set_defaults(command_module="replay")
 
 
 def _add_demo(sub: Any) -> None:
@@ -568,6 +599,7 @@ def build_parser() -> Parser:
     for add in (
         _add_demo,
         _add_run,
+        _add_replay,
         _add_gcs,
         _add_plant,
         _add_lockstep,

@@ -7,7 +7,9 @@ one-line message and exit status 2.
 
 from __future__ import annotations
 
+import json
 import math
+import tempfile
 import tomllib
 import typing
 from dataclasses import dataclass, field, fields
@@ -256,6 +258,8 @@ class RecordConfig:
     path: str = "runs/recording.rrd"
     max_file_mb: float | None = None
     keep_files: int = 24
+    #: the run folder's tick record stops growing at this size (MB; docs/replay.md)
+    ticks_max_mb: float = 256.0
     #: where ``serve`` listens; Rerun 0.41 can only listen on every interface, so
     #: ``serve`` needs this set to "0.0.0.0" to say that this is wanted
     serve_bind: str = "127.0.0.1"
@@ -273,6 +277,8 @@ class RecordConfig:
             raise ConfigError("record.max_file_mb must be > 0 (or absent)")
         if not (isinstance(self.keep_files, int) and self.keep_files >= 1):
             raise ConfigError("record.keep_files must be an integer >= 1")
+        if not (math.isfinite(self.ticks_max_mb) and self.ticks_max_mb > 0):
+            raise ConfigError("record.ticks_max_mb must be > 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -436,3 +442,77 @@ def load(path: str | Path | None) -> Config:
         record=_build(RecordConfig, data.get("record", {}), "record"),
         persist=_build(PersistConfig, data.get("persist", {}), "persist"),
     )
+
+
+def _toml_value(value: Any) -> str:
+    """One value as TOML spells it (floats exactly: Python's repr round-trips)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string: JSON's escapes are TOML's
+    if isinstance(value, tuple | list):
+        if all(isinstance(v, complex) for v in value):  # poles.direct: [[re, im], ...]
+            return "[" + ", ".join(f"[{v.real!r}, {v.imag!r}]" for v in value) + "]"
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ConfigError(f"cannot write {value!r} as TOML")
+
+
+def _toml_table(name: str, obj: Any) -> list[str]:
+    items = (
+        [(f.name, getattr(obj, f.name)) for f in fields(obj) if f.init]
+        if not isinstance(obj, dict)
+        else list(obj.items())
+    )
+    lines, subs = [f"[{name}]"], []
+    for key, value in items:
+        if value is None:  # TOML has no null: an absent key is the None default
+            continue
+        if isinstance(value, dict) or hasattr(value, "__dataclass_fields__"):
+            subs.append((f"{name}.{key}", value))
+            continue
+        lines.append(f"{key} = {_toml_value(value)}")
+    for sub_name, sub in subs:
+        lines += ["", *_toml_table(sub_name, sub)]
+    return lines
+
+
+def to_toml(cfg: Config) -> str:
+    """``cfg`` as a configuration file that :func:`load` reads back equal to ``cfg``
+    (a run folder's ``config.toml``: the configuration in force, overrides included).
+    Every field is written, so a later change of a default does not change the run."""
+    lines = ["# the configuration in force at the start of the run (written by hil)"]
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, dict) and not value:
+            continue
+        lines += ["", *_toml_table(f.name, value)]
+    return "\n".join(lines) + "\n"
+
+
+def load_over(base: str | Path, override: str | Path) -> Config:
+    """The configuration ``base`` with the tables of ``override`` laid over it (each key
+    of ``override`` replaces ``base``'s, the rest kept): a what-if's changed controller.
+    ConfigError names the file and field, as :func:`load` does."""
+    load(override)  # its own errors first, named by its path
+    data = tomllib.loads(Path(base).read_text())
+    over = tomllib.loads(Path(override).read_text())
+
+    def lay(into: dict[str, Any], top: dict[str, Any]) -> None:
+        for key, value in top.items():
+            if isinstance(value, dict) and isinstance(into.get(key), dict):
+                lay(into[key], value)
+            else:
+                into[key] = value
+
+    lay(data, over)
+    lines = []
+    for name, table in data.items():
+        lines += ["", *_toml_table(name, table)]
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write("\n".join(lines) + "\n")
+    try:
+        return load(f.name)
+    finally:
+        Path(f.name).unlink(missing_ok=True)

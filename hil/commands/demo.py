@@ -218,6 +218,7 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
             mav_url=f"udpout:127.0.0.1:{gcs.link.local_port}",
             tlog=str(out / "telemetry.tlog"),
             on_tick=collect,
+            run_dir=out,
         )
         if loop.ground is not None:
             stack.callback(loop.ground.link.close)
@@ -273,7 +274,17 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
         "mavlink": {"sent": dict(loop.ground.link.sent) if loop.ground else {}},
         "recording_dropped": recorder.stats.dropped,
         "wall_s": time.perf_counter() - t_wall,
-        "files": ["recording.rrd", "can.log", "telemetry.tlog", "summary.json", "demo.png"],
+        "files": [
+            "recording.rrd",
+            "can.log",
+            "telemetry.tlog",
+            "summary.json",
+            "demo.png",
+            "config.toml",
+            "params.json",
+            "initial.json",
+            "ticks",
+        ],
     }
     _plot(out / "demo.png", t, y, r, u, f_est, switch_at_s)
     (out / "summary.json").write_text(

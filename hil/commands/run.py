@@ -10,6 +10,7 @@ telemetry log). It exits 1 if it never received a sample.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import signal
@@ -21,8 +22,14 @@ from typing import Any
 import numpy as np
 
 from hil.bus import bus_kwargs, open_bus
-from hil.commands.common import RunError, check_output_file, console, jsonable
-from hil.config import Config, load
+from hil.commands.common import (
+    RunError,
+    check_output_dir,
+    check_output_file,
+    console,
+    jsonable,
+)
+from hil.config import Config, ConfigError, load
 from hil.onboard.build import build_loop, require_signing
 from hil.onboard.loop import ControlLoop, try_realtime
 from hil.onboard.sdnotify import Notifier
@@ -32,6 +39,8 @@ from hil.record import Recorder
 def _summary_path(args: argparse.Namespace, cfg: Config) -> Path | None:
     if args.summary:
         return Path(args.summary)
+    if args.out:
+        return Path(args.out) / "summary.json"
     if cfg.record.sink == "rrd":
         return Path(cfg.record.path).parent / "summary.json"
     if cfg.mavlink.tlog:
@@ -160,12 +169,45 @@ def _summary(loop: ControlLoop, notifier: Notifier, wall_s: float) -> dict[str, 
         "watchdog_pings": notifier.sent,
         "loop_time_s": loop.t_s,
         "wall_s": wall_s,
+        "tick_record": _tick_record(loop),
     }
+
+
+def _tick_record(loop: ControlLoop) -> dict[str, Any] | None:
+    """What the run folder's tick record holds and lost (None: not recorded)."""
+    if loop.ticks is None:
+        return None
+    w = loop.ticks.writer
+    return {
+        "records": w.written,
+        "bytes": w.bytes,
+        "dropped": w.dropped,
+        "capped": w.capped,
+        "errors": w.errors,
+    }
+
+
+def _run_folder(args: argparse.Namespace, cfg: Config) -> tuple[Path | None, Config]:
+    """``--out DIR``, made; the telemetry log goes into it unless configured elsewhere."""
+    if not args.out:
+        return None, cfg
+    out = Path(args.out)
+    check_output_dir(out, "--out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot make the folder: {exc.strerror}") from exc
+    if not cfg.mavlink.tlog:
+        cfg = dataclasses.replace(
+            cfg, mavlink=dataclasses.replace(cfg.mavlink, tlog=str(out / "telemetry.tlog"))
+        )
+    return out, cfg
 
 
 def main(args: argparse.Namespace) -> int:
     check_output_file(args.summary, "--summary")
     cfg = load(args.config)
+    out, cfg = _run_folder(args, cfg)
     unsigned = require_signing(cfg)
     summary_file = _summary_path(args, cfg)
     channel = str(bus_kwargs(args, cfg.can).get("channel"))
@@ -186,6 +228,7 @@ def main(args: argparse.Namespace) -> int:
             recorder=recorder,
             notifier=notifier,
             reopen_bus=lambda: open_bus(args, cfg.can),
+            run_dir=out,
         )
     except BaseException:
         bus.shutdown()

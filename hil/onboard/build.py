@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -29,6 +30,7 @@ from hil.onboard.loop import ControlLoop
 from hil.onboard.persist import Persister
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import MODE_BY_NAME, Event, Mode, Supervisor
+from hil.onboard.tickrecord import TickRecorder
 from hil.record import Recorder
 
 #: Outgoing MAVLink messages the recording does not keep as text (they are plotted, and
@@ -46,13 +48,16 @@ def build_loop(
     on_tick: Callable[[float, Any, Any], None] | None = None,
     notifier: Notifier | None = None,
     reopen_bus: Callable[[], can.BusABC] | None = None,
+    run_dir: Path | None = None,
 ) -> ControlLoop:
     """The onboard composition: supervisor, CAN link, ground link, recorder, and the
     persisted operator state (restored here, before the first tick).
 
     ``mav_url`` and ``tlog`` override the configuration's; ``on_tick(t_s, sample,
-    result)`` runs after each tick (after the recording's own hook)."""
-    sup = Supervisor(_loop_setup(cfg), cfg.supervisor)
+    result)`` runs after each tick (after the recording's own hook). ``run_dir``: the
+    run folder the tick record and the state at start go into (docs/replay.md), attached
+    before the saved parameters are restored, so their restoring is in the record."""
+    sup = Supervisor(loop_setup(cfg), cfg.supervisor)
     mav = _MavlinkSetup.from_config(cfg, url=mav_url, tlog=tlog)
     persister = _make_persister(cfg)
     loop = ControlLoop(
@@ -65,6 +70,15 @@ def build_loop(
         persister=persister,
         reopen_bus=reopen_bus,
     )
+    if run_dir is not None:
+        ticks = TickRecorder(
+            run_dir,
+            cfg,
+            sup,
+            delay_ticks=loop.delay_ticks,
+            max_bytes=int(cfg.record.ticks_max_mb * 2**20),
+        )
+        loop.record_ticks(ticks)
     if cfg.mavlink.can_forward and loop.ground is not None:
         _forward_can(loop, loop.ground)
     if recorder is not None:
@@ -75,7 +89,7 @@ def build_loop(
     return loop
 
 
-def _loop_setup(cfg: Config) -> LoopSetup:
+def loop_setup(cfg: Config) -> LoopSetup:
     """What the controllers are designed from: the glider, the period, the trim pitch
     (``design.theta_trim_deg``), the central poles and the adaptive scheme's choices."""
     return LoopSetup(
@@ -152,7 +166,8 @@ def require_signing(cfg: Config) -> str | None:
 def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> GroundLink:
     """The vehicle's side of the MAVLink link for ``loop`` (called by the loop as it is
     built): the link opened as ``mav`` says, serving the loop's modes, parameters and
-    telemetry. Attitude goes out at the configured rate, at most once a period."""
+    telemetry. Attitude goes out at the configured rate, at most once a period; in
+    lockstep on the loop's time, from its ticks (:meth:`GroundLink.due`)."""
     link = MavLink(
         mav.url,
         system_id=cfg.mavlink.system_id,
@@ -163,6 +178,7 @@ def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> Groun
         follow_incoming=True,  # a ground station's clock carries the vehicle's forward
     )
     loop.startup_notes.extend(link.notes)
+    lockstep = cfg.loop.clock == "lockstep"
     return GroundLink(
         link,
         request_mode=loop.request_mode,
@@ -176,6 +192,10 @@ def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> Groun
             if mav.key is None and cfg.mavlink.signing == "off"
             else None
         ),
+        # lockstep: the link's time is the loop's and its telemetry goes out at the ticks,
+        # so two runs send the same messages whatever the threads do
+        clock=(lambda: loop.t_s) if lockstep else time.monotonic,
+        driven=lockstep,
     )
 
 

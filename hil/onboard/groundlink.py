@@ -85,6 +85,9 @@ class ParamStore:
     params: list[Param] = field(default_factory=list)
     lock: threading.Lock | None = None  # held while a value is applied (the loop's lock)
     on_change: Callable[[str, float], None] | None = None  # after a value is accepted
+    #: told, under the lock, each value as it is applied (name, value, "set") and each
+    #: redesign as it is asked (name, value, "request"): the tick record's hook
+    on_applied: Callable[[str, float, str], None] | None = None
 
     def add(self, p: Param) -> None:
         self.params.append(p)
@@ -120,6 +123,8 @@ class ParamStore:
             with self.lock if self.lock is not None else contextlib.nullcontext():
                 commit() if commit is not None else p.apply(value)
                 p.value = value
+                if self.on_applied is not None:
+                    self.on_applied(name, value, "set")
         except ValueError as exc:
             return False, f"{name}: {exc}"
         if self.on_change is not None:
@@ -141,6 +146,8 @@ class ParamStore:
         try:
             with self.lock if self.lock is not None else contextlib.nullcontext():
                 note = p.request(value)
+                if self.on_applied is not None:
+                    self.on_applied(name, value, "request")
         except ValueError as exc:
             return False, f"{name}: {exc}", False
         return True, note, True
@@ -189,6 +196,7 @@ COUNT_CATEGORIES = (
     "statustext_dropped",  # a queued STATUSTEXT pushed out of the full queue
     "can_clients_full",  # a CAN forward or filter request from a client beyond the limit
     "can_filter_expired",  # a CAN client's filter lapsed: the client fell silent
+    "ticks_dropped",  # lockstep ticks whose periodic sends were lost (the link far behind)
 )
 
 
@@ -278,8 +286,16 @@ class GroundLink:
         can_forward: bool = False,
         clock: Callable[[], float] = time.monotonic,
         unsigned_warning: tuple[str, float] | None = None,
+        driven: bool = False,
     ) -> None:
         self.link = link
+        #: lockstep: the periodic telemetry is timed by the loop's ticks (:meth:`due`),
+        #: each tick's sends from that tick's time and telemetry, whatever this thread's
+        #: timing; else by :meth:`service`'s ``now``
+        self.driven = driven
+        #: the ticks whose periodic sends are still to be made (driven only): (loop time,
+        #: telemetry); bounded, an overflow counted in ``counts["ticks_dropped"]``
+        self._due: deque[tuple[float, Telemetry]] = deque(maxlen=self.DUE_MAX)
         #: (text, period in s): a STATUSTEXT warning repeated while the link is unsigned
         self.unsigned_warning = unsigned_warning
         self._next_warning = 0.0
@@ -320,6 +336,22 @@ class GroundLink:
         self._text_id = 0  # the last chunked STATUSTEXT's id
         self._last_service = now
         self.last_rx = now
+
+    #: driven ticks waiting for this thread at most (a lockstep loop far ahead of it)
+    DUE_MAX = 100_000
+
+    def due(self, now: float, telemetry: Telemetry) -> None:
+        """A lockstep tick at loop time ``now`` with its telemetry (from the loop's
+        thread): its periodic sends are made by the next :meth:`service`, in order."""
+        if len(self._due) == self._due.maxlen:
+            self.counts["ticks_dropped"] += 1
+        self._due.append((now, telemetry))
+
+    def flush_due(self) -> None:
+        """Make the periodic sends of every tick still waiting (once this link's thread
+        has stopped: a lockstep run's last ticks are sent, not lost)."""
+        while self._due:
+            self._periodic(*self._due.popleft())
 
     def statustext(self, severity: str, text: str) -> None:
         """Queue a STATUSTEXT (from any thread); :meth:`service` sends it before anything
@@ -385,8 +417,8 @@ class GroundLink:
             self._tlog_failing = False
             self._send_text("notice", f"tlog resumed ({link.tlog_errors} errors)")
 
-    def _periodic(self, now: float) -> None:
-        tm = self.telemetry()
+    def _periodic(self, now: float, tm: Telemetry | None = None) -> None:
+        tm = tm if tm is not None else self.telemetry()
         if now >= self._next_hb:
             self._heartbeat(tm)
             self._next_hb = now + 1.0
@@ -698,7 +730,10 @@ class GroundLink:
         while self._landed:
             self._answer_landed(*self._landed.popleft())
         try:
-            self._periodic(now)
+            if self.driven:
+                self.flush_due()
+            else:
+                self._periodic(now)
             mono = self.clock()
             self._stream_params(mono - self._last_service)
             self.can.stream(mono - self._last_service)

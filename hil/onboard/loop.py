@@ -37,6 +37,7 @@ from hil.onboard.persist import Persister, Saved
 from hil.onboard.schedule import Schedule
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Event, Mode, Supervisor
+from hil.onboard.tickrecord import TickRecorder
 from protocols.codec import FAULTS, ControllerHeartbeat, FaultInject, Sender
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -151,6 +152,11 @@ class ControlLoop:
         )  # fmt: skip
         ts = supervisor.setup.ts_s
         delay = max(1, round(self.BACKGROUND_S / ts))
+        #: ticks from a background design's start to its due tick
+        self.delay_ticks = delay
+        #: the run folder's tick record (None: not recorded; :meth:`record_ticks`)
+        self.ticks: TickRecorder | None = None
+        self._ticks_trouble_said = False
         supervisor.use_background(
             Background(self.executor, wait=clock == "lockstep", delay_ticks=delay),
             redesign=Background(
@@ -211,6 +217,20 @@ class ControlLoop:
         elif ok and self.params.on_change is not None:
             self.persist()  # written on the persister's thread: the tick does not wait
 
+    def record_ticks(self, ticks: TickRecorder) -> None:
+        """Record every tick from now on (before the first tick and before any saved
+        parameter is restored): the parameters applied and redesigns asked through the
+        store, the mode requests, and the background designs' installs are recorded
+        where they enter the supervisor's state, at the tick the loop applies them."""
+        self.ticks = ticks
+        ticks.params = self.params.values
+        self.params.on_applied = ticks.param
+        sup = self.sup
+        sup.use_background(
+            ticks.wrap(sup.background, "design"),
+            redesign=ticks.wrap(sup.redesign_background, "redesign"),
+        )
+
     @property
     def bus(self) -> can.BusABC:
         """The bus in use now (the link may have reopened it)."""
@@ -220,6 +240,8 @@ class ControlLoop:
     def request_mode(self, mode: int) -> tuple[bool, str]:
         """From the ground link, which reports a refusal itself (one STATUSTEXT)."""
         with self.lock:
+            if self.ticks is not None:
+                self.ticks.mode_request(mode, self.t_s)
             return self.sup.request_mode(mode, self.t_s, announce=False)
 
     # --- persistence (the write itself happens on the persister's thread)
@@ -376,14 +398,25 @@ class ControlLoop:
         from protocols.codec import PitchState
 
         ps = sample if isinstance(sample, PitchState) else None
+        ticks = self.ticks
         with self.lock:
-            if self.link.last_status is not None:
-                self.sup.on_status(self.link.last_status)
+            if ticks is not None:
+                ticks.begin(self.t_s)
+            status = self.link.last_status
+            if status is not None:
+                self.sup.on_status(status)
             health = self.link.health
-            self.sup.on_bus_state(self.t_s, health.take_worst())
+            bus_state = health.take_worst()
+            self.sup.on_bus_state(self.t_s, bus_state)
+            silent_s = None
             if self.ground is not None:
-                self.sup.ground_station_lost(self.t_s, time.monotonic() - self.ground.last_rx)
+                silent_s = self.ground.clock() - self.ground.last_rx
+                self.sup.ground_station_lost(self.t_s, silent_s)
+            if ticks is not None:
+                ticks.consumed(ps, arrival_ns, status, bus_state, silent_s)
             res = self.sup.tick(self.t_s, ps, learn_later=True)
+            if ticks is not None:
+                ticks.decided(res.command_m, int(res.mode))
             tm = self.telemetry
             tm.mode = int(res.mode)
             pending = self.sup.pending if self.sup.pending is not None else self.sup.auto_mode
@@ -399,6 +432,8 @@ class ControlLoop:
             tm.f_est_hz, tm.a_est_deg = (
                 (est[0], math.degrees(est[1])) if est else (math.nan, math.nan)
             )
+        if self.ground is not None and self.ground.driven:  # lockstep: this tick's telemetry
+            self.ground.due(self.t_s, dataclasses.replace(tm))
         if self.persister is not None:
             self._persist_health(self.persister)
         self._report_bus_errors(ps is not None)
@@ -408,6 +443,11 @@ class ControlLoop:
             self.stats.latency_us.append(self.link.stats.latencies_us[-1])
         with self.lock:  # the controller's estimation and redesign, the command gone out
             self.sup.after_command(self.t_s)
+            if ticks is not None:
+                ticks.end()
+        if ticks is not None and ticks.writer.trouble and not self._ticks_trouble_said:
+            self._ticks_trouble_said = True  # said once, like the other persistence
+            self.sup.report(self.t_s, "warning", ticks.writer.trouble)
         if self.t_s >= self._next_can_heartbeat:  # CONTROLLER_HEARTBEAT, 1 Hz of loop time
             self._can_heartbeat(int(res.mode))
             self._next_can_heartbeat = self.t_s + 1.0 - 1e-9
@@ -577,6 +617,13 @@ class ControlLoop:
         self.stop_requested = True
         self.executor.shutdown(wait=False, cancel_futures=True)
         self.redesign_executor.shutdown(wait=False, cancel_futures=True)
+        if self.ticks is not None:
+            self.ticks.close()
         if self._ground_thread is not None:
             self._ground_thread.join(timeout=2.0)
+            if self._ground_thread.is_alive():
+                return
             self._ground_thread = None
+        if self.ground is not None:
+            with contextlib.suppress(Exception):  # a closed link: nothing more to send
+                self.ground.flush_due()

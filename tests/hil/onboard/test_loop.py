@@ -49,7 +49,9 @@ def test_operator_switches_mode_and_tunes_over_mavlink_while_the_loop_runs() -> 
         assert ok and got == -10.0
         ok, got, why = result["bad"]  # type: ignore[misc]
         assert not ok and got == -10.0 and "outside" in why
-        rig.loop.run(ticks=300)
+        # settled on the new reference: the operator's exchanges took a number of ticks
+        # that depends on the threads, so the settling time from the step is given whole
+        rig.loop.run(ticks=600)
         assert rig.loop.sup.mode == Mode.PID
         assert abs(rig.core.x[0] - math.radians(-10.0)) < math.radians(1.0)  # the new reference
         assert rig.loop.stats.samples >= 300
