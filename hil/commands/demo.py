@@ -40,6 +40,9 @@ from plant_sim.board import BoardConfig, BoardCore, BoardNode
 
 #: The demo runs the paper's Case 2 at the paper's period.
 DEMO_TS_S = 1.0
+#: The summary's keys that are wall-clock by nature: two runs with the same arguments
+#: write the same summary.json but for these (docs/replay.md).
+WALL_CLOCK_KEYS = ("wall_s",)
 
 
 def _phase_summary(

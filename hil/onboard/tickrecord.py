@@ -195,10 +195,14 @@ class TickWriter:
         self.capped = 0  #: records not written past ``max_bytes``
         self.errors = 0  #: records lost to a failing disk
         self.trouble = ""  #: the first trouble, said once by whoever reads it
-        self._file = self.path.open("wb")
-        self._file.write(MAGIC)
-        self._file.flush()
+        self._file = self.path.open("wb")  # an OSError here: the folder cannot be written
         self.bytes = len(MAGIC)
+        try:
+            self._file.write(MAGIC)
+            self._file.flush()
+        except OSError as exc:  # a full disk from the start: counted, the loop goes on
+            self.errors += 1
+            self._say(f"tick record: not written: {exc}")
         self._thread = threading.Thread(target=self._run, daemon=True, name="ticks")
         self._thread.start()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import can
 
@@ -26,6 +27,7 @@ class Rig:
         mavlink: dict[str, object] | None = None,
         noise_deg: float = 0.0,
         method: str = "robust",
+        run_dir: Path | None = None,
         **supervisor: object,
     ) -> None:
         import dataclasses
@@ -55,7 +57,10 @@ class Rig:
         )
         self.gcs = GroundStation(MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190))
         self.loop = build_loop(
-            self.cfg, self.cb, mav_url=f"udpout:127.0.0.1:{self.gcs.link.local_port}"
+            self.cfg,
+            self.cb,
+            mav_url=f"udpout:127.0.0.1:{self.gcs.link.local_port}",
+            run_dir=run_dir,
         )
         self.done = threading.Event()
         target = self._lockstep if clock == "lockstep" else self._realtime

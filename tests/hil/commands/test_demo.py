@@ -6,15 +6,19 @@ from __future__ import annotations
 import collections
 import json
 import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import can
 import cantools
 import numpy as np
+import pytest
 import rerun.chunk
 from pymavlink import mavutil
 
 from hil.cli import main
+from hil.commands.demo import WALL_CLOCK_KEYS
 from tests.helpers import ROOT
 
 
@@ -77,3 +81,26 @@ def test_the_demo_can_log_names_the_bus_for_both_sides(tmp_path: Path) -> None:
     assert main(["demo", "--out", str(out), "--duration-s", "60", "--switch-at-s", "30"]) == 0
     channels = {m.channel for m in can.LogReader(str(out / "can.log"))}
     assert len(channels) == 1 and next(iter(channels)).startswith("demo-"), channels
+
+
+@pytest.mark.wallclock  # a CPU-burning process beside one of the runs
+def test_two_demos_write_the_same_summary_whatever_the_threads_do(tmp_path: Path) -> None:
+    """The loop is lockstep on simulated time; the ground link's telemetry goes out at its
+    ticks, so neither a loaded CPU nor thread timing changes a count or a figure."""
+    argv = ["demo", "--duration-s", "300", "--switch-at-s", "150"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        assert main([*argv, "--out", str(tmp_path / "b")]) == 0
+    finally:
+        for p in burners:
+            p.kill()
+            p.wait(timeout=10)
+    a, b = (json.loads((tmp_path / r / "summary.json").read_text()) for r in "ab")
+    assert WALL_CLOCK_KEYS == ("wall_s",)  # named in docs/replay.md
+    for key in WALL_CLOCK_KEYS:
+        a.pop(key), b.pop(key)
+    assert a == b
+    assert a["mavlink"]["sent"]["HEARTBEAT"] >= 299  # one a second of loop time
+    ticks = (tmp_path / "a" / "ticks").read_bytes(), (tmp_path / "b" / "ticks").read_bytes()
+    assert len(ticks[0]) == len(ticks[1])  # the same records (stamps aside: wall clock)

@@ -1,0 +1,152 @@
+"""hil replay on run folders made here on simulated time: a lockstep demo and a loop tuned
+live over MAVLink (a mode switch, a PARAM_SET, a redesign in the worker process) replay
+exactly over every tick; a torn record replays up to the tear; an incomplete folder or
+one from another software version is refused, naming what is missing; a what-if with
+other gains reports where it first differs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hil.cli import main
+from hil.onboard import tickrecord
+from hil.onboard.replay import replay_folder
+from hil.onboard.supervisor import Mode
+from tests.helpers.loop import Rig
+
+DEMO_S, SWITCH_S = 300, 150
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("replay") / "demo"
+    argv = ["demo", "--out", str(out), "--duration-s", str(DEMO_S), "--switch-at-s", str(SWITCH_S)]
+    assert main(argv) == 0
+    return out
+
+
+def _copy(demo: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "run"
+    shutil.copytree(demo, dst)
+    return dst
+
+
+def _replay(argv: list[str], tmp_path: Path) -> tuple[int, dict[str, Any]]:
+    out = tmp_path / "replay.json"
+    rc = main(["replay", *argv, "--json", str(out)])
+    return rc, json.loads(out.read_text()) if out.exists() else {}
+
+
+def test_a_lockstep_demo_replays_exactly_over_every_tick(demo: Path, tmp_path: Path) -> None:
+    records = tickrecord.read(demo / "ticks").records
+    assert [r["k"] for r in records] == list(range(DEMO_S))  # every tick, none lost
+    switch = [r for r in records if r["pre"]]  # the ground station's mode request, logged
+    assert switch[0]["pre"] == [["mode", int(Mode.ADAPTIVE_RS), float(SWITCH_S)]]
+    rc, got = _replay([str(demo)], tmp_path)
+    assert rc == 0
+    assert got["ticks_compared"] == DEMO_S
+    assert got["max_abs_diff"] == 0.0 and got["first_difference"] is None
+    assert got["first_state_difference"] is None and got["initial_state_hash_equal"]
+    assert got["identical"] and got["torn"] == "" and got["stopped"] == ""
+
+
+def test_a_torn_record_replays_up_to_the_tear(demo: Path, tmp_path: Path) -> None:
+    run = _copy(demo, tmp_path)
+    data = (run / "ticks").read_bytes()
+    (run / "ticks").write_bytes(data[:-7])  # killed mid-write
+    rc, got = _replay([str(run)], tmp_path)
+    assert rc == 0 and got["ticks_compared"] == DEMO_S - 1
+    assert "torn" in got["torn"] and got["max_abs_diff"] == 0.0
+
+
+@pytest.mark.parametrize("missing", tickrecord.RUN_FILES)
+def test_an_incomplete_folder_is_refused_naming_the_file(
+    demo: Path, tmp_path: Path, missing: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = _copy(demo, tmp_path)
+    (run / missing).unlink()
+    rc, got = _replay([str(run)], tmp_path)
+    err = capsys.readouterr().err
+    assert rc == 2 and not got
+    assert f"missing {missing}" in err and "incomplete" in err
+
+
+def test_a_folder_from_another_software_version_is_refused(
+    demo: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = _copy(demo, tmp_path)
+    initial = json.loads((run / "initial.json").read_text())
+    initial["software"]["decision_sources"] = "0123456789abcdef"
+    (run / "initial.json").write_text(json.dumps(initial))
+    rc, _ = _replay([str(run)], tmp_path)
+    assert rc == 2 and "another software version" in capsys.readouterr().err
+
+
+def test_a_what_if_with_other_gains_reports_its_first_difference(
+    demo: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    what_if = tmp_path / "slower.toml"
+    what_if.write_text("[poles]\nwn_rad_s = 0.5\n")
+    rc, got = _replay([str(demo), "--config", str(what_if)], tmp_path)
+    assert rc == 1 and got["what_if"]
+    fd = got["first_difference"]
+    assert fd is not None and fd["logged"] != fd["replayed"] and got["max_abs_diff"] > 0
+    assert fd["state_hash"] is not None and fd["state_hash"]["tick"] <= fd["tick"]
+    assert "exact only up to the first differing command" in got["note"]
+    assert "exact only up to the first differing command" in capsys.readouterr().out
+
+
+def test_the_paper_method_what_if_differs_only_once_it_is_engaged(
+    demo: Path, tmp_path: Path
+) -> None:
+    what_if = tmp_path / "paper.toml"
+    what_if.write_text('[adaptive]\nmethod = "paper"\n')
+    rc, got = _replay([str(demo), "--config", str(what_if)], tmp_path)
+    assert rc == 1 and got["first_difference"]["tick"] >= SWITCH_S  # PID until the switch
+    assert got["ticks_compared"] == DEMO_S
+
+
+def test_live_operator_changes_and_a_redesign_replay_exactly(tmp_path: Path) -> None:
+    """Mode requests, PARAM_SETs and a redesign made in the worker process arrive from
+    the MAVLink thread while the loop runs: each is replayed at the tick it was applied."""
+    run = tmp_path / "run"
+    run.mkdir()
+    rig = Rig(run_dir=run)
+    try:
+        rig.loop.run(ticks=20)
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["pid"] = rig.gcs.set_mode(int(Mode.PID))
+            result["ref"] = rig.gcs.param_set("PITCH_REF_DEG", -12.0)
+            result["lam"] = rig.gcs.param_set("RLS_LAMBDA", 0.99)
+            result["wn"] = rig.gcs.param_set("POLE_WN", 0.8, timeout_s=60.0)
+            result["rs"] = rig.gcs.set_mode(int(Mode.ADAPTIVE_RS))
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=5)
+        rig.loop.run(ticks=200)
+        ticks = rig.loop.stats.ticks
+    finally:
+        rig.close()
+    assert result["pid"] == (True, "ACCEPTED") and result["rs"] == (True, "ACCEPTED")
+    assert all(result[k][0] for k in ("ref", "lam", "wn")), result  # type: ignore[index]
+    records = tickrecord.read(run / "ticks").records
+    assert len(records) == ticks
+    events = [ev for r in records for ev in (*r["pre"], *r["mid"])]
+    assert any(ev[:2] == ["param", "POLE_WN"] and ev[3] == "request" for ev in events)
+    assert any(ev[:2] == ["param", "PITCH_REF_DEG"] and ev[3] == "set" for ev in events)
+    assert sum(ev[0] == "mode" for ev in events) == 2
+    assert any(job[0] == "redesign" for r in records for job in r["jobs"])  # installed
+    got = replay_folder(run)
+    assert got.ticks_compared == ticks and got.refused == []
+    assert got.max_abs_diff == 0.0 and got.first_difference is None
+    assert got.first_state_difference is None and got.identical
