@@ -52,6 +52,10 @@ BAD_ARGS: list[tuple[list[str], str]] = [
     (["lockstep", "--controller", "rs", "--freq-hz", "6", "--period-s", "0.1"], "Nyquist"),
     (["run", "--duration-s", "-1"], "--duration-s"),
     (["run", "--config", "/nonexistent.toml"], "/nonexistent.toml"),
+    (["run", "--out", "/proc/nope"], "/proc/nope"),
+    (["replay", "/nonexistent/run"], "/nonexistent/run"),
+    (["replay", "/proc/self"], "missing config.toml"),
+    (["replay", "/proc/self", "--json", "/nonexistent/dir/r.json"], "/nonexistent/dir"),
     (["design", "--disturbance-hz", "0.6", "--ts", "1"], "Nyquist frequency 0.5 Hz"),
     (["design", "--disturbance-hz", "0.5", "--ts", "1"], "Nyquist frequency 0.5 Hz"),
     (["design", "--ts", "0"], "--ts"),
@@ -277,12 +281,13 @@ def _help(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
 
 def test_every_command_has_help_with_defaults(capsys: pytest.CaptureFixture[str]) -> None:
     top = _help([], capsys)
-    commands = ["demo", "run", "gcs", "plant", "lockstep", "paper", "design", "bench"]
+    commands = ["demo", "run", "replay", "gcs", "plant", "lockstep", "paper", "design", "bench"]
     for name in commands:
         assert name in top
     for argv in (
         ["demo"],
         ["run"],
+        ["replay"],
         ["gcs"],
         ["plant"],
         ["lockstep"],

@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 
+from controller.adaptive import Background
 from hil.config import AdaptiveConfig, Config, load, load_over, to_toml
 from hil.onboard import tickrecord
 
@@ -98,3 +101,39 @@ def test_a_what_if_lays_its_tables_over_the_folders(tmp_path: Path) -> None:
     (tmp_path / "paper.toml").write_text('[adaptive]\nmethod = "paper"\n')
     got = load_over(tmp_path / "config.toml", tmp_path / "paper.toml")
     assert got == dataclasses.replace(base, adaptive=AdaptiveConfig(method="paper"))
+
+
+def test_a_designs_install_is_recorded_and_replayed_at_the_same_clock() -> None:
+    """A real-time job lands when its thread is done (wait=False), at a clock thread
+    timing decides; the record numbers it, and the replay installs it exactly there."""
+    gate = threading.Event()
+    installs: list[list[object]] = []
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        live = tickrecord.RecordedBackground(
+            Background(pool, wait=False, delay_ticks=2),
+            "design",
+            lambda *a: installs.append(["design", *a[1:]]),
+        )
+        jobs = [live.start("sea", 0, lambda x: x, 10), live.start("sea", 1, gate.wait, 30)]
+        landed: dict[int, int] = {}
+        for clock in range(2, 40):
+            if clock == 7:
+                gate.set()  # the second design finishes late
+                jobs[1].future.result(timeout=10)
+            for i, job in enumerate(jobs):
+                if i not in landed and live.take(job, clock) is not None:
+                    landed[i] = clock
+    assert landed == {0: 2, 1: 7}
+    assert installs == [["design", 0, "sea", 0, 2], ["design", 1, "sea", 1, 7]]
+    replay = tickrecord.ReplayBackground(
+        tickrecord.landings([{"jobs": installs}], "design"), delay_ticks=2
+    )
+    again = [replay.start("sea", 0, lambda x: x, 10), replay.start("sea", 1, lambda: True)]
+    when = {}
+    for clock in range(2, 40):
+        for i, job in enumerate(again):
+            if i not in when and (out := replay.take(job, clock)) is not None:
+                when[i] = (clock, out.result)
+    assert when == {0: (2, 10), 1: (7, True)}
+    unlogged = replay.start("sea", 5, lambda: 1)  # the record never installed it
+    assert all(replay.take(unlogged, c) is None for c in range(5, 100))
