@@ -197,7 +197,9 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
             MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190, key=key, link_id=1)
         )
         stack.callback(gcs.close)
-        recorder = Recorder("rrd", str(out / "recording.rrd"), block_s=1.0)
+        # lockstep: the loop waits for the writer rather than drop (a loaded machine starved
+        # the writer thread past 1 s: 97 records dropped in one of two 4000 s demos)
+        recorder = Recorder("rrd", str(out / "recording.rrd"), block_s=10.0)
         stack.callback(recorder.close)
 
         def collect(t_s: float, ps: Any, res: Any) -> None:
