@@ -78,7 +78,7 @@ def build_loop(
             delay_ticks=loop.delay_ticks,
             max_bytes=int(cfg.record.ticks_max_mb * 2**20),
         )
-        loop.record_ticks(ticks)
+        ticks.attach(loop)
     if cfg.mavlink.can_forward and loop.ground is not None:
         _forward_can(loop, loop.ground)
     if recorder is not None:

@@ -200,6 +200,11 @@ COUNT_CATEGORIES = (
 )
 
 
+#: lockstep ticks waiting for the ground link's thread at most (a loop far ahead of it);
+#: an overflow is counted in ``counts["ticks_dropped"]``
+DUE_MAX = 100_000
+
+
 class TokenBucket:
     """``rate_hz`` tokens a second, at most ``burst`` saved; time from the caller."""
 
@@ -289,13 +294,10 @@ class GroundLink:
         driven: bool = False,
     ) -> None:
         self.link = link
-        #: lockstep: the periodic telemetry is timed by the loop's ticks (:meth:`due`),
-        #: each tick's sends from that tick's time and telemetry, whatever this thread's
-        #: timing; else by :meth:`service`'s ``now``
+        #: lockstep: the periodic telemetry timed by the loop's ticks (:meth:`due`), not
+        #: by :meth:`service`'s ``now``; (loop time, telemetry) of those still to send
         self.driven = driven
-        #: the ticks whose periodic sends are still to be made (driven only): (loop time,
-        #: telemetry); bounded, an overflow counted in ``counts["ticks_dropped"]``
-        self._due: deque[tuple[float, Telemetry]] = deque(maxlen=self.DUE_MAX)
+        self._due: deque[tuple[float, Telemetry]] = deque(maxlen=DUE_MAX)
         #: (text, period in s): a STATUSTEXT warning repeated while the link is unsigned
         self.unsigned_warning = unsigned_warning
         self._next_warning = 0.0
@@ -337,9 +339,6 @@ class GroundLink:
         self._last_service = now
         self.last_rx = now
 
-    #: driven ticks waiting for this thread at most (a lockstep loop far ahead of it)
-    DUE_MAX = 100_000
-
     def due(self, now: float, telemetry: Telemetry) -> None:
         """A lockstep tick at loop time ``now`` with its telemetry (from the loop's
         thread): its periodic sends are made by the next :meth:`service`, in order."""
@@ -349,9 +348,14 @@ class GroundLink:
 
     def flush_due(self) -> None:
         """Make the periodic sends of every tick still waiting (once this link's thread
-        has stopped: a lockstep run's last ticks are sent, not lost)."""
-        while self._due:
-            self._periodic(*self._due.popleft())
+        has stopped: a lockstep run's last ticks are sent, not lost). Never raises:
+        what cannot be sent (a closed link) is counted as a handler error."""
+        try:
+            while self._due:
+                self._periodic(*self._due.popleft())
+        except Exception as exc:
+            self._due.clear()
+            self._handler_failed("send", exc)
 
     def statustext(self, severity: str, text: str) -> None:
         """Queue a STATUSTEXT (from any thread); :meth:`service` sends it before anything

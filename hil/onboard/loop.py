@@ -151,12 +151,10 @@ class ControlLoop:
             initializer=design_worker_init,
         )  # fmt: skip
         ts = supervisor.setup.ts_s
-        delay = max(1, round(self.BACKGROUND_S / ts))
         #: ticks from a background design's start to its due tick
-        self.delay_ticks = delay
-        #: the run folder's tick record (None: not recorded; :meth:`record_ticks`)
+        self.delay_ticks = delay = max(1, round(self.BACKGROUND_S / ts))
+        #: the run folder's tick record (None: none; :func:`hil.onboard.tickrecord.attach`)
         self.ticks: TickRecorder | None = None
-        self._ticks_trouble_said = False
         supervisor.use_background(
             Background(self.executor, wait=clock == "lockstep", delay_ticks=delay),
             redesign=Background(
@@ -216,20 +214,6 @@ class ControlLoop:
             self.ground.param_landed(name, value, ok, why)
         elif ok and self.params.on_change is not None:
             self.persist()  # written on the persister's thread: the tick does not wait
-
-    def record_ticks(self, ticks: TickRecorder) -> None:
-        """Record every tick from now on (before the first tick and before any saved
-        parameter is restored): the parameters applied and redesigns asked through the
-        store, the mode requests, and the background designs' installs are recorded
-        where they enter the supervisor's state, at the tick the loop applies them."""
-        self.ticks = ticks
-        ticks.params = self.params.values
-        self.params.on_applied = ticks.param
-        sup = self.sup
-        sup.use_background(
-            ticks.wrap(sup.background, "design"),
-            redesign=ticks.wrap(sup.redesign_background, "redesign"),
-        )
 
     @property
     def bus(self) -> can.BusABC:
@@ -408,9 +392,8 @@ class ControlLoop:
             health = self.link.health
             bus_state = health.take_worst()
             self.sup.on_bus_state(self.t_s, bus_state)
-            silent_s = None
-            if self.ground is not None:
-                silent_s = self.ground.clock() - self.ground.last_rx
+            silent_s = None if self.ground is None else self.ground.clock() - self.ground.last_rx
+            if silent_s is not None:
                 self.sup.ground_station_lost(self.t_s, silent_s)
             if ticks is not None:
                 ticks.consumed(ps, arrival_ns, status, bus_state, silent_s)
@@ -444,10 +427,7 @@ class ControlLoop:
         with self.lock:  # the controller's estimation and redesign, the command gone out
             self.sup.after_command(self.t_s)
             if ticks is not None:
-                ticks.end()
-        if ticks is not None and ticks.writer.trouble and not self._ticks_trouble_said:
-            self._ticks_trouble_said = True  # said once, like the other persistence
-            self.sup.report(self.t_s, "warning", ticks.writer.trouble)
+                ticks.end()  # its trouble said once, like the other persistence's
         if self.t_s >= self._next_can_heartbeat:  # CONTROLLER_HEARTBEAT, 1 Hz of loop time
             self._can_heartbeat(int(res.mode))
             self._next_can_heartbeat = self.t_s + 1.0 - 1e-9
@@ -624,6 +604,5 @@ class ControlLoop:
             if self._ground_thread.is_alive():
                 return
             self._ground_thread = None
-        if self.ground is not None:
-            with contextlib.suppress(Exception):  # a closed link: nothing more to send
-                self.ground.flush_due()
+        if self.ground is not None:  # a lockstep run's last ticks' telemetry
+            self.ground.flush_due()

@@ -56,7 +56,7 @@ RECORD_MAX = 1 << 20
 FLUSH_S = 0.5
 #: records waiting for the writer at most; past it a record is dropped (counted)
 QUEUE_MAX = 20_000
-#: the default cap on ``ticks`` (bytes): about 60 h at 10 Hz
+#: the default cap on ``ticks`` (bytes): about 40 h at 10 Hz (some 180 bytes a tick)
 DEFAULT_MAX_BYTES = 256 * 2**20
 #: the files a run folder needs for replay
 RUN_FILES = ("config.toml", "params.json", "initial.json", "ticks")
@@ -331,7 +331,23 @@ class TickRecorder:
         self._rec: dict[str, Any] | None = None
         self._status: SliderStatus | None = None
         self.ticks = 0  #: records made
+        self._trouble_said = False
         self.params: Callable[[], dict[str, float]] = dict  #: the parameters in force
+
+    def attach(self, loop: Any) -> None:
+        """Record every tick of ``loop`` from now on (before its first tick and before
+        any saved parameter is restored): the parameters applied and redesigns asked
+        through its store, its mode requests (:meth:`ControlLoop.request_mode`), and
+        the background designs' installs are recorded where they enter the
+        supervisor's state, at the tick the loop applies them."""
+        loop.ticks = self
+        self.params = loop.params.values
+        loop.params.on_applied = self.param
+        sup = loop.sup
+        sup.use_background(
+            self.wrap(sup.background, "design"),
+            redesign=self.wrap(sup.redesign_background, "redesign"),
+        )
 
     def wrap(self, background: Background, name: str) -> RecordedBackground:
         """``background`` with its installs recorded (``name``: "design" or "redesign")."""
@@ -400,7 +416,11 @@ class TickRecorder:
         """The tick's learning is done: its state hash, and the record is queued."""
         if self._rec is not None:
             self._rec["h"] = state_hash(self.sup)
+            t_s = self._rec["t"]
             self._finish()
+            if self.writer.trouble and not self._trouble_said:
+                self._trouble_said = True  # said once, like the other persistence
+                self.sup.report(t_s, "warning", self.writer.trouble)
 
     def _finish(self) -> None:
         assert self._rec is not None
