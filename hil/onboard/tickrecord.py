@@ -188,7 +188,9 @@ class TickWriter:
     def __init__(self, path: str | Path, *, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
         self.path = Path(path)
         self.max_bytes = max_bytes
-        self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue(maxsize=QUEUE_MAX)
+        self._queue: queue.Queue[dict[str, Any] | tuple[Path, str] | None] = queue.Queue(
+            maxsize=QUEUE_MAX
+        )
         self.written = 0  #: records written
         self.bytes = 0  #: bytes written (the header included)
         self.dropped = 0  #: records lost to a full queue
@@ -206,8 +208,9 @@ class TickWriter:
         self._thread = threading.Thread(target=self._run, daemon=True, name="ticks")
         self._thread.start()
 
-    def put(self, record: dict[str, Any]) -> None:
-        """Queue one record (the loop's thread; never waits)."""
+    def put(self, record: dict[str, Any] | tuple[Path, str]) -> None:
+        """Queue one record, or a (path, text) file to write beside it (the loop's
+        thread; never waits)."""
         try:
             self._queue.put_nowait(record)
         except queue.Full:
@@ -227,7 +230,9 @@ class TickWriter:
                 rec = {}
             if rec is None:
                 break
-            if rec:
+            if isinstance(rec, tuple):
+                self._write_file(*rec)
+            elif rec:
                 self._write(rec)
             if time.monotonic() - last_flush >= FLUSH_S:
                 self._flush()
@@ -253,6 +258,13 @@ class TickWriter:
             return
         self.written += 1
         self.bytes += len(data)
+
+    def _write_file(self, path: Path, text: str) -> None:
+        try:
+            path.write_text(text)
+        except OSError as exc:
+            self.errors += 1
+            self._say(f"tick record: {path.name} not written: {exc}")
 
     def _flush(self) -> None:
         try:
@@ -443,9 +455,9 @@ class TickRecorder:
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
         params = {k: v for k, v in self.params().items() if math.isfinite(v)}
-        with contextlib.suppress(OSError):  # a failing disk is said by the writer
-            (self.folder / "params.json").write_text(json.dumps(params, indent=2) + "\n")
-            (self.folder / "initial.json").write_text(json.dumps(initial, indent=2) + "\n")
+        # written by the writer's thread, before the first record: no disk on the tick
+        self.writer.put((self.folder / "params.json", json.dumps(params, indent=2) + "\n"))
+        self.writer.put((self.folder / "initial.json", json.dumps(initial, indent=2) + "\n"))
 
     def close(self) -> None:
         """End the record (the last tick, if it ended, is in it)."""
