@@ -40,6 +40,9 @@ from plant_sim.board import BoardConfig, BoardCore, BoardNode
 
 #: The demo runs the paper's Case 2 at the paper's period.
 DEMO_TS_S = 1.0
+#: The summary's keys that are wall-clock by nature: two runs with the same arguments
+#: write the same summary.json but for these (docs/replay.md).
+WALL_CLOCK_KEYS = ("wall_s",)
 
 
 def _phase_summary(
@@ -194,7 +197,9 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
             MavLink("udpin:127.0.0.1:0", system_id=255, component_id=190, key=key, link_id=1)
         )
         stack.callback(gcs.close)
-        recorder = Recorder("rrd", str(out / "recording.rrd"), block_s=1.0)
+        # lockstep: the loop waits for the writer rather than drop (a loaded machine starved
+        # the writer thread past 1 s: 97 records dropped in one of two 4000 s demos)
+        recorder = Recorder("rrd", str(out / "recording.rrd"), block_s=10.0)
         stack.callback(recorder.close)
 
         def collect(t_s: float, ps: Any, res: Any) -> None:
@@ -218,6 +223,7 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
             mav_url=f"udpout:127.0.0.1:{gcs.link.local_port}",
             tlog=str(out / "telemetry.tlog"),
             on_tick=collect,
+            run_dir=out,
         )
         if loop.ground is not None:
             stack.callback(loop.ground.link.close)
@@ -273,7 +279,17 @@ def run_demo(out: Path, cfg: Config, *, duration_s: float, switch_at_s: float) -
         "mavlink": {"sent": dict(loop.ground.link.sent) if loop.ground else {}},
         "recording_dropped": recorder.stats.dropped,
         "wall_s": time.perf_counter() - t_wall,
-        "files": ["recording.rrd", "can.log", "telemetry.tlog", "summary.json", "demo.png"],
+        "files": [
+            "recording.rrd",
+            "can.log",
+            "telemetry.tlog",
+            "summary.json",
+            "demo.png",
+            "config.toml",
+            "params.json",
+            "initial.json",
+            "ticks",
+        ],
     }
     _plot(out / "demo.png", t, y, r, u, f_est, switch_at_s)
     (out / "summary.json").write_text(
