@@ -429,8 +429,11 @@ def bench_sweep(*, scenarios: int = 16, phase: Phase = _quiet) -> dict[str, Any]
     )
     cores = os.cpu_count() or 1
     out: dict[str, Any] = {"scenarios": scenarios, "cores": cores, "ts_s": 1.0}
+    from controller.memo import clear_all
+
     for label, jobs in (("1", 1), ("all", cores)):
         phase(f"{scenarios} scenarios with --jobs {jobs}")
+        clear_all()  # each timing starts cold, as its worker processes do (no disk cache)
         t0 = time.perf_counter()
         done = sweep.execute(specs, jobs=jobs)
         wall = time.perf_counter() - t0
