@@ -390,6 +390,10 @@ def _loop_run(
     }
 
 
+#: the sea row's shortest run (s): its first solve comes at 40 s, then one every 5 s
+SEA_ROW_MIN_S = 70.0
+
+
 def bench_loop(
     *,
     seconds: float = 60.0,
@@ -407,8 +411,11 @@ def bench_loop(
         phase(f"the loop at {r:g} Hz for {seconds:g} s of real time")
         rows.append(_loop_run(r, seconds))
     if sea:
-        phase(f"the loop at 10 Hz on a sea, a broadband solve every 5 s, {seconds:g} s")
-        rows.append(_loop_run(10.0, seconds, sea_solve_every_s=5.0))
+        # the shortened monitor solves first after 40 s: the row runs long enough for
+        # several solves whatever --seconds says (a row with none measures nothing)
+        sea_s = max(seconds, SEA_ROW_MIN_S)
+        phase(f"the loop at 10 Hz on a sea, a broadband solve every 5 s, {sea_s:g} s")
+        rows.append(_loop_run(10.0, sea_s, sea_solve_every_s=5.0))
     return rows
 
 
@@ -491,14 +498,18 @@ def main(args: argparse.Namespace) -> int:
     if args.what == "loop":
         with _phases() as phase:
             rows = bench_loop(seconds=args.seconds, phase=phase)
-        tab = Table(title=f"onboard loop in real time, {args.seconds:g} s a rate")
+        tab = Table(title=f"onboard loop in real time, {args.seconds:g} s a rate (sea: longer)")
         for col in ("rate", "lateness med/p99/max (us)", "missed", "latency med/p99 (us)"):
             tab.add_column(col, justify="right")
         for r in rows:
             la, lt = r["lateness_us"], r["latency_us"]
             tab.add_row(
                 f"{r['rate_hz']:g} Hz"
-                + (f", sea ({r['broadband_solves']} solves)" if r.get("sea") else ""),
+                + (
+                    f", sea ({r['broadband_solves']} solves in {r['seconds']:g} s)"
+                    if r.get("sea")
+                    else ""
+                ),
                 f"{la['median']:.0f} / {la['p99']:.0f} / {la['max']:.0f}",
                 str(r["missed_deadlines"]),
                 f"{lt['median']:.0f} / {lt['p99']:.0f}",

@@ -38,3 +38,26 @@ def test_bench_can_reports_its_keys(tmp_path: Path) -> None:
         assert res["udp_multicast_cycles_per_s"] > 0
     else:
         assert res["udp_multicast_cycles_per_s"] is None and res["udp_multicast_skipped"]
+
+
+def test_the_loop_benchs_sea_row_runs_long_enough_for_its_solves(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The sea row's first broadband solve comes after 40 s: with --seconds 30 (CI's) it
+    ran 30 s and reported 0 solves, measuring nothing. The plain rows take --seconds, the
+    sea row at least SEA_ROW_MIN_S."""
+    from hil.commands import bench
+
+    asked: list[tuple[float, float, float | None]] = []
+
+    def fake(rate_hz: float, seconds: float, *, sea_solve_every_s: float | None = None) -> dict:
+        asked.append((rate_hz, seconds, sea_solve_every_s))
+        return {}
+
+    monkeypatch.setattr(bench, "_loop_run", fake)
+    bench.bench_loop(seconds=30.0)
+    assert asked == [(10.0, 30.0, None), (100.0, 30.0, None), (10.0, bench.SEA_ROW_MIN_S, 5.0)]
+    assert bench.SEA_ROW_MIN_S >= 40.0 + 3 * 5.0  # several solves after the first at 40 s
+    asked.clear()
+    bench.bench_loop(seconds=120.0)
+    assert asked[-1] == (10.0, 120.0, 5.0)
