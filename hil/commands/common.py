@@ -78,6 +78,18 @@ def check_output_dir(path: str | Path | None, flag: str) -> None:
         raise ConfigError(f"{flag} {path}: {probe} is not writable")
 
 
+def make_output_dir(path: str | Path, flag: str) -> Path:
+    """:func:`check_output_dir`, then make the folder (ConfigError naming ``flag`` if the
+    system refuses)."""
+    out = Path(path)
+    check_output_dir(out, flag)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{flag} {out}: cannot make the folder: {exc.strerror}") from exc
+    return out
+
+
 def write_json(path: str, data: Any) -> None:
     """Write ``data`` (non-finite floats as null); the folder must exist."""
     check_output_file(path, "--json")

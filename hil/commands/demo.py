@@ -27,7 +27,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from hil.bus import unique_virtual_channel
-from hil.commands.common import RunError, check_output_dir, console, fmt, jsonable
+from hil.commands.common import RunError, console, fmt, jsonable, make_output_dir
 from hil.config import Config, ConfigError, load
 from hil.ground.gcs import GroundStation
 from hil.ground.mav import MavError, MavLink, load_key
@@ -134,11 +134,7 @@ def main(args: argparse.Namespace) -> int:
             f" {duration_s:g}), at least {DEMO_TS_S:g} s from either end"
         )
     cfg = load(args.config)
-    check_output_dir(out, "--out")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot make the folder: {exc.strerror}") from exc
+    make_output_dir(out, "--out")
     try:
         return run_demo(out, cfg, duration_s=duration_s, switch_at_s=switch_at_s)
     except BaseException as exc:

@@ -24,12 +24,12 @@ import numpy as np
 from hil.bus import bus_kwargs, open_bus
 from hil.commands.common import (
     RunError,
-    check_output_dir,
     check_output_file,
     console,
     jsonable,
+    make_output_dir,
 )
-from hil.config import Config, ConfigError, load
+from hil.config import Config, load
 from hil.onboard.build import build_loop, require_signing
 from hil.onboard.loop import ControlLoop, try_realtime
 from hil.onboard.sdnotify import Notifier
@@ -192,11 +192,7 @@ def _run_folder(args: argparse.Namespace, cfg: Config) -> tuple[Path | None, Con
     if not args.out:
         return None, cfg
     out = Path(args.out)
-    check_output_dir(out, "--out")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot make the folder: {exc.strerror}") from exc
+    make_output_dir(out, "--out")
     if not cfg.mavlink.tlog:
         cfg = dataclasses.replace(
             cfg, mavlink=dataclasses.replace(cfg.mavlink, tlog=str(out / "telemetry.tlog"))

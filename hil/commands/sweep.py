@@ -196,18 +196,19 @@ def design_caches(tune_cache: str | None, *, off: bool) -> Iterator[None]:
         want[SWITCH] = "off"
     before = {k: os.environ.get(k) for k in want}
     try:
-        for k, v in want.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        _set_environ(want)
         yield
     finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        _set_environ(before)
+
+
+def _set_environ(values: dict[str, str | None]) -> None:
+    """Set each variable (None: remove it)."""
+    for k, v in values.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 def main(args: argparse.Namespace) -> int:
