@@ -26,6 +26,12 @@ from tests.helpers.loop import Rig
 from tests.helpers.simboard import SimBoardBus
 from tests.helpers.systemd import FakeSystemd
 
+#: while an operator thread waits for an answer, the lockstep loop yields this long (wall s)
+#: between bursts of ticks: in lockstep the link's telemetry follows loop time, and a loop
+#: racing ahead at thousands of ticks a wall second floods the ground station's socket
+#: until the answer it waits for is dropped (seen once in CI: "no PARAM_VALUE")
+PACE_S = 0.002
+
 
 def test_operator_switches_mode_and_tunes_over_mavlink_while_the_loop_runs() -> None:
     rig = Rig()
@@ -44,6 +50,7 @@ def test_operator_switches_mode_and_tunes_over_mavlink_while_the_loop_runs() -> 
         op.start()
         while op.is_alive():
             rig.loop.run(ticks=5)
+            op.join(timeout=PACE_S)  # see PACE_S
         assert result["mode"] == (True, "ACCEPTED")
         ok, got, _ = result["ref"]  # type: ignore[misc]
         assert ok and got == -10.0
@@ -128,6 +135,7 @@ def test_a_refused_mode_is_one_line_with_the_vehicles_reason() -> None:
         op.start()
         while op.is_alive():
             rig.loop.run(ticks=2)
+            op.join(timeout=PACE_S)  # see PACE_S
         ok, why = result["rs"]  # type: ignore[misc]
         assert not ok
         assert why == "RS refused: board fault (slider_fault)"
@@ -151,6 +159,7 @@ def test_rs_tone_over_param_set_redesigns_and_refuses_at_nyquist() -> None:
         op.start()
         while op.is_alive():
             rig.loop.run(ticks=2)
+            op.join(timeout=PACE_S)  # see PACE_S
         ok, got, _ = result["ok"]  # type: ignore[misc]
         assert ok and math.isclose(got, 0.08, rel_tol=1e-6)
         assert math.isclose(rig.loop.sup.cfg.rs_disturbance_hz, 0.08, rel_tol=1e-6)  # REAL32
@@ -197,6 +206,7 @@ def _operate(rig: Rig, fn: object) -> dict[str, object]:
     op.start()
     while op.is_alive():
         rig.loop.run(ticks=2)
+        op.join(timeout=PACE_S)  # see PACE_S
     return result
 
 
@@ -605,6 +615,7 @@ def test_a_refused_gain_is_answered_with_the_value_in_force_and_the_margin() -> 
         op.start()
         while op.is_alive():
             rig.loop.run(ticks=2)
+            op.join(timeout=PACE_S)  # see PACE_S
         ok, got, why = result["kd"]  # type: ignore[misc]
         assert not ok and math.isclose(got, kd, rel_tol=1e-6, abs_tol=1e-9)
         assert "refused PID_KD" in why and any(w in why for w in _MARGIN_WORDS), why
