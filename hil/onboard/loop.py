@@ -86,10 +86,20 @@ class LoopStats:
 
 
 def try_realtime(priority: int) -> str:
-    """SCHED_FIFO, locked memory, frozen GC where permitted; says what it got."""
+    """SCHED_FIFO for the calling thread alone, locked memory, frozen GC where permitted;
+    says what it got.
+
+    The policy is set with SCHED_RESET_ON_FORK: every thread and process started from this
+    thread afterwards (the ground link's thread, the background design's thread, the
+    design worker's forkserver, a status printer) is an ordinary one. Inherited, a design
+    thread's seconds of solving or the forkserver's start-up ran at the loop's own
+    priority, where two such on two cores leave the loop thread waiting for a core (a
+    SCHED_FIFO thread does not preempt one of its own priority)."""
     got = []
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(
+            0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority)
+        )
         got.append(f"SCHED_FIFO {priority}")
     except (PermissionError, OSError, AttributeError) as exc:
         got.append(f"no SCHED_FIFO ({exc.__class__.__name__})")

@@ -219,6 +219,10 @@ def _judge(log: Path, stretches: list[Stretch], t_end: float) -> dict[str, Any]:
             elif isinstance(got, SliderStatus) and got.watchdog_fault:
                 faults += 1
     gaps = [b - a for a, b in itertools.pairwise(setpoints)]
+    worst = max(range(len(gaps)), key=gaps.__getitem__, default=None)
+    at = setpoints[worst] if worst is not None else math.nan
+    # where the largest gap began: the step in force then (its name, value, seconds in)
+    during = [f"{s.what} {s.mode} +{at - s.t0:.1f}s" for s in stretches if s.t0 <= at <= s.t1]
     off = []
     for s in stretches:
         for t, deg in pitch:
@@ -227,6 +231,7 @@ def _judge(log: Path, stretches: list[Stretch], t_end: float) -> dict[str, Any]:
                 break
     return {
         "max_gap_s": max(gaps, default=math.inf),
+        "max_gap_during": during or [f"between steps, {at - t_start:.1f} s after the first"],
         "setpoints": len(setpoints),
         "watchdog_faults": faults,
         "off": off,
