@@ -103,6 +103,19 @@ def count(minimum: int) -> Callable[[str], int]:
     return parse
 
 
+def can_id(text: str) -> int:
+    """A CAN arbitration id, decimal or 0x hex (``0x702``), 11 or 29 bits."""
+    try:
+        v = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a CAN id (a whole number, decimal or 0x hex)"
+        ) from None
+    if not 0 <= v <= 0x1FFFFFFF:
+        raise argparse.ArgumentTypeError(f"CAN id {text} outside 0..0x1FFFFFFF")
+    return v
+
+
 def at_least(minimum: float) -> Callable[[str], float]:
     """A finite number >= ``minimum``."""
 
@@ -487,7 +500,7 @@ def _add_gcs(sub: Any) -> None:
     g.add_argument(
         "--can-id",
         action="append",
-        type=count(0),
+        type=can_id,
         default=[],
         metavar="ID",
         help="can-monitor: only these arbitration ids (repeatable; default: all)",

@@ -75,7 +75,7 @@ def main(args: argparse.Namespace) -> int:
 def _act(gs: GroundStation, args: argparse.Namespace) -> int:
     a = args.args
     if args.action == "status":
-        print(json.dumps(gs.status(args.timeout_s), indent=2))
+        print(json.dumps(gs.status(args.timeout_s), indent=2, allow_nan=False))  # strict JSON
         return 0
     if args.action == "mode":
         mode = parse_mode(a[0])

@@ -39,6 +39,8 @@ class GroundStation:
     heartbeat: Any = None
     named: dict[str, float] = field(default_factory=dict)
     attitude: Any = None
+    sys_status: Any = None  # the last SYS_STATUS
+    current_mode: Any = None  # the last CURRENT_MODE
     #: the STATUSTEXTs heard, the newest TEXTS_MAX (a long watch keeps a bounded history)
     texts: deque[str] = field(default_factory=lambda: deque(maxlen=GroundStation.TEXTS_MAX))
     backlog: deque[Any] = field(default_factory=deque)  # received, not yet looked at
@@ -64,6 +66,10 @@ class GroundStation:
                 self.named[name] = float(msg.value)
         elif kind == "ATTITUDE":
             self.attitude = msg
+        elif kind == "SYS_STATUS":
+            self.sys_status = msg
+        elif kind == "CURRENT_MODE":
+            self.current_mode = msg
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             text = text.rstrip("\x00")
@@ -100,13 +106,18 @@ class GroundStation:
         self.connect(timeout_s)
         self.pump(1.2)  # one round of named values
         hb = self.heartbeat
+        cm, ss = self.current_mode, self.sys_status
+        intended = int(cm.intended_custom_mode) if cm is not None else None
         return {
             "mode": MODE_NAMES.get(int(hb.custom_mode), str(hb.custom_mode)),
             "custom_mode": int(hb.custom_mode),
             "system_status": int(hb.system_status),
-            "failsafe": int(hb.system_status) == mavlink.MAV_STATE_CRITICAL,
+            "state": STATE_NAMES.get(int(hb.system_status), str(int(hb.system_status))),
+            "failsafe": int(hb.custom_mode) == 0,  # FAILSAFE, chosen or forced
+            "intended_mode": None if intended is None else MODE_NAMES.get(intended, str(intended)),
+            "unhealthy": None if ss is None else _unhealthy(ss),
             "pitch_deg": math.degrees(self.attitude.pitch) if self.attitude is not None else None,
-            "values": dict(self.named),
+            "values": {k: (v if math.isfinite(v) else None) for k, v in self.named.items()},
             "texts": list(self.texts),
         }
 
@@ -153,12 +164,14 @@ class GroundStation:
                 self.target_system, self.target_component, name.encode(), -1
             )
         )
-        answer = lambda m: m.get_type() == "PARAM_VALUE" and _pid(m) == name  # noqa: E731
+        answer = lambda m: _answers(m, name)  # noqa: E731
         pv = self.pump(timeout_s, lambda m: answer(m) or _pending(m, name))
         if pv is not None and pv.get_type() == "STATUSTEXT":  # checked and designed first:
             pv = self.pump(max(timeout_s, self.PENDING_TIMEOUT_S), answer)  # answered then
         if pv is None:
             raise GcsError(f"no PARAM_VALUE for {name}")
+        if pv.get_type() == "PARAM_ERROR":  # the vehicle said why at once
+            raise GcsError(f"{name}: {_param_error(pv)}")
         return float(pv.param_value)
 
     #: how long a PARAM_SET the vehicle says is pending (a redesign: checked and designed
@@ -181,10 +194,17 @@ class GroundStation:
                 mavlink.MAV_PARAM_TYPE_REAL32,
             )
         )
-        answer = lambda m: m.get_type() == "PARAM_VALUE" and _pid(m) == name  # noqa: E731
+        answer = lambda m: _answers(m, name)  # noqa: E731
         pv = self.pump(timeout_s, lambda m: answer(m) or _pending(m, name))
         if pv is not None and pv.get_type() == "STATUSTEXT":  # checked and designed first:
             pv = self.pump(max(timeout_s, self.PENDING_TIMEOUT_S), answer)  # answered then
+        if pv is not None and pv.get_type() == "PARAM_ERROR":  # the value in force follows
+            error = _param_error(pv)
+            if int(pv.error) == mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST:
+                raise GcsError(f"{name}: {error}")
+            pv = self.pump(timeout_s, lambda m: m.get_type() == "PARAM_VALUE" and _pid(m) == name)
+            if pv is None:
+                raise GcsError(f"{name}: {error}, and no PARAM_VALUE followed")
         if pv is None:
             raise GcsError(f"no PARAM_VALUE for {name}")
         got = float(pv.param_value)
@@ -251,6 +271,53 @@ _RESULTS = {
 def _pid(msg: Any) -> str:
     pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
     return pid.rstrip("\x00")
+
+
+def _answers(msg: Any, name: str) -> bool:
+    """A PARAM_VALUE or PARAM_ERROR for ``name``."""
+    return msg.get_type() in ("PARAM_VALUE", "PARAM_ERROR") and _pid(msg) == name
+
+
+#: MAV_PARAM_ERROR in words
+PARAM_ERRORS = {
+    mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST: "the vehicle has no such parameter",
+    mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE: "value refused",
+    mavlink.MAV_PARAM_ERROR_PERMISSION_DENIED: "permission denied",
+    mavlink.MAV_PARAM_ERROR_COMPONENT_NOT_FOUND: "no such component",
+    mavlink.MAV_PARAM_ERROR_READ_ONLY: "read-only",
+}
+
+#: MAV_STATE in words (the HEARTBEAT's system_status)
+STATE_NAMES = {
+    mavlink.MAV_STATE_UNINIT: "UNINIT",
+    mavlink.MAV_STATE_BOOT: "BOOT",
+    mavlink.MAV_STATE_CALIBRATING: "CALIBRATING",
+    mavlink.MAV_STATE_STANDBY: "STANDBY",
+    mavlink.MAV_STATE_ACTIVE: "ACTIVE",
+    mavlink.MAV_STATE_CRITICAL: "CRITICAL",
+    mavlink.MAV_STATE_EMERGENCY: "EMERGENCY",
+    mavlink.MAV_STATE_POWEROFF: "POWEROFF",
+    mavlink.MAV_STATE_FLIGHT_TERMINATION: "FLIGHT_TERMINATION",
+}
+
+#: SYS_STATUS bits the vehicle uses, in words (hil.onboard.vehicleinfo)
+SENSOR_NAMES = {
+    mavlink.MAV_SYS_STATUS_AHRS: "pitch sensor",
+    mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS: "actuator board",
+    mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION: "controller",
+    mavlink.MAV_SYS_STATUS_PREARM_CHECK: "ready to control",
+}
+
+
+def _param_error(msg: Any) -> str:
+    return PARAM_ERRORS.get(int(msg.error), f"parameter error {int(msg.error)}")
+
+
+def _unhealthy(ss: Any) -> list[str]:
+    """What SYS_STATUS says is present and enabled but not healthy, in words."""
+    bad = int(ss.onboard_control_sensors_present) & int(ss.onboard_control_sensors_enabled)
+    bad &= ~int(ss.onboard_control_sensors_health)
+    return [name for bit, name in SENSOR_NAMES.items() if bad & bit]
 
 
 def _pending(msg: Any, name: str) -> bool:

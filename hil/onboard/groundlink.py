@@ -17,20 +17,22 @@ silent. Everything queued to send is bounded (:meth:`GroundLink.queued`).
 
 from __future__ import annotations
 
-import contextlib
 import math
-import struct
-import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import all as mavlink
 
 from hil.ground.mav import MavLink
+from hil.onboard import vehicleinfo
 from hil.onboard.canforward import CanForwarding
+from hil.onboard.paramlink import Param, ParamLink, ParamStore, TokenBucket
+
+#: re-exported: the parameters were defined here before hil.onboard.paramlink
+__all__ = ["GroundLink", "Param", "ParamStore", "Telemetry", "TokenBucket"]
 from protocols.modes import MODE_NAMES, Mode
 
 SEVERITY = {
@@ -43,124 +45,6 @@ SEVERITY = {
 
 def _mode_name(number: int) -> str:
     return MODE_NAMES.get(number, f"mode {number}")
-
-
-@dataclass(slots=True)
-class Param:
-    """One tunable: value, admissible range, and what applying it does."""
-
-    name: str
-    value: float
-    lo: float
-    hi: float
-    apply: Callable[[float], None] = lambda v: None
-    doc: str = ""
-    #: set by the vehicle only (a status shown in the list); a PARAM_SET is refused
-    readonly: bool = False
-    #: a slow check made off the loop's lock before the value applies: raises ValueError
-    #: to refuse, else returns what applies it (quick, under the lock; instead of apply)
-    prepare: Callable[[float], Callable[[], None]] | None = None
-    #: a change checked and designed in the background (the ground link's PARAM_SET):
-    #: asks for it under the lock and says what became of the request; the outcome comes
-    #: back through :meth:`ParamStore.landed` at the tick it is installed or refused
-    request: Callable[[float], str] | None = None
-
-    def __post_init__(self) -> None:
-        if len(self.name) > 16:
-            raise ValueError(f"parameter name {self.name!r} is longer than 16 characters")
-
-
-def _real32(x: float) -> float:
-    """``x`` as MAVLink's REAL32 carries it (``x`` itself past REAL32's range)."""
-    try:
-        return float(struct.unpack("<f", struct.pack("<f", x))[0])
-    except OverflowError:
-        return x
-
-
-@dataclass(slots=True)
-class ParamStore:
-    """Named parameters in a fixed order (PARAM_VALUE's index)."""
-
-    params: list[Param] = field(default_factory=list)
-    lock: threading.Lock | None = None  # held while a value is applied (the loop's lock)
-    on_change: Callable[[str, float], None] | None = None  # after a value is accepted
-    #: told, under the lock, each value as it is applied (name, value, "set") and each
-    #: redesign as it is asked (name, value, "request"): the tick record's hook
-    on_applied: Callable[[str, float, str], None] | None = None
-
-    def add(self, p: Param) -> None:
-        self.params.append(p)
-
-    def get(self, name: str) -> Param | None:
-        return next((p for p in self.params if p.name == name), None)
-
-    def _admit(self, name: str, value: float) -> tuple[Param | None, str, float]:
-        """(the parameter, "", the value to apply) or (None, the reason, value). PARAM_SET
-        carries a REAL32: a limit sent as one (RS_TONE_HZ 1e-4 arrives as 9.99999975e-05)
-        is the limit, not a value outside it."""
-        p = self.get(name)
-        if p is None:
-            return None, f"no parameter {name}", value
-        if p.readonly:
-            return None, f"{name} is read-only", value
-        if math.isfinite(value):
-            for lim in (p.lo, p.hi):
-                if math.isfinite(lim) and _real32(value) == _real32(lim):
-                    value = lim
-        if not math.isfinite(value) or not p.lo <= value <= p.hi:
-            return None, f"{name} {value:g} outside [{p.lo:g}, {p.hi:g}]", value
-        return p, "", value
-
-    def set(self, name: str, value: float) -> tuple[bool, str]:
-        """Range-checked set, applied before it returns; (changed, reason). A parameter's
-        slow check (:attr:`Param.prepare`) runs off the lock."""
-        p, why, value = self._admit(name, value)
-        if p is None:
-            return False, why
-        try:
-            commit = p.prepare(value) if p.prepare is not None else None
-            with self.lock if self.lock is not None else contextlib.nullcontext():
-                commit() if commit is not None else p.apply(value)
-                p.value = value
-                if self.on_applied is not None:
-                    self.on_applied(name, value, "set")
-        except ValueError as exc:
-            return False, f"{name}: {exc}"
-        if self.on_change is not None:
-            self.on_change(name, value)
-        return True, ""
-
-    def request(self, name: str, value: float) -> tuple[bool, str, bool]:
-        """A PARAM_SET from the ground: (accepted so far, reason, pending). A parameter
-        with :attr:`Param.request` is pending (its outcome comes at a later tick, to
-        :meth:`landed`); any other is :meth:`set` at once."""
-        p, why, value = self._admit(name, value)
-        if p is None:
-            return False, why, False
-        if p.request is None:
-            ok, why = self.set(name, value)
-            return ok, why, False
-        if value == p.value:  # the value in force: nothing to design
-            return True, "", False
-        try:
-            with self.lock if self.lock is not None else contextlib.nullcontext():
-                note = p.request(value)
-                if self.on_applied is not None:
-                    self.on_applied(name, value, "request")
-        except ValueError as exc:
-            return False, f"{name}: {exc}", False
-        return True, note, True
-
-    def landed(self, name: str, value: float, ok: bool) -> None:
-        """A requested change was installed (``ok``) or refused at a tick: the value in
-        force follows. Called on the loop's thread, under its lock."""
-        p = self.get(name)
-        if p is not None and ok:
-            p.value = value
-
-    def values(self) -> dict[str, float]:
-        return {p.name: p.value for p in self.params}
 
 
 @dataclass(slots=True)
@@ -178,7 +62,16 @@ class Telemetry:
     a_est_deg: float = math.nan
     can_state: int = 0  # protocols.canerr.STATES index: active, warning, passive, bus_off
     can_errors: int = 0
-    intended_mode: int = 0  # the mode a pending switch is taking it to (else the mode)
+    #: the mode the operator asked for (CURRENT_MODE's intended_custom_mode): kept while a
+    #: failsafe or the health monitor's fallback holds another
+    intended_mode: int = 0
+    #: hil.onboard.vehicleinfo's judgement: MAV_STATE_*, SYS_STATUS's bits
+    system_state: int = mavlink.MAV_STATE_BOOT
+    sensors_present: int = 0
+    sensors_enabled: int = 0
+    sensors_health: int = 0
+    #: the loop's busy share of its period (SYS_STATUS load, per mille)
+    load_permille: int = 0
 
 
 #: What the link ignored or refused, by reason (``GroundLink.counts``).
@@ -192,6 +85,7 @@ COUNT_CATEGORIES = (
     "param_list_in_flight",  # a PARAM_REQUEST_LIST joined the list already streaming
     "can_forward_dropped",  # CAN frames not forwarded: the rate limit or a full queue
     "param_answer_coalesced",  # a PARAM_VALUE answer folded into the paced stream
+    "param_error_dropped",  # a PARAM_ERROR past the answers' rate limit, not sent
     "statustext_suppressed",  # a STATUSTEXT the rate limit held back (summarised later)
     "statustext_dropped",  # a queued STATUSTEXT pushed out of the full queue
     "can_clients_full",  # a CAN forward or filter request from a client beyond the limit
@@ -203,27 +97,6 @@ COUNT_CATEGORIES = (
 #: lockstep ticks waiting for the ground link's thread at most (a loop far ahead of it);
 #: an overflow is counted in ``counts["ticks_dropped"]``
 DUE_MAX = 100_000
-
-
-class TokenBucket:
-    """``rate_hz`` tokens a second, at most ``burst`` saved; time from the caller."""
-
-    __slots__ = ("_at", "burst", "rate_hz", "tokens")
-
-    def __init__(self, rate_hz: float, burst: float, now: float) -> None:
-        self.rate_hz = rate_hz
-        self.burst = burst
-        self.tokens = burst
-        self._at = now
-
-    def take(self, now: float) -> bool:
-        """One token if there is one (True), else False."""
-        self.tokens = min(self.burst, self.tokens + max(0.0, now - self._at) * self.rate_hz)
-        self._at = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        return False
 
 
 #: A mode as AVAILABLE_MODES describes it: (custom_mode number, name, user-selectable).
@@ -258,13 +131,10 @@ class GroundLink:
     handler's exception is counted, reported once per kind, and the link goes on.
     """
 
-    #: PARAM_VALUEs sent per second while lists are streaming (telemetry goes first).
-    PARAM_RATE_HZ = 50.0
-    #: PARAM_VALUE answers (PARAM_SET, PARAM_REQUEST_READ) sent at once: this many a
-    #: second, bursts of :attr:`ANSWER_BURST`; past that an answer is coalesced into the
-    #: paced stream (one PARAM_VALUE per parameter however often it was asked).
-    ANSWER_RATE_HZ = 10.0
-    ANSWER_BURST = 20.0
+    #: the parameter protocol's rates (hil.onboard.paramlink.ParamLink)
+    PARAM_RATE_HZ = ParamLink.PARAM_RATE_HZ
+    ANSWER_RATE_HZ = ParamLink.ANSWER_RATE_HZ
+    ANSWER_BURST = ParamLink.ANSWER_BURST
     #: STATUSTEXTs sent a second, bursts of :attr:`TEXT_BURST`; past that they are
     #: counted and summarised in one line when the bucket refills (critical ones pass).
     TEXT_RATE_HZ = 2.0
@@ -322,17 +192,9 @@ class GroundLink:
         self.handled: Counter[str] = Counter()  # by message type (bounded: one key a type)
         self.errors_reported: set[str] = set()
         self._texts: deque[tuple[str, str]] = deque(maxlen=self.TEXT_QUEUE)  # sent in order
-        #: pending PARAM_SETs' outcomes, to answer (one per parameter at most is pending)
-        self._landed: deque[tuple[str, float, bool, str]] = deque(
-            maxlen=max(8, 2 * len(self.params.params))
-        )
-        #: the one parameter stream of the link: which indexes are still to be sent, and
-        #: where the stream is (a request joining it resets every index to pending)
-        self._param_pending = bytearray()
-        self._param_cursor = 0
-        self._param_credit = 0.0
+        #: the parameter protocol (its list, answers and refusals)
+        self.param_link = ParamLink(self.link.send, params, self.counts, clock, self._send_text)
         now = clock()
-        self._answers = TokenBucket(self.ANSWER_RATE_HZ, self.ANSWER_BURST, now)
         self._text_bucket = TokenBucket(self.TEXT_RATE_HZ, self.TEXT_BURST, now)
         self._texts_held = 0  # suppressed since the last summary
         self._text_id = 0  # the last chunked STATUSTEXT's id
@@ -367,7 +229,7 @@ class GroundLink:
     def queued(self) -> int:
         """Messages waiting to be sent: at most TEXT_QUEUE + the parameters +
         CAN_CLIENTS_MAX * 64 frames, whatever arrives."""
-        return len(self._texts) + sum(self._param_pending) + self.can.queued()
+        return len(self._texts) + self.param_link.queued() + self.can.queued()
 
     def _send_text(self, severity: str, text: str) -> None:
         """Send a STATUSTEXT now if the rate limit allows (critical ones always)."""
@@ -398,7 +260,7 @@ class GroundLink:
             )
 
     def _heartbeat(self, tm: Telemetry) -> None:
-        status = mavlink.MAV_STATE_CRITICAL if tm.failsafe else mavlink.MAV_STATE_ACTIVE
+        status = tm.system_state  # BOOT, STANDBY, ACTIVE or CRITICAL (hil.onboard.vehicleinfo)
         self.link.send(
             mavlink.MAVLink_heartbeat_message(
                 mavlink.MAV_TYPE_SUBMARINE,
@@ -447,6 +309,7 @@ class GroundLink:
         if now >= self._next_nv:
             self._current_mode(tm)
             self._modes_monitor()
+            self._sys_status(tm)
             for name, v in (
                 ("dist_f_hz", tm.f_est_hz),
                 ("dist_a_deg", tm.a_est_deg),
@@ -459,6 +322,27 @@ class GroundLink:
                     mavlink.MAVLink_named_value_float_message(tm.boot_ms % 2**32, name.encode(), v)
                 )
             self._next_nv = now + 1.0
+
+    def _sys_status(self, tm: Telemetry) -> None:
+        """SYS_STATUS at 1 Hz: the sensor bits (hil.onboard.vehicleinfo), the loop's load,
+        the CAN link's error frames as the communication errors; no battery (-1)."""
+        self.link.send(
+            mavlink.MAVLink_sys_status_message(
+                tm.sensors_present,
+                tm.sensors_enabled,
+                tm.sensors_health,
+                tm.load_permille,
+                0xFFFF,  # voltage unknown
+                -1,
+                -1,
+                0,
+                min(tm.can_errors, 0xFFFF),
+                0,
+                0,
+                0,
+                0,
+            )
+        )
 
     def _current_mode(self, tm: Telemetry) -> None:
         self.link.send(
@@ -497,14 +381,22 @@ class GroundLink:
         return True
 
     def _request_message(self, msg: Any) -> None:
-        """MAV_CMD_REQUEST_MESSAGE: the standard-mode messages; anything else unsupported."""
-        want, arg = float(msg.param1), float(msg.param2)
-        if not (math.isfinite(want) and math.isfinite(arg)):
-            self._refuse(msg, int(msg.command), mavlink.MAV_RESULT_DENIED, "REQUEST_MESSAGE: NaN")
-            return
+        """MAV_CMD_REQUEST_MESSAGE: AUTOPILOT_VERSION, the standard-mode messages; anything
+        else unsupported (answered once, no STATUSTEXT: MAVSDK asks for HOME_POSITION
+        2.5 times a second). The unused parameters are not read: MAVSDK sends NaN there;
+        only AVAILABLE_MODES reads param2 (the mode's index; NaN, like 0, means all)."""
+        want = float(msg.param1)
         cmd = int(msg.command)
-        if want == mavlink.MAVLINK_MSG_ID_AVAILABLE_MODES:
-            ok = arg == int(arg) and self._available_modes(int(arg)) if arg >= 0 else False
+        if not math.isfinite(want):
+            self._refuse(msg, cmd, mavlink.MAV_RESULT_DENIED, "REQUEST_MESSAGE: message id NaN")
+            return
+        if want == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
+            self.link.send(vehicleinfo.autopilot_version())
+        elif want == mavlink.MAVLINK_MSG_ID_AVAILABLE_MODES:
+            arg = float(msg.param2)
+            arg = 0.0 if math.isnan(arg) else arg
+            ok = arg == int(arg) and self._available_modes(int(arg)) if 0 <= arg < 256 else False
             self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
         elif want == mavlink.MAVLINK_MSG_ID_CURRENT_MODE:
             self._ack(msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
@@ -528,59 +420,6 @@ class GroundLink:
         """A frame seen on the vehicle's bus (called from the control loop: never blocks);
         see :meth:`CanForwarding.forward`."""
         self.can.forward(arbitration_id, data)
-
-    def _param_value(self, index: int) -> None:
-        p = self.params.params[index]
-        self.link.send(
-            mavlink.MAVLink_param_value_message(
-                p.name.encode(),
-                p.value,
-                mavlink.MAV_PARAM_TYPE_REAL32,
-                len(self.params.params),
-                index,
-            )
-        )
-
-    def _request_list(self) -> None:
-        """PARAM_REQUEST_LIST, from anyone: the link has one list. A request while it
-        streams joins it: every index is pending again and the stream goes on from where
-        it is, so each requester hears every value (PARAM_VALUE is broadcast) and the
-        state is one flag per parameter, whoever and however many ask."""
-        n = len(self.params.params)
-        if any(self._param_pending):
-            self.counts["param_list_in_flight"] += 1
-        else:
-            self._param_cursor = 0
-        self._param_pending = bytearray(b"\x01" * n)
-
-    def _answer(self, index: int) -> None:
-        """A PARAM_VALUE answer: now while the answer bucket allows, else one pending
-        flag in the paced stream (coalesced: asked a thousand times, sent once)."""
-        if self._answers.take(self.clock()):
-            self._param_value(index)
-            return
-        self.counts["param_answer_coalesced"] += 1
-        if len(self._param_pending) != len(self.params.params):
-            self._param_pending = bytearray(len(self.params.params))
-        self._param_pending[index] = 1
-
-    def _stream_params(self, dt_s: float) -> None:
-        """Send pending PARAM_VALUEs at :attr:`PARAM_RATE_HZ`, in index order from the
-        stream's cursor (telemetry goes first)."""
-        pending = self._param_pending
-        if not any(pending):
-            self._param_credit = 0.0
-            return
-        self._param_credit = min(self._param_credit + dt_s * self.PARAM_RATE_HZ, 10.0)
-        n = len(pending)
-        while self._param_credit >= 1.0 and any(pending):
-            i = self._param_cursor % n
-            self._param_cursor = (i + 1) % n
-            if pending[i]:
-                pending[i] = 0
-                if i < len(self.params.params):
-                    self._param_value(i)
-                self._param_credit -= 1.0
 
     def _ack(self, msg: Any, command: int, result: int) -> None:
         self.link.send(
@@ -652,6 +491,9 @@ class GroundLink:
                 self._set_mode(msg, command, float(msg.param1), float(msg.param2))
             elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
                 self._request_message(msg)
+            elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+                self._ack(msg, command, mavlink.MAV_RESULT_ACCEPTED)  # param1 1: the only use
+                self.link.send(vehicleinfo.autopilot_version())
             elif command == mavlink.MAV_CMD_CAN_FORWARD:
                 self._can_forward(msg)
             else:
@@ -673,43 +515,16 @@ class GroundLink:
         elif kind == "CAN_FILTER_MODIFY":
             self.can.filter_modify(msg)
         elif kind == "PARAM_REQUEST_LIST":
-            self._request_list()
+            self.param_link.request_list()
         elif kind == "PARAM_REQUEST_READ":
-            name = _text(msg.param_id)
-            idx = int(msg.param_index)
-            if idx < 0:
-                p = self.params.get(name)
-                idx = self.params.params.index(p) if p is not None else -1
-            if 0 <= idx < len(self.params.params):
-                self._answer(idx)
+            self.param_link.request_read(msg, _text(msg.param_id))
         elif kind == "PARAM_SET":
-            name = _text(msg.param_id)
-            value = float(msg.param_value)
-            ok, why, pending = self.params.request(name, value)
-            if pending:  # answered when it is in force or refused (param_landed)
-                self._send_text("info", f"{name} {value:g} pending: {why}")
-            else:
-                self._param_answer(name, ok, why)
-
-    def _param_answer(self, name: str, ok: bool, why: str) -> None:
-        """PARAM_VALUE with the value in force; a refusal also one STATUSTEXT."""
-        if not ok:
-            self.counts["refused_value"] += 1
-            self._send_text("warning", f"refused {why}")
-        p = self.params.get(name)
-        if p is not None:
-            self._answer(self.params.params.index(p))
+            self.param_link.param_set(msg, _text(msg.param_id))
 
     def param_landed(self, name: str, value: float, ok: bool, why: str) -> None:
         """A pending PARAM_SET's outcome (from the loop's thread): saved, if accepted,
-        and answered by :meth:`service`. Bounded: one entry per parameter at most is
-        ever pending."""
-        self._landed.append((name, value, ok, f"{name}: {why}"))
-
-    def _answer_landed(self, name: str, value: float, ok: bool, why: str) -> None:
-        if ok and self.params.on_change is not None:  # on disk before the answer
-            self.params.on_change(name, value)
-        self._param_answer(name, ok, why)
+        and answered by :meth:`service` (:meth:`ParamLink.landed`)."""
+        self.param_link.landed(name, value, ok, why)
 
     def _handler_failed(self, where: str, exc: Exception) -> None:
         self.counts["handler_error"] += 1
@@ -731,15 +546,14 @@ class GroundLink:
                 self.handle(msg)
             except Exception as exc:
                 self._handler_failed(msg.get_type(), exc)
-        while self._landed:
-            self._answer_landed(*self._landed.popleft())
+        self.param_link.answer_landed()
         try:
             if self.driven:
                 self.flush_due()
             else:
                 self._periodic(now)
             mono = self.clock()
-            self._stream_params(mono - self._last_service)
+            self.param_link.stream(mono - self._last_service)
             self.can.stream(mono - self._last_service)
             self.can.expire(mono)
             self._last_service = mono

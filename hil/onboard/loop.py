@@ -31,13 +31,15 @@ from dataclasses import dataclass, field
 import can
 
 from controller.adaptive import Background
+from hil.onboard import vehicleinfo
 from hil.onboard.canlink import STATS_RING, ControllerLink
-from hil.onboard.groundlink import GroundLink, Param, ParamStore, Telemetry
+from hil.onboard.groundlink import GroundLink, Telemetry
 from hil.onboard.persist import Persister, Saved
 from hil.onboard.schedule import Schedule
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Event, Mode, Supervisor
 from hil.onboard.tickrecord import TickRecorder
+from hil.onboard.vehicleparams import vehicle_params
 from protocols.codec import FAULTS, ControllerHeartbeat, FaultInject, Sender
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -50,22 +52,6 @@ def design_worker_init() -> None:
     with contextlib.suppress(PermissionError, OSError, AttributeError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     import hil.onboard.redesign  # noqa: F401  (the designs' imports, before the first job)
-
-
-def _setter(fn: Callable[[str, float], None], name: str) -> Callable[[float], None]:
-    return lambda v: fn(name, v)
-
-
-def _pole_setter(sup: Supervisor, field_name: str) -> Callable[[float], None]:
-    return lambda v: sup.set_poles(**{field_name: v})
-
-
-def _prepare_gain(sup: Supervisor, name: str) -> Callable[[float], Callable[[], None]]:
-    return lambda v: sup.prepare_pid_gain(name, v)
-
-
-def _redesign(sup: Supervisor, name: str) -> Callable[[float], str]:
-    return lambda v: sup.request_redesign(name, v)
 
 
 @dataclass(slots=True)
@@ -97,9 +83,7 @@ def try_realtime(priority: int) -> str:
     SCHED_FIFO thread does not preempt one of its own priority)."""
     got = []
     try:
-        os.sched_setscheduler(
-            0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority)
-        )
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
         got.append(f"SCHED_FIFO {priority}")
     except (PermissionError, OSError, AttributeError) as exc:
         got.append(f"no SCHED_FIFO ({exc.__class__.__name__})")
@@ -180,6 +164,8 @@ class ControlLoop:
             time_ns=time_ns,
         )
         self.stats = LoopStats()
+        #: the vehicle's state at the last tick, as its messages report it
+        self.judged = vehicleinfo.judge(supervisor, 0.0)
         self.lock = threading.Lock()
         self.stop_requested = False
         self.t_s = 0.0
@@ -188,7 +174,7 @@ class ControlLoop:
         self.on_tick = on_tick
         self.notifier = notifier if notifier is not None else Notifier()
         self.tool = Sender()
-        self.params = self._params()
+        self.params = vehicle_params(self.sup, self.lock, self.inject_fault)
         self.persister = persister
         self._persisted_mode: int | None = None
         self.startup_notes: list[str] = []  # reported once the loop runs
@@ -270,13 +256,19 @@ class ControlLoop:
     def inject_fault(self, code: float) -> None:
         """SIM_FAULT: ask the simulated board for fault ``code`` (0 clears every fault)."""
         c = int(code)
-        targets = range(1, len(FAULTS) + 1) if c == 0 else [c]
-        for f in targets:
-            arb, data = self.tool.encode(FaultInject(fault=f, enable=c != 0))
-            try:
-                self.link.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
-            except (can.CanError, OSError, ValueError) as exc:
+        for f in range(1, len(FAULTS) + 1) if c == 0 else [c]:
+            self._send_frame(FaultInject(fault=f, enable=c != 0), refuse=True)
+
+    def _send_frame(self, frame: FaultInject | ControllerHeartbeat, *, refuse: bool) -> None:
+        """One of the loop's own frames; a bus that refuses it raises ValueError
+        (``refuse``: an operator's action, said to them) or is counted."""
+        arb, data = self.tool.encode(frame)
+        try:
+            self.link.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        except (can.CanError, OSError, ValueError) as exc:
+            if refuse:
                 raise ValueError(f"the bus refused the frame: {exc}") from exc
+            self.stats.send_errors += 1
 
     def available_modes(self) -> list[tuple[int, str, bool]]:
         """The modes and whether an operator may select them now (a mode whose design
@@ -284,94 +276,6 @@ class ControlLoop:
         with self.lock:
             broken = set(self.sup.design_errors)
         return [(int(m), m.name, m not in broken) for m in Mode]
-
-    def _params(self) -> ParamStore:
-        sup = self.sup
-        store = ParamStore(lock=self.lock)
-        store.add(
-            Param(
-                "PITCH_REF_DEG",
-                math.degrees(sup.reference_rad),
-                -45.0,
-                45.0,
-                lambda v: sup.set_operator_reference(math.radians(v)),
-                "pitch reference (refused where no trim is or the PID fails a margin)",
-                prepare=lambda v: sup.prepare_reference(math.radians(v)),
-            )
-        )
-        store.add(
-            Param(
-                "STALE_PERIODS",
-                sup.cfg.stale_periods,
-                1.0,
-                100.0,
-                lambda v: sup.set_stale_periods(v),
-                "pitch older than this many periods is stale",
-            )
-        )
-        store.add(
-            Param(
-                "RS_TONE_HZ",
-                sup.cfg.rs_disturbance_hz,
-                1e-4,
-                100.0,
-                sup.set_rs_tone,
-                "mode RS's known tone (below Nyquist)",
-                request=_redesign(sup, "RS_TONE_HZ"),
-            )
-        )
-        store.add(
-            Param("SIM_FAULT", 0.0, 0.0, float(len(FAULTS)), self.inject_fault, "simulator fault")
-        )
-        for name in ("PID_KP", "PID_KI", "PID_KD"):
-            store.add(
-                Param(
-                    name,
-                    sup.pid_gain(name),
-                    -1.0,
-                    0.0,
-                    _setter(sup.set_pid_gain, name),
-                    prepare=_prepare_gain(sup, name),
-                )
-            )
-        poles = sup.setup.poles
-        for name, field_name, value, lo, hi in (
-            ("POLE_WN", "wn_rad_s", poles.wn_rad_s, 0.05, 5.0),
-            ("POLE_ZETA", "zeta", poles.zeta, 0.1, 2.0),
-            ("POLE_AUX_RATE", "aux_rate_rad_s", poles.aux_rate_rad_s, 0.1, 10.0),
-        ):
-            store.add(
-                Param(
-                    name,
-                    value,
-                    lo,
-                    hi,
-                    _pole_setter(sup, field_name),
-                    "central poles",
-                    request=_redesign(sup, name),
-                )
-            )
-        store.add(
-            Param(
-                "RLS_LAMBDA",
-                sup.rls_lambda(),
-                0.9,
-                1.0,
-                lambda v: sup.set_rls_lambda(v),
-                "forgetting",
-            )
-        )
-        store.add(
-            Param(
-                "PARAM_UNSAVED",
-                0.0,
-                0.0,
-                0.0,
-                doc="settings applied but not yet on disk (read-only; 0: all saved)",
-                readonly=True,
-            )
-        )
-        return store
 
     # --- the loop
     def _safe_tick(self, sample: object | None, arrival_ns: int) -> None:
@@ -412,8 +316,10 @@ class ControlLoop:
                 ticks.decided(res.command_m, int(res.mode))
             tm = self.telemetry
             tm.mode = int(res.mode)
-            pending = self.sup.pending if self.sup.pending is not None else self.sup.auto_mode
-            tm.intended_mode = int(pending) if pending is not None else tm.mode
+            auto = self.sup.auto_mode
+            tm.intended_mode = int(auto) if auto is not None else int(self.sup.intended)
+            self.judged = vehicleinfo.judge(self.sup, self.t_s)
+            vehicleinfo.publish(tm, self.judged, self.stats.latency_us, self.sup.setup.ts_s)
             tm.failsafe = res.mode == Mode.FAILSAFE
             tm.boot_ms = int((self.time_ns() - self._t0_ns) / 1e6)
             if ps is not None:
@@ -439,7 +345,7 @@ class ControlLoop:
             if ticks is not None:
                 ticks.end()  # its trouble said once, like the other persistence's
         if self.t_s >= self._next_can_heartbeat:  # CONTROLLER_HEARTBEAT, 1 Hz of loop time
-            self._can_heartbeat(int(res.mode))
+            self._can_heartbeat(self.judged.can_state)
             self._next_can_heartbeat = self.t_s + 1.0 - 1e-9
         self.stats.ticks += 1
         if ps is not None:
@@ -504,13 +410,10 @@ class ControlLoop:
             return
         self.notifier.watchdog()
 
-    def _can_heartbeat(self, mode: int) -> None:
+    def _can_heartbeat(self, state: int) -> None:
+        """CONTROLLER_HEARTBEAT with the DBC's State (hil.onboard.vehicleinfo)."""
         uptime = min((self.time_ns() - self._t0_ns) / 1e9, 4294967.0)
-        arb, data = self.tool.encode(ControllerHeartbeat(state=mode, uptime_s=uptime))
-        try:
-            self.link.bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
-        except (can.CanError, OSError, ValueError):
-            self.stats.send_errors += 1
+        self._send_frame(ControllerHeartbeat(state=state, uptime_s=uptime), refuse=False)
 
     def _ground_loop(self) -> None:
         """The MAVLink thread. GroundLink.service never raises; anything else (a closed

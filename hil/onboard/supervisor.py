@@ -200,6 +200,9 @@ class Supervisor(Tunables):
     last_pitch_rad: float = math.nan
     last_status: SliderStatus | None = None
     pending: Mode | None = None
+    #: the mode last asked for and accepted (the operator's, or the start-up's): what
+    #: CURRENT_MODE reports as intended while a failsafe or a fallback holds another
+    intended: Mode = Mode.FAILSAFE
     auto_mode: Mode | None = None  # entered by itself at the first fresh sample after start-up
     bus_state: str = "active"
     _mode_before_bus_off: Mode | None = None
@@ -322,14 +325,14 @@ class Supervisor(Tunables):
         except ValueError:
             return False, "refused: unknown mode"
         if m == Mode.FAILSAFE:
-            self.pending = m
+            self.pending = self.intended = m
             return True, "FAILSAFE requested"
         why = self._refusal(m, t_s)
         if why:
             if announce:
                 self._emit(t_s, "warning", f"{m.name} {why}")
             return False, why
-        self.pending = m
+        self.pending = self.intended = m
         return True, f"{m.name} at next tick"
 
     def _refusal(self, m: Mode, t_s: float) -> str:

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil.ground.mav import MAV_DROP_CATEGORIES, MavLink
-from hil.onboard.groundlink import COUNT_CATEGORIES, GroundLink, Param
+from hil.onboard.groundlink import COUNT_CATEGORIES, GroundLink, Param, Telemetry
 from tests.helpers.mav import (
     CUSTOM,
     SimClock,
@@ -225,13 +225,11 @@ def test_heartbeat_says_submarine_with_custom_mode() -> None:
     try:
         gcs_hb = [m for m in gcs.wait(0.5)] or gather(gcs, veh, "HEARTBEAT")
         veh.gl._next_hb = 0.0
+        veh.gl.telemetry = lambda: Telemetry(mode=2, system_state=mavlink.MAV_STATE_ACTIVE)
         hb = gather(gcs, veh, "HEARTBEAT")[0]
         assert hb.type == mavlink.MAV_TYPE_SUBMARINE
         assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        assert (
-            hb.system_status == mavlink.MAV_STATE_ACTIVE
-            or hb.system_status == mavlink.MAV_STATE_CRITICAL
-        )
+        assert (hb.custom_mode, hb.system_status) == (2, mavlink.MAV_STATE_ACTIVE)
         assert gcs_hb is not None
     finally:
         veh.link.close()
@@ -399,7 +397,8 @@ def test_param_lists_from_20000_spoofed_sources_cost_no_memory_and_stay_one_list
 def test_a_refused_param_set_flood_is_answered_within_a_stated_byte_bound() -> None:
     """10,000 out-of-range PARAM_SETs in 10 s of simulated time: over what the link sends
     anyway, at most (ANSWER_BURST + (ANSWER_RATE + PARAM_RATE) T) PARAM_VALUEs and
-    (TEXT_BURST + TEXT_RATE T) STATUSTEXTs (the summaries included) go out."""
+    PARAM_ERRORs together (they share the answers' bucket; a PARAM_ERROR is the smaller)
+    and (TEXT_BURST + TEXT_RATE T) STATUSTEXTs (the summaries included) go out."""
     duration_s, n = 10.0, 10_000
 
     def run(flood: bool) -> tuple[int, Counter[str], int]:
@@ -429,7 +428,8 @@ def test_a_refused_param_set_flood_is_answered_within_a_stated_byte_bound() -> N
     print(f"refused flood: in {n * in_b} B, out +{extra} B (bound {bound_b:.0f} B), {kinds}")
     assert extra <= bound_b
     assert extra < 0.1 * n * in_b  # a tenth of what came in, where it was twice
-    assert kinds["PARAM_VALUE"] - quiet["PARAM_VALUE"] <= values
+    assert kinds["PARAM_VALUE"] + kinds["PARAM_ERROR"] - quiet["PARAM_VALUE"] <= values
+    assert kinds["PARAM_ERROR"] >= 1  # the refusal is answered as such
     assert kinds["STATUSTEXT"] - quiet["STATUSTEXT"] <= texts
     assert kinds["STATUSTEXT"] >= 2  # refusals are still said, and the rest summarised
 
