@@ -287,17 +287,11 @@ PARAM_ERRORS = {
     mavlink.MAV_PARAM_ERROR_READ_ONLY: "read-only",
 }
 
-#: MAV_STATE in words (the HEARTBEAT's system_status)
+#: MAV_STATE in words (the HEARTBEAT's system_status): "BOOT", "STANDBY", "ACTIVE", ...
 STATE_NAMES = {
-    mavlink.MAV_STATE_UNINIT: "UNINIT",
-    mavlink.MAV_STATE_BOOT: "BOOT",
-    mavlink.MAV_STATE_CALIBRATING: "CALIBRATING",
-    mavlink.MAV_STATE_STANDBY: "STANDBY",
-    mavlink.MAV_STATE_ACTIVE: "ACTIVE",
-    mavlink.MAV_STATE_CRITICAL: "CRITICAL",
-    mavlink.MAV_STATE_EMERGENCY: "EMERGENCY",
-    mavlink.MAV_STATE_POWEROFF: "POWEROFF",
-    mavlink.MAV_STATE_FLIGHT_TERMINATION: "FLIGHT_TERMINATION",
+    k: e.name.removeprefix("MAV_STATE_")
+    for k, e in mavlink.enums["MAV_STATE"].items()
+    if not e.name.endswith("ENUM_END")
 }
 
 #: SYS_STATUS bits the vehicle uses, in words (hil.onboard.vehicleinfo)
