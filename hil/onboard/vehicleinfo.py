@@ -157,11 +157,11 @@ CAPABILITIES = (
 
 def autopilot_version() -> Any:
     """AUTOPILOT_VERSION: MAVLink 2, float parameters (every value is REAL32, so the
-    byte-wise and C-cast encodings agree), the package's version, this computer's id."""
+    byte-wise and C-cast encodings agree), the package's version, this computer's id
+    (no git hash in the custom versions: ground stations read those as one)."""
     version = package_version()
     number = _version_number(version)
     uid, uid2 = _uid()
-    custom = list(version.encode()[:8].ljust(8, b"\0"))
     return mavlink.MAVLink_autopilot_version_message(
-        CAPABILITIES, number, 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0, uid, uid2
+        CAPABILITIES, number, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, uid2
     )
