@@ -112,7 +112,20 @@ class ControllerLink:
         self._last_seq: int | None = None
         self.on_frame: Callable[[object], None] | None = None  # every decoded frame
         self.on_raw: Callable[[can.Message], None] | None = None  # every frame, as received
+        #: the setpoints offered to :attr:`on_raw` as sent, not yet seen again: a bus that
+        #: echoes its own frames (udp_multicast, a virtual bus) hands each back once, and
+        #: it is not offered twice (each frame forwarded once). Bounded: an echo comes
+        #: within a few frames or never.
+        self._sent: deque[tuple[int, bytes]] = deque(maxlen=16)
         self.health = BusHealth()  # from the kernel's error frames (SocketCAN)
+
+    def _own_echo(self, msg: can.Message) -> bool:
+        """``msg`` is the bus handing back a setpoint this link sent (then forgotten)."""
+        key = (msg.arbitration_id, bytes(msg.data))
+        if key in self._sent:
+            self._sent.remove(key)
+            return True
+        return False
 
     #: After a receive error, wait this long before trying again (s), doubling to the max.
     RETRY_S, RETRY_MAX_S = 0.05, 2.0
@@ -171,7 +184,7 @@ class ControllerLink:
             if msg is None:
                 return None
             t_ns = self.time_ns()
-            if self.on_raw is not None:
+            if self.on_raw is not None and not self._own_echo(msg):
                 self.on_raw(msg)
             if msg.is_error_frame:
                 self.health.on_error_frame(msg.arbitration_id, bytes(msg.data))
@@ -220,6 +233,7 @@ class ControllerLink:
         if self.on_frame is not None:
             self.on_frame(sp)
         if self.on_raw is not None:
+            self._sent.append((arb, bytes(data)))
             self.on_raw(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
         self.stats.setpoints += 1
         self.stats.latencies_us.append(float(latency_us))

@@ -9,7 +9,7 @@ from hil.bus import unique_virtual_channel
 from hil.onboard.canlink import ControllerLink
 from hil.onboard.supervisor import Mode
 from protocols.canerr import error_frame
-from protocols.codec import PitchState, Sender
+from protocols.codec import PitchState, Sender, SliderSetpoint
 from tests.helpers.loop import Rig
 
 
@@ -110,3 +110,32 @@ def test_a_receive_past_its_timeout_reads_what_is_queued_and_no_more() -> None:
     finally:
         tx.shutdown()
         rx.shutdown()
+
+
+def test_each_setpoint_is_offered_for_forwarding_once_on_a_bus_that_echoes_its_own() -> None:
+    """On a bus that hands a node's own frames back (udp_multicast does; here a virtual
+    bus with receive_own_messages) every setpoint reached CAN forwarding twice: once as
+    sent, once as received. Now once; a board's frames are still offered as they come."""
+    ch = unique_virtual_channel("echo")
+    board = can.Bus(interface="virtual", channel=ch)
+    own = can.Bus(interface="virtual", channel=ch, receive_own_messages=True)
+    try:
+        link = ControllerLink(own)
+        offered: list[int] = []
+        link.on_raw = lambda m: offered.append(m.arbitration_id)
+        sender = Sender()
+        for seq in range(1, 11):
+            arb, data = sender.encode(
+                PitchState(pitch_rad=-0.3, rate_rad_s=0.0, seq=seq, sample_time_ms=seq)
+            )
+            board.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+            got = link.receive_sample(timeout_s=1.0)
+            assert got is not None and got[0].seq == seq
+            assert link.send_setpoint(-0.01, seq, 0)
+        link.receive_sample(timeout_s=0.05)  # the last echo
+        sp_id = Sender().encode(SliderSetpoint(-0.01, 1, 1))[0]
+        assert offered.count(sp_id) == 10, offered
+        assert offered.count(arb) == 10
+    finally:
+        board.shutdown()
+        own.shutdown()
