@@ -44,7 +44,14 @@ class Parser(argparse.ArgumentParser):
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults in every option's help, descriptions as written."""
+    """Defaults in every option's help that has one (no "(default: None)", no empty
+    list, no repeat where the help already says it), descriptions as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.default in (None, [], False, argparse.SUPPRESS) or "default" in text:
+            return text
+        return super()._get_help_string(action)
 
 
 # --- value checks (argparse ``type=``) ----------------------------------------------------
@@ -462,10 +469,10 @@ def _add_demo(sub: Any) -> None:
     d.add_argument(
         "--switch-at-s",
         type=positive,
-        default=1500.0,
-        help="PID -> ADAPTIVE_RS at this time (s), before the end of the run; the default"
-        " lies 500 s from the tone change (1000 s) and the reference step (2000 s), so that"
-        " the plots tell the three apart",
+        default=None,
+        help="PID -> ADAPTIVE_RS at this time (s), before the end of the run (default:"
+        " 0.375 of --duration-s, 1500 s of the default 4000: 500 s from the tone change at"
+        " 1000 s and the reference step at 2000 s, so that the plots tell the three apart)",
     )
     _config_flag(d)
     d.set_defaults(command_module="demo")

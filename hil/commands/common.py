@@ -48,16 +48,21 @@ def jsonable(x: Any) -> Any:
 
 
 def check_output_file(path: str | None, flag: str) -> None:
-    """Refuse (ConfigError naming ``flag``) a file whose folder does not exist or
-    cannot be written, or a path that is a folder."""
+    """Refuse (ConfigError naming ``flag``) a file whose folder cannot be made or
+    written, or a path that is a folder. A missing folder is made (``--log
+    runs/sim/board.log`` on a fresh checkout), as ``mkdir -p`` would."""
     if path is None:
         return
     p = Path(path)
     folder = p.parent if str(p.parent) else Path(".")
     if p.is_dir():
         raise ConfigError(f"{flag} {path}: is a folder, not a file")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{flag} {path}: the folder {folder} cannot be made: {exc}") from exc
     if not folder.is_dir():
-        raise ConfigError(f"{flag} {path}: the folder {folder} does not exist")
+        raise ConfigError(f"{flag} {path}: {folder} is not a folder")
     if not os.access(folder, os.W_OK):
         raise ConfigError(f"{flag} {path}: the folder {folder} is not writable")
 

@@ -125,9 +125,15 @@ def _plot(
     plt.close(fig)
 
 
+#: where in the run the default switch lies: 1500 s of the default 4000 s
+SWITCH_SHARE = 0.375
+
+
 def main(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
-    duration_s, switch_at_s = args.duration_s, args.switch_at_s
+    duration_s = args.duration_s
+    #: the default switch follows the duration (a run of 200 s switches at 75 s)
+    switch_at_s = SWITCH_SHARE * duration_s if args.switch_at_s is None else args.switch_at_s
     if not switch_at_s + DEMO_TS_S <= duration_s - DEMO_TS_S:
         raise ConfigError(
             f"--switch-at-s {switch_at_s:g} must lie inside the run (--duration-s"

@@ -12,12 +12,13 @@ import argparse
 import json
 import math
 import signal
+import sys
 from typing import Any
 
 import can
 import numpy as np
 
-from hil.bus import open_bus
+from hil.bus import bus_kwargs, open_bus
 from hil.commands.common import check_output_file, write_json
 from hil.config import ConfigError, load
 from hil.study.scenarios import scenario_disturbance
@@ -95,6 +96,16 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+    channel = bus_kwargs(args, cfg_file.can).get("channel")
+    print(
+        f"hil plant: board on {channel}, {args.clock} clock at {1 / args.period_s:g} Hz,"
+        f" case {args.case}"
+        + (f", faults {', '.join(sorted(faults))}" if faults else "")
+        + (f", logging to {args.log}" if args.log else "")
+        + "; Ctrl-C stops",
+        file=sys.stderr,
+        flush=True,
+    )  # fmt: skip  (stderr: stdout is the summary's JSON line)
     try:
         node.run(duration_s=args.duration_s, stop=lambda: stopping["flag"])
     finally:

@@ -83,6 +83,22 @@ def test_the_demo_can_log_names_the_bus_for_both_sides(tmp_path: Path) -> None:
     assert len(channels) == 1 and next(iter(channels)).startswith("demo-"), channels
 
 
+def test_a_short_demo_switches_within_it_by_default(tmp_path: Path) -> None:
+    """``hil demo --duration-s 120`` was refused (the default switch at 1500 s lay outside
+    the run); the default follows the duration: 0.375 of it."""
+    out = tmp_path / "run"
+    assert main(["demo", "--out", str(out), "--duration-s", "120"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["switch_at_s"] == 45.0
+
+
+def test_no_option_help_says_default_none(capsys: pytest.CaptureFixture[str]) -> None:
+    for command in ("demo", "run", "plant", "gcs", "sweep", "replay", "soak", "bench"):
+        assert main([command, "--help"]) == 0
+        text = capsys.readouterr().out
+        assert "(default: None)" not in text and "(default: [])" not in text, command
+
+
 @pytest.mark.wallclock  # a CPU-burning process beside one of the runs
 def test_two_demos_write_the_same_summary_whatever_the_threads_do(tmp_path: Path) -> None:
     """The loop is lockstep on simulated time; the ground link's telemetry goes out at its

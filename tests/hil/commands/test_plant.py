@@ -52,6 +52,20 @@ def test_plant_command_writes_a_raw_can_log(tmp_path: Path) -> None:
     assert len([f for f in frames if f.arbitration_id == 0x100]) >= 5
 
 
+def test_plant_says_it_runs_and_makes_its_log_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``hil plant --log runs/sim/board.log`` on a fresh checkout (docs/operations.md's
+    line) was refused before the folder existed, and the board was silent until Ctrl-C."""
+    log = tmp_path / "runs" / "sim" / "board.log"
+    argv = ["plant", "--interface", "virtual", "--channel", "log-folder", "--clock", "lockstep"]
+    argv += ["--duration-s", "0.3", "--lockstep-timeout-s", "0.01", "--log", str(log)]
+    assert main(argv) == 0
+    assert log.is_file() and list(can.LogReader(str(log)))
+    err = capsys.readouterr().err
+    assert "hil plant: board on log-folder, lockstep clock" in err and str(log) in err
+
+
 def test_plant_refuses_an_unknown_fault(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["plant", "--fault", "pitch_sideways", "--duration-s", "0.1"]) == 2
     assert "pitch_sideways" in capsys.readouterr().err
