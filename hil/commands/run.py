@@ -59,8 +59,13 @@ def status_line(
         if math.isfinite(tm.f_est_hz)
         else "tone -"
     )
+    if st.samples:
+        pitch, ref = math.degrees(tm.pitch_rad), math.degrees(tm.reference_rad)
+        att = f"pitch {pitch:6.1f} deg ref {ref:6.1f} err {pitch - ref:+6.2f}"
+    else:
+        att = "pitch - (no sample yet)"
     line = (
-        f"t {loop.t_s:7.1f} s | {loop.sup.mode.name:<11} | samples {st.samples}/{st.ticks}"
+        f"t {loop.t_s:7.1f} s | {loop.sup.mode.name:<11} | {att} | samples {st.samples}/{st.ticks}"
         f" | missed {st.missed_ticks} | {est} | CAN {loop.link.health.state}"
     )
     if silent_s > 0:
@@ -173,6 +178,23 @@ def _summary(loop: ControlLoop, notifier: Notifier, wall_s: float) -> dict[str, 
     }
 
 
+def _exit_line(summary: dict[str, Any], written: Path | None) -> str:
+    """The last line ``hil run`` prints: what the run did, in words, and where its
+    summary is (the JSON itself is in that file)."""
+    lat = summary["latency_us"]
+    line = (
+        f"hil run: done: {summary['ticks']} ticks, {summary['samples']} samples,"
+        f" {summary['missed_ticks']} missed, in {summary['loop_time_s']:.1f} s; mode"
+        f" {summary['mode']}"
+        + (f" ({summary['failsafe_reason']})" if summary["failsafe_reason"] else "")
+        + f"; latency {lat['median']:.0f}/{lat['p99']:.0f} us (median/p99);"
+        f" CAN {summary['can_bus']['state']}"
+    )
+    if summary["closing_errors"]:
+        line += f"; {len(summary['closing_errors'])} closing errors"
+    return line + (f"; summary in {written}" if written is not None else "")
+
+
 def _tick_record(loop: ControlLoop) -> dict[str, Any] | None:
     """What the run folder's tick record holds and lost (None: not recorded)."""
     if loop.ticks is None:
@@ -263,13 +285,17 @@ def main(args: argparse.Namespace) -> int:
         closing_errors = _close_all(loop, notifier, recorder, printer)
     summary = _summary(loop, notifier, time.perf_counter() - t0)
     summary["closing_errors"] = closing_errors
-    print(json.dumps(jsonable(summary)), flush=True)
+    written = None
     if summary_file is not None:
         try:
             summary_file.parent.mkdir(parents=True, exist_ok=True)
             summary_file.write_text(json.dumps(jsonable(summary), indent=2) + "\n")
+            written = summary_file
         except OSError as exc:
             console.print(f"hil run: summary not written to {summary_file}: {exc.strerror}")
+    if written is None:  # nowhere else to keep it: the JSON on stdout, then the words
+        print(json.dumps(jsonable(summary)), flush=True)
+    print(_exit_line(summary, written), flush=True)
     if loop.stats.samples == 0:
         raise RunError(
             f"never received a PITCH_STATE on {channel}: no board answered"

@@ -31,9 +31,13 @@ def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> No
     summary.parent.mkdir()
     code = main(["run", "--config", str(cfg), "--duration-s", "0.3", "--quiet",
                  "--summary", str(summary)])  # fmt: skip
-    err = capsys.readouterr().err  # type: ignore[attr-defined]
+    got = capsys.readouterr()  # type: ignore[attr-defined]
+    err = got.err
     assert code == 1
     assert "never received a PITCH_STATE on nobody-here" in err
+    last = got.out.strip().splitlines()[-1]  # words, not the JSON (that is in the file)
+    assert last.startswith("hil run: done: 3 ticks, 0 samples") and str(summary) in last, last
+    assert not any(ln.startswith("{") for ln in got.out.splitlines())
     data = json.loads(summary.read_text())
     assert data["samples"] == 0 and data["ticks"] == 3 and data["mode"] == "FAILSAFE"
     rig = Rig()
@@ -42,6 +46,8 @@ def test_hil_run_says_no_board_and_exits_1(tmp_path: Path, capsys: object) -> No
         rig.loop.run(ticks=20)
         line = status_line(rig.loop, silent_s=0.0, channel="x")
         assert "PID" in line and "samples 20/20" in line and "NO BOARD" not in line
+        pitch = math.degrees(rig.loop.snapshot().pitch_rad)
+        assert f"pitch {pitch:6.1f} deg ref  -17.0 err" in line, line
         assert "NO BOARD: no PITCH_STATE on x for 12 s" in status_line(
             rig.loop, silent_s=12.0, channel="x"
         )
