@@ -462,7 +462,7 @@ def _add_gcs(sub: Any) -> None:
     g = _cmd(
         sub,
         "gcs",
-        help="operator client: status | mode NAME | param get/set | watch",
+        help="operator client: status | mode NAME | param get/set | watch | logs",
         description="A small ground station for the vehicle's MAVLink link.\n\n"
         "  hil gcs status              mode, failsafe, pitch, named values\n"
         "  hil gcs mode NAME           " + MODE_HELP + "\n"
@@ -470,7 +470,10 @@ def _add_gcs(sub: Any) -> None:
         "  hil gcs param set NAME VALUE\n"
         "  hil gcs watch               print what the vehicle says\n"
         "  hil gcs can-monitor         the vehicle's CAN bus, forwarded over MAVLink"
-        " (mavlink.can_forward on), decoded with protocols/petrel.dbc",
+        " (mavlink.can_forward on), decoded with protocols/petrel.dbc\n"
+        "  hil gcs logs list           the vehicle's run folders (MAVLink log protocol)\n"
+        "  hil gcs logs get ID --out DIR  fetch one, check its SHA-256s, unpack it into DIR"
+        " (resumes an interrupted fetch into the same DIR; docs/logs.md)",
     )
     g.add_argument(
         "--url",
@@ -493,9 +496,18 @@ def _add_gcs(sub: Any) -> None:
         help="can-monitor: only these arbitration ids (repeatable; default: all)",
     )
     g.add_argument(
-        "action", choices=["status", "mode", "param", "watch", "can-monitor"], help="what to do"
+        "--out", metavar="DIR", default=None, help="logs get: the folder to unpack into (new)"
     )
-    g.add_argument("args", nargs="*", help="mode NAME | param get NAME | param set NAME VALUE")
+    g.add_argument(
+        "action",
+        choices=["status", "mode", "param", "watch", "can-monitor", "logs"],
+        help="what to do",
+    )
+    g.add_argument(
+        "args",
+        nargs="*",
+        help="mode NAME | param get NAME | param set NAME VALUE | logs list | logs get ID",
+    )
     g.set_defaults(command_module="gcs")
 
 

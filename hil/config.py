@@ -226,6 +226,11 @@ class MavlinkConfig:
     signing_timestamp_file: str | None = None
     #: CAN over MAVLink (MAV_CMD_CAN_FORWARD): a ground-station tool may watch the bus
     can_forward: bool = False
+    #: the folder whose run folders the vehicle serves over the log protocol (default:
+    #: the folder holding ``hil run --out DIR``; neither: no logs; docs/logs.md)
+    logs_dir: str | None = None
+    #: the log download's budget on the link (bytes a second, LOG_ENTRY and LOG_DATA)
+    log_rate_bytes_s: float = 20_000.0
 
     def __post_init__(self) -> None:
         try:
@@ -238,6 +243,8 @@ class MavlinkConfig:
             raise ConfigError("mavlink.attitude_rate_hz must lie in (0, 50]")
         if self.signing not in ("on", "off"):
             raise ConfigError("mavlink.signing must be 'on' or 'off'")
+        if not 200.0 <= self.log_rate_bytes_s <= 10_000_000.0:  # NaN fails too
+            raise ConfigError("mavlink.log_rate_bytes_s must lie in [200, 1e7]")
         if self.signing == "off" and self.key_file:
             raise ConfigError(
                 "mavlink.signing = 'off' with a mavlink.key_file: remove one of the two"

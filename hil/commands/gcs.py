@@ -1,4 +1,5 @@
-"""``hil gcs``: the operator's command line (status, mode, param get/set, watch)."""
+"""``hil gcs``: the operator's command line (status, mode, param get/set, watch,
+can-monitor, logs list/get)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,20 @@ import json
 import math
 import sys
 import time
+from datetime import UTC, datetime
+from pathlib import Path
 
-from hil.commands.common import RunError
+from hil.commands.common import RunError, check_output_dir
 from hil.config import ConfigError
+from hil.ground import logclient
 from hil.ground.gcs import GcsError, GroundStation
 from hil.ground.mav import MavError, check_key_private
 from protocols.modes import parse_mode
 
-USAGE = "hil gcs status | mode NAME | param get NAME | param set NAME VALUE | watch | can-monitor"
+USAGE = (
+    "hil gcs status | mode NAME | param get NAME | param set NAME VALUE | watch | can-monitor"
+    " | logs list | logs get ID --out DIR"
+)
 
 
 def _check_usage(args: argparse.Namespace) -> None:
@@ -40,6 +47,35 @@ def _check_usage(args: argparse.Namespace) -> None:
             _param_value(a[2])
         if len(a[1]) > 16:
             raise ConfigError(f"parameter name {a[1]!r} is longer than MAVLink's 16 characters")
+    if args.action == "logs":
+        _check_logs(args)
+
+
+def _check_logs(args: argparse.Namespace) -> None:
+    a = args.args
+    if a == ["list"]:
+        return
+    if len(a) != 2 or a[0] != "get":
+        raise ConfigError("usage: hil gcs logs list | hil gcs logs get ID --out DIR")
+    _log_id(a[1])
+    if not args.out:
+        raise ConfigError("logs get needs --out DIR (a new folder)")
+    out = Path(args.out)
+    if out.exists():
+        raise ConfigError(f"--out {out}: exists already (logs get unpacks into a new folder)")
+    check_output_dir(out.parent, "--out")
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {out}: the folder {out.parent} does not exist")
+
+
+def _log_id(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise ConfigError(f"logs get: ID {text!r} is not a whole number") from None
+    if not 1 <= n <= 0xFFFF:
+        raise ConfigError(f"logs get: ID {n} outside 1..65535")
+    return n
 
 
 def _param_value(text: str) -> float:
@@ -92,11 +128,36 @@ def _act(gs: GroundStation, args: argparse.Namespace) -> int:
         return 0 if ok else 1
     if args.action == "can-monitor":
         return _can_monitor(gs, args)
+    if args.action == "logs":
+        return _logs(gs, args)
     end = time.monotonic() + args.seconds
     while time.monotonic() < end:
         for msg in gs.link.wait(min(0.5, end - time.monotonic())):
             gs.absorb(msg)
             print(msg)
+    return 0
+
+
+def _logs(gs: GroundStation, args: argparse.Namespace) -> int:
+    """``logs list``: one line a log; ``logs get ID --out DIR``: fetch, check, unpack."""
+    if args.args == ["list"]:
+        entries = logclient.list_logs(gs, timeout_s=args.timeout_s)
+        if not entries:
+            print("no logs")
+        for e in entries:
+            when = datetime.fromtimestamp(e.time_utc, UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+            print(f"{e.id:5d}  {when}  {e.size:12d} bytes")
+        return 0
+    log_id = _log_id(args.args[1])
+    manifest, st = logclient.fetch(gs, log_id, Path(args.out), timeout_s=args.timeout_s)
+    files = manifest["files"]
+    assert isinstance(files, list)
+    size = sum(int(f["size"]) for f in files)
+    print(
+        f"log {log_id}: run {manifest['run']}, {len(files)} files, {size} bytes,"
+        f" every SHA-256 checked, in {args.out}"
+        f" ({st.chunks} chunks, {st.requests} requests" + (", resumed" if st.resumed else "") + ")"
+    )
     return 0
 
 

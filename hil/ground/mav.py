@@ -127,6 +127,13 @@ def signing_timestamp(now_s: float | None = None) -> int:
     return signing.signing_timestamp(time.time() if now_s is None else now_s)
 
 
+def _msgid(pkt: bytes) -> int:
+    """The message id of one packed packet (MAVLink 2 or 1; -1 if too short)."""
+    if len(pkt) >= 10 and pkt[0] == STX_V2:
+        return pkt[7] | pkt[8] << 8 | pkt[9] << 16
+    return pkt[5] if len(pkt) >= 6 else -1
+
+
 def split_packets(buf: bytes) -> tuple[list[bytes], Counter[str]]:
     """The MAVLink packets in ``buf`` (v1 or v2, one datagram), and what was skipped."""
     out, bad, rest = split_stream(buf)
@@ -213,6 +220,9 @@ class MavLink:
         #: What the start found worth saying (a corrupt or future state file).
         self.notes: list[str] = []
         self.tlog_errors = 0
+        #: message ids sent but not written to the tlog (the vehicle: LOG_DATA, a
+        #: run's download is not part of the run)
+        self.tlog_skip: frozenset[int] = frozenset()
         kind, host, port = parse_url(url)
         self.kind = kind
         self.serial_fd: int | None = None
@@ -285,25 +295,29 @@ class MavLink:
 
     # --- out
     def _transmit(self, buf: bytes) -> None:
+        if self._send_raw(buf) and not (self.tlog_skip and _msgid(buf) in self.tlog_skip):
+            self._log(buf)
+
+    def _send_raw(self, buf: bytes) -> bool:
+        """Put ``buf`` on the wire; False when it could not be (counted)."""
         if self.serial_fd is not None:
             try:
                 os.write(self.serial_fd, buf)
             except BlockingIOError:
                 self.drops["send_overflow"] += 1  # the radio is slower than we talk
-                return
+                return False
             except OSError:
                 self.drops["send_error"] += 1
-                return
-            self._log(buf)
-            return
+                return False
+            return True
         if self.remote is None or self.sock is None:
-            return
+            return False
         try:
             self.sock.sendto(buf, self.remote)
         except OSError:
             self.drops["send_error"] += 1
-            return
-        self._log(buf)
+            return False
+        return True
 
     @property
     def stream_timestamps(self) -> dict[tuple[int, int, int], int]:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+from pymavlink.dialects.v20 import all as mavlink
 
 from hil.config import Config, ConfigError
 from hil.controllers import LoopSetup
@@ -30,7 +31,7 @@ from hil.onboard.loop import ControlLoop
 from hil.onboard.persist import Persister
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import MODE_BY_NAME, Event, Mode, Supervisor
-from hil.onboard.tickrecord import TickRecorder
+from hil.onboard.tickrecord import RUN_FILES, TickRecorder
 from hil.record import Recorder
 
 #: Outgoing MAVLink messages the recording does not keep as text (they are plotted, and
@@ -64,7 +65,7 @@ def build_loop(
         bus,
         sup,
         clock=cfg.loop.clock,
-        ground=partial(_ground_link, cfg=cfg, mav=mav),
+        ground=partial(_ground_link, cfg=cfg, mav=mav, run_dir=run_dir),
         on_tick=on_tick,
         notifier=notifier,
         persister=persister,
@@ -163,11 +164,28 @@ def require_signing(cfg: Config) -> str | None:
     )
 
 
-def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> GroundLink:
+def _logs(cfg: Config, run_dir: Path | None) -> dict[str, Any] | None:
+    """What the log server serves: the run folders of ``mavlink.logs_dir`` (default:
+    beside ``run_dir``), never ``run_dir`` itself (the run under way)."""
+    root = cfg.mavlink.logs_dir or (str(run_dir.parent) if run_dir is not None else None)
+    if root is None:
+        return None
+    return {
+        "root": Path(root),
+        "required": RUN_FILES,
+        "exclude": run_dir,
+        "rate_bytes_s": cfg.mavlink.log_rate_bytes_s,
+    }
+
+
+def _ground_link(
+    loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup, run_dir: Path | None = None
+) -> GroundLink:
     """The vehicle's side of the MAVLink link for ``loop`` (called by the loop as it is
     built): the link opened as ``mav`` says, serving the loop's modes, parameters and
-    telemetry. Attitude goes out at the configured rate, at most once a period; in
-    lockstep on the loop's time, from its ticks (:meth:`GroundLink.due`)."""
+    telemetry, and the run folders as logs (:func:`_logs`). Attitude goes out at the
+    configured rate, at most once a period; in lockstep on the loop's time, from its
+    ticks (:meth:`GroundLink.due`)."""
     link = MavLink(
         mav.url,
         system_id=cfg.mavlink.system_id,
@@ -178,6 +196,7 @@ def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> Groun
         follow_incoming=True,  # a ground station's clock carries the vehicle's forward
     )
     loop.startup_notes.extend(link.notes)
+    link.tlog_skip = frozenset({mavlink.MAVLINK_MSG_ID_LOG_DATA})  # a download is not the run
     lockstep = cfg.loop.clock == "lockstep"
     return GroundLink(
         link,
@@ -196,6 +215,7 @@ def _ground_link(loop: ControlLoop, *, cfg: Config, mav: _MavlinkSetup) -> Groun
         # so two runs send the same messages whatever the threads do
         clock=(lambda: loop.t_s) if lockstep else time.monotonic,
         driven=lockstep,
+        logs=_logs(cfg, run_dir),
     )
 
 

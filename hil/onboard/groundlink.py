@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import all as mavlink
 
 from hil.ground.mav import MavLink
 from hil.onboard.canforward import CanForwarding
+from hil.onboard.logserver import LOG_MESSAGES, LogServer
 from protocols.modes import MODE_NAMES, Mode
 
 SEVERITY = {
@@ -197,6 +198,10 @@ COUNT_CATEGORIES = (
     "can_clients_full",  # a CAN forward or filter request from a client beyond the limit
     "can_filter_expired",  # a CAN client's filter lapsed: the client fell silent
     "ticks_dropped",  # lockstep ticks whose periodic sends were lost (the link far behind)
+    "log_request_refused",  # a LOG_REQUEST_* with a field out of range (id, offset, count)
+    "log_busy",  # a log request from another ground station while a transfer is under way
+    "log_ranges_dropped",  # a range of a transfer pushed out of its full queue
+    "log_erase_refused",  # LOG_ERASE: run folders are not erased over the link
 )
 
 
@@ -245,6 +250,7 @@ _TARGETED = {
     "PARAM_REQUEST_LIST",
     "PARAM_REQUEST_READ",
     "FILE_TRANSFER_PROTOCOL",
+    *LOG_MESSAGES,
 }
 
 
@@ -292,6 +298,7 @@ class GroundLink:
         clock: Callable[[], float] = time.monotonic,
         unsigned_warning: tuple[str, float] | None = None,
         driven: bool = False,
+        logs: dict[str, Any] | None = None,
     ) -> None:
         self.link = link
         #: lockstep: the periodic telemetry timed by the loop's ticks (:meth:`due`), not
@@ -306,6 +313,15 @@ class GroundLink:
         self.counts: Counter[str] = Counter()
         #: CAN over MAVLink: its clients, their filters and frames
         self.can = CanForwarding(self.link.send, self.counts, clock, allowed=can_forward)
+        #: the run folders over the log protocol; ``logs``: LogServer's keywords (root,
+        #: required, exclude, rate_bytes_s); None: no logs (a listing says there are none)
+        self.logs = LogServer(
+            self.link.send,
+            lambda: self.link.bytes_sent,
+            self.counts,
+            clock,
+            **(logs if logs is not None else {"root": None, "required": ()}),
+        )
         self._last_mode_sent: int | None = None
         self._modes_seen: list[ModeInfo] | None = None
         self.modes_seq = 0
@@ -366,8 +382,9 @@ class GroundLink:
 
     def queued(self) -> int:
         """Messages waiting to be sent: at most TEXT_QUEUE + the parameters +
-        CAN_CLIENTS_MAX * 64 frames, whatever arrives."""
-        return len(self._texts) + sum(self._param_pending) + self.can.queued()
+        CAN_CLIENTS_MAX * 64 frames + the log listing and ranges
+        (:meth:`LogServer.queued`), whatever arrives."""
+        return len(self._texts) + sum(self._param_pending) + self.can.queued() + self.logs.queued()
 
     def _send_text(self, severity: str, text: str) -> None:
         """Send a STATUSTEXT now if the rate limit allows (critical ones always)."""
@@ -672,6 +689,8 @@ class GroundLink:
             )
         elif kind == "CAN_FILTER_MODIFY":
             self.can.filter_modify(msg)
+        elif kind in LOG_MESSAGES:
+            self.logs.handle(msg)
         elif kind == "PARAM_REQUEST_LIST":
             self._request_list()
         elif kind == "PARAM_REQUEST_READ":
@@ -742,6 +761,7 @@ class GroundLink:
             self._stream_params(mono - self._last_service)
             self.can.stream(mono - self._last_service)
             self.can.expire(mono)
+            self.logs.service()
             self._last_service = mono
         except Exception as exc:
             self._handler_failed("send", exc)
