@@ -176,10 +176,10 @@ def fetch(
     """Fetch log ``log_id`` and unpack it into the new folder ``out``; (the manifest,
     what it took). Raises GcsError when the vehicle is silent ``timeout_s`` (what came
     is kept beside ``out`` for the next try) or the stream does not check out."""
-    entries = list_logs(gs, first=log_id, last=log_id, timeout_s=min(timeout_s, 5.0))
+    entries = list_logs(gs, timeout_s=min(timeout_s, 5.0))
     entry = next((e for e in entries if e.id == log_id), None)
     if entry is None:
-        raise GcsError(f"the vehicle has no log {log_id}")
+        raise GcsError(f"the vehicle has no log {log_id} (it lists {len(entries)})")
     if entry.size > SIZE_MAX:
         raise GcsError(f"log {log_id} is {entry.size} bytes, more than {SIZE_MAX}")
     partial, resumed = Partial.open(out, entry)
