@@ -675,18 +675,7 @@ class GroundLink:
                 self.counts["unsupported_command"] += 1
                 self._ack(msg, int(msg.command), mavlink.MAV_RESULT_UNSUPPORTED)
         elif kind == "FILE_TRANSFER_PROTOCOL":
-            # no MAVLink FTP here: NAK (opcode 129) with "unknown command" (9), so a
-            # ground station falls back to the parameter protocol at once
-            req = bytes(msg.payload)
-            nak = bytearray(251)
-            nak[0:2] = req[0:2] if len(req) >= 2 else b"\x00\x00"
-            nak[2] = req[2] if len(req) > 2 else 0
-            nak[3], nak[4], nak[5], nak[12] = 129, 1, req[3] if len(req) > 3 else 0, 9
-            self.link.send(
-                mavlink.MAVLink_file_transfer_protocol_message(
-                    0, msg.get_srcSystem(), msg.get_srcComponent(), list(nak)
-                )
-            )
+            self.link.send(_ftp_nak(msg))
         elif kind == "CAN_FILTER_MODIFY":
             self.can.filter_modify(msg)
         elif kind in LOG_MESSAGES:
@@ -765,6 +754,20 @@ class GroundLink:
             self._last_service = mono
         except Exception as exc:
             self._handler_failed("send", exc)
+
+
+def _ftp_nak(msg: Any) -> Any:
+    """No MAVLink FTP here: the answer to any FILE_TRANSFER_PROTOCOL is a NAK (opcode 129)
+    with "unknown command" (9), so a ground station falls back to the parameter protocol
+    at once."""
+    req = bytes(msg.payload)
+    nak = bytearray(251)
+    nak[0:2] = req[0:2] if len(req) >= 2 else b"\x00\x00"
+    nak[2] = req[2] if len(req) > 2 else 0
+    nak[3], nak[4], nak[5], nak[12] = 129, 1, req[3] if len(req) > 3 else 0, 9
+    return mavlink.MAVLink_file_transfer_protocol_message(
+        0, msg.get_srcSystem(), msg.get_srcComponent(), list(nak)
+    )
 
 
 def _text(raw: Any) -> str:

@@ -6,6 +6,8 @@ a log is downloaded beside it."""
 
 from __future__ import annotations
 
+import shutil
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -205,3 +207,46 @@ def test_hashing_and_reading_are_bounded_steps(runs: Path) -> None:
         assert [m for m in srv.out if m.get_type() == "LOG_DATA"]
     finally:
         srv.close()
+
+
+def _lockstep_run(root: Path, tmp: Path, *, download: bool, ticks: int) -> tuple[list[Any], Any]:
+    """A lockstep loop writing its tick record under ``root``, fetching log 1 beside it
+    (``download``) while it runs at least ``ticks`` ticks: (the records, what came)."""
+    from hil.ground import logclient
+    from tests.helpers.loop import Rig
+
+    (root / "now").mkdir()
+    rig = Rig(run_dir=root / "now", mavlink={"logs_dir": str(root)})
+    got: dict[str, Any] = {}
+    try:
+        rig.loop.run(ticks=10)
+
+        def operator() -> None:
+            got["fetch"] = logclient.fetch(rig.gcs, 1, tmp / "got", timeout_s=30.0)
+
+        op = threading.Thread(target=operator, daemon=True)
+        if download:
+            op.start()
+        while op.is_alive() or rig.loop.stats.ticks < ticks:
+            rig.loop.run(ticks=5)
+            if download:  # the operator's thread gets the wall clock between bursts
+                op.join(timeout=0.002)
+        got["served"] = rig.loop.ground.logs.bytes_served if rig.loop.ground else 0
+        got["stats"] = rig.loop.stats
+    finally:
+        rig.close()
+    return tickrecord.read(root / "now" / "ticks").records, got
+
+
+def test_a_download_beside_a_lockstep_loop_changes_no_command(tmp_path: Path) -> None:
+    root = tmp_path / "runs"
+    make_run(root, "old", ticks_bytes=600_000)  # some 30 s of the budget, 300 ticks
+    with_dl, got = _lockstep_run(root, tmp_path, download=True, ticks=400)
+    assert got["fetch"][0]["run"] == "old" and got["served"] >= 600_000
+    assert (tmp_path / "got" / "ticks").read_bytes() == (root / "old" / "ticks").read_bytes()
+    shutil.rmtree(root / "now")
+    without, _ = _lockstep_run(root, tmp_path, download=False, ticks=len(with_dl))
+    assert len(without) >= len(with_dl) >= 400
+    assert got["stats"].missed_ticks == 0 and got["stats"].stale_samples == 0
+    for a, b in zip(with_dl, without, strict=False):  # every tick's command and state
+        assert (a["k"], a["u"], a["mode"], a["h"]) == (b["k"], b["u"], b["mode"], b["h"])
