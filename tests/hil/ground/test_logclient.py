@@ -6,7 +6,6 @@ log module lists and downloads the same stream (skipped when MAVProxy is absent)
 from __future__ import annotations
 
 import json
-import selectors
 import shutil
 import socket
 import subprocess
@@ -14,7 +13,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import IO, Any
 
 import pytest
 
@@ -25,6 +23,7 @@ from hil.ground.mav import MavLink
 from hil.onboard import tickrecord
 from hil.onboard.groundlink import GroundLink, ParamStore, Telemetry
 from hil.runlog import Reader, find_runs
+from tests.helpers.procs import Output
 
 pytestmark = pytest.mark.wallclock  # threads and sockets on loopback, timed by the wall
 LOG_DATA_ID = 120
@@ -203,24 +202,6 @@ def test_a_stream_that_does_not_check_out_is_refused_and_not_kept(
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
 
 
-def _read_until(out: IO[str], pattern: str, timeout_s: float, seen: list[str]) -> bool:
-    sel = selectors.DefaultSelector()
-    sel.register(out, selectors.EVENT_READ)
-    end = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < end:
-            if sel.select(timeout=0.2):
-                line = out.readline()
-                if not line:
-                    return False
-                seen.append(line)
-                if pattern in line:
-                    return True
-        return False
-    finally:
-        sel.close()
-
-
 @pytest.mark.skipif(
     not MAVPROXY.exists(), reason="MAVProxy is not installed (pip install MAVProxy)"
 )
@@ -236,17 +217,16 @@ def test_mavproxy_lists_and_downloads_the_logs(runs: Path, tmp_path: Path) -> No
         text=True,
         cwd=tmp_path,
     )
-    seen: list[str] = []
     assert proc.stdin is not None and proc.stdout is not None
-    stdin: Any = proc.stdin
+    out = Output(proc.stdout)
     try:
-        assert _read_until(proc.stdout, "online system 1", 30.0, seen), "".join(seen)
-        stdin.write("log list\n")
-        stdin.flush()
-        assert _read_until(proc.stdout, "Log 1  numLogs 1", 20.0, seen), "".join(seen)
-        stdin.write(f"log download 1 {tmp_path / 'log1.tar'}\n")
-        stdin.flush()
-        assert _read_until(proc.stdout, "Finished downloading", 60.0, seen), "".join(seen)
+        out.wait_for("online system 1", 30.0)
+        proc.stdin.write("log list\n")
+        proc.stdin.flush()
+        out.wait_for("Log 1  numLogs 1 ", 20.0)
+        proc.stdin.write(f"log download 1 {tmp_path / 'log1.tar'}\n")
+        proc.stdin.flush()
+        out.wait_for("Finished downloading", 60.0)
     finally:
         proc.terminate()
         try:
