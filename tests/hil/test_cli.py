@@ -32,6 +32,16 @@ BAD_ARGS: list[tuple[list[str], str]] = [
     (["gcs", "--url", "udpin:127.0.0.1:99999", "status"], "--url"),
     (["gcs", "--key-file", "/nonexistent", "status"], "--key-file"),
     (["gcs", "--timeout-s", "0", "status"], "--timeout-s"),
+    (["gcs", "logs"], "logs list"),
+    (["gcs", "logs", "frob"], "logs get ID"),
+    (["gcs", "logs", "get"], "logs get ID"),
+    (["gcs", "logs", "get", "x", "--out", "/tmp/x"], "'x'"),
+    (["gcs", "logs", "get", "0", "--out", "/tmp/x"], "1..65535"),
+    (["gcs", "logs", "get", "70000", "--out", "/tmp/x"], "1..65535"),
+    (["gcs", "logs", "get", "1"], "--out"),
+    (["gcs", "logs", "get", "1", "--out", "/"], "exists already"),
+    (["gcs", "logs", "get", "1", "--out", "/nonexistent/dir/x"], "/nonexistent"),
+    (["gcs", "logs", "list", "3"], "logs list"),
     (["demo", "--duration-s", "100"], "--switch-at-s"),
     (["demo", "--switch-at-s", "99999"], "--switch-at-s"),
     (["demo", "--duration-s", "0"], "--duration-s"),
@@ -176,7 +186,7 @@ _FIELDS = {
     "glider.slider": ["travel_min_m", "travel_max_m", "speed_max_m_s", "safe_position_m"],
     "loop": ["period_s"],
     "supervisor": ["stale_periods", "rs_disturbance_hz"],
-    "mavlink": ["attitude_rate_hz", "system_id"],
+    "mavlink": ["attitude_rate_hz", "system_id", "log_rate_bytes_s"],
 }
 _wrong = st.one_of(
     # control characters (DEL, U+0085...) are not allowed raw in a TOML string: the file
