@@ -29,7 +29,7 @@ import tarfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 #: the manifest's ``format``; a reader refuses another
 FORMAT = "petrel-log/1"
@@ -106,7 +106,7 @@ class RunLog:
     #: the manifest's bytes run from offset 0 to here (header and padding included)
     manifest_end: int = 0
     digests: list[str] | None = None
-    _hashing: tuple[int, int, object] | None = None  # (member, offset, sha256 state)
+    _hashing: tuple[int, int, Any] | None = None  # (member, offset, sha256 state)
     _done: list[str] = field(default_factory=list)
 
     @property
@@ -170,7 +170,6 @@ class RunLog:
         while index < len(self.members) and budget > 0:
             m = self.members[index]
             n = min(budget, m.size - offset)
-            assert isinstance(state, type(hashlib.sha256()))
             state.update(_read_member(m, offset, n))
             offset += n
             budget -= n

@@ -45,7 +45,7 @@ class LogServer:
     #: the default budget (bytes a second on the link): about 200 LOG_DATA a second
     RATE_BYTES_S = 20_000.0
     #: the budget saved up at most (s of it)
-    BURST_S = 0.25
+    BURST_S = 0.05
     #: a transfer nobody asked about for this long gives way to another requester
     IDLE_S = 5.0
     #: a LOG_REQUEST_LIST this soon after the last one reuses its listing
@@ -55,7 +55,7 @@ class LogServer:
     #: ranges of one transfer waiting at most (the oldest goes)
     RANGES_MAX = 32
     #: hashing a log's files: this many bytes per service at most
-    HASH_STEP_BYTES = 1 << 20
+    HASH_STEP_BYTES = 1 << 18
 
     def __init__(
         self,

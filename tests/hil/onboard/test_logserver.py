@@ -189,7 +189,7 @@ def test_the_byte_budget_holds_on_simulated_time(runs: Path, rate: float) -> Non
         sent0 = srv.link.bytes_sent
         got = srv.run(4.0)
         sent = srv.link.bytes_sent - sent0
-        burst = max(rate * 0.25, 280.0)
+        burst = max(rate * srv.gl.logs.BURST_S, 280.0)
         assert got and sent <= rate * 4.0 + burst + 200  # one packet's slack
         assert sent >= rate * 4.0 * 0.9 or srv.gl.logs.ofs >= srv.gl.logs.end  # and uses it
     finally:
