@@ -49,22 +49,32 @@ def jsonable(x: Any) -> Any:
 
 def check_output_file(path: str | None, flag: str) -> None:
     """Refuse (ConfigError naming ``flag``) a file whose folder cannot be made or
-    written, or a path that is a folder. A missing folder is made (``--log
-    runs/sim/board.log`` on a fresh checkout), as ``mkdir -p`` would."""
+    written, or a path that is a folder. A missing folder is fine when it can be made
+    (``--log runs/sim/board.log`` on a fresh checkout); nothing is made here, so a
+    refusal leaves nothing behind: :func:`make_parent` makes it when the file is written."""
     if path is None:
         return
     p = Path(path)
-    folder = p.parent if str(p.parent) else Path(".")
     if p.is_dir():
         raise ConfigError(f"{flag} {path}: is a folder, not a file")
+    folder = p.parent if str(p.parent) else Path(".")
+    near = folder
+    while not near.exists() and near != near.parent:
+        near = near.parent  # the nearest folder that exists: the rest is made under it
+    if not near.is_dir():
+        raise ConfigError(f"{flag} {path}: {near} is not a folder")
+    if not os.access(near, os.W_OK | os.X_OK):
+        why = "is not writable" if near == folder else f"cannot be made ({near} is not writable)"
+        raise ConfigError(f"{flag} {path}: the folder {folder} {why}")
+
+
+def make_parent(path: str | Path, flag: str) -> None:
+    """Make ``path``'s folder if it is missing (checked by :func:`check_output_file`)."""
+    folder = Path(path).parent
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"{flag} {path}: the folder {folder} cannot be made: {exc}") from exc
-    if not folder.is_dir():
-        raise ConfigError(f"{flag} {path}: {folder} is not a folder")
-    if not os.access(folder, os.W_OK):
-        raise ConfigError(f"{flag} {path}: the folder {folder} is not writable")
 
 
 def check_output_dir(path: str | Path | None, flag: str) -> None:
@@ -96,8 +106,9 @@ def make_output_dir(path: str | Path, flag: str) -> Path:
 
 
 def write_json(path: str, data: Any) -> None:
-    """Write ``data`` (non-finite floats as null); the folder must exist."""
+    """Write ``data`` (non-finite floats as null); its folder is made if missing."""
     check_output_file(path, "--json")
+    make_parent(path, "--json")
     try:
         Path(path).write_text(json.dumps(jsonable(data), indent=2, allow_nan=False) + "\n")
     except OSError as exc:

@@ -133,7 +133,15 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     duration_s = args.duration_s
     #: the default switch follows the duration (a run of 200 s switches at 75 s)
-    switch_at_s = SWITCH_SHARE * duration_s if args.switch_at_s is None else args.switch_at_s
+    if args.switch_at_s is None:  # on a tick: the switch is sent at a tick's time
+        switch_at_s = round(SWITCH_SHARE * duration_s / DEMO_TS_S) * DEMO_TS_S
+    else:
+        switch_at_s = args.switch_at_s
+        if abs(switch_at_s / DEMO_TS_S - round(switch_at_s / DEMO_TS_S)) > 1e-9:
+            raise ConfigError(
+                f"--switch-at-s {switch_at_s:g} must be a whole number of periods"
+                f" ({DEMO_TS_S:g} s): the switch is sent at a tick"
+            )
     if not switch_at_s + DEMO_TS_S <= duration_s - DEMO_TS_S:
         raise ConfigError(
             f"--switch-at-s {switch_at_s:g} must lie inside the run (--duration-s"

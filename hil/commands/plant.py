@@ -19,7 +19,7 @@ import can
 import numpy as np
 
 from hil.bus import bus_kwargs, open_bus
-from hil.commands.common import check_output_file, write_json
+from hil.commands.common import check_output_file, make_parent, write_json
 from hil.config import ConfigError, load
 from hil.study.scenarios import scenario_disturbance
 from plant_sim.board import FAULTS, BoardConfig, BoardCore, BoardError, BoardNode
@@ -76,6 +76,7 @@ def main(args: argparse.Namespace) -> int:
     listeners: list[can.Listener] = []
     if args.log:
         try:
+            make_parent(args.log, "--log")
             listeners.append(can.Logger(args.log))
         except (OSError, ValueError) as exc:
             bus.shutdown()

@@ -29,6 +29,7 @@ from pymavlink.dialects.v20 import all as mavlink
 from hil.ground.mav import MavLink
 from hil.onboard import vehicleinfo
 from hil.onboard.canforward import CanForwarding
+from hil.onboard.logserver import LOG_MESSAGES, LogServer
 from hil.onboard.paramlink import Param, ParamLink, ParamStore, TokenBucket
 
 #: re-exported: the parameters were defined here before hil.onboard.paramlink
@@ -91,6 +92,10 @@ COUNT_CATEGORIES = (
     "can_clients_full",  # a CAN forward or filter request from a client beyond the limit
     "can_filter_expired",  # a CAN client's filter lapsed: the client fell silent
     "ticks_dropped",  # lockstep ticks whose periodic sends were lost (the link far behind)
+    "log_request_refused",  # a LOG_REQUEST_* with a field out of range (id, offset, count)
+    "log_busy",  # a log request from another ground station while a transfer is under way
+    "log_ranges_dropped",  # a range of a transfer pushed out of its full queue
+    "log_erase_refused",  # LOG_ERASE: run folders are not erased over the link
 )
 
 
@@ -118,6 +123,7 @@ _TARGETED = {
     "PARAM_REQUEST_LIST",
     "PARAM_REQUEST_READ",
     "FILE_TRANSFER_PROTOCOL",
+    *LOG_MESSAGES,
 }
 
 
@@ -162,6 +168,7 @@ class GroundLink:
         clock: Callable[[], float] = time.monotonic,
         unsigned_warning: tuple[str, float] | None = None,
         driven: bool = False,
+        logs: dict[str, Any] | None = None,
     ) -> None:
         self.link = link
         #: lockstep: the periodic telemetry timed by the loop's ticks (:meth:`due`), not
@@ -176,6 +183,15 @@ class GroundLink:
         self.counts: Counter[str] = Counter()
         #: CAN over MAVLink: its clients, their filters and frames
         self.can = CanForwarding(self.link.send, self.counts, clock, allowed=can_forward)
+        #: the run folders over the log protocol; ``logs``: LogServer's keywords (root,
+        #: required, exclude, rate_bytes_s); None: no logs (a listing says there are none)
+        self.logs = LogServer(
+            self.link.send,
+            lambda: self.link.bytes_sent,
+            self.counts,
+            clock,
+            **(logs if logs is not None else {"root": None, "required": ()}),
+        )
         self._last_mode_sent: int | None = None
         self._modes_seen: list[ModeInfo] | None = None
         self.modes_seq = 0
@@ -228,8 +244,9 @@ class GroundLink:
 
     def queued(self) -> int:
         """Messages waiting to be sent: at most TEXT_QUEUE + the parameters +
-        CAN_CLIENTS_MAX * 64 frames, whatever arrives."""
-        return len(self._texts) + self.param_link.queued() + self.can.queued()
+        CAN_CLIENTS_MAX * 64 frames + the log listing and ranges
+        (:meth:`LogServer.queued`), whatever arrives."""
+        return len(self._texts) + self.param_link.queued() + self.can.queued() + self.logs.queued()
 
     def _send_text(self, severity: str, text: str) -> None:
         """Send a STATUSTEXT now if the rate limit allows (critical ones always)."""
@@ -500,20 +517,11 @@ class GroundLink:
                 self.counts["unsupported_command"] += 1
                 self._ack(msg, int(msg.command), mavlink.MAV_RESULT_UNSUPPORTED)
         elif kind == "FILE_TRANSFER_PROTOCOL":
-            # no MAVLink FTP here: NAK (opcode 129) with "unknown command" (9), so a
-            # ground station falls back to the parameter protocol at once
-            req = bytes(msg.payload)
-            nak = bytearray(251)
-            nak[0:2] = req[0:2] if len(req) >= 2 else b"\x00\x00"
-            nak[2] = req[2] if len(req) > 2 else 0
-            nak[3], nak[4], nak[5], nak[12] = 129, 1, req[3] if len(req) > 3 else 0, 9
-            self.link.send(
-                mavlink.MAVLink_file_transfer_protocol_message(
-                    0, msg.get_srcSystem(), msg.get_srcComponent(), list(nak)
-                )
-            )
+            self.link.send(_ftp_nak(msg))
         elif kind == "CAN_FILTER_MODIFY":
             self.can.filter_modify(msg)
+        elif kind in LOG_MESSAGES:
+            self.logs.handle(msg)
         elif kind == "PARAM_REQUEST_LIST":
             self.param_link.request_list()
         elif kind == "PARAM_REQUEST_READ":
@@ -556,9 +564,24 @@ class GroundLink:
             self.param_link.stream(mono - self._last_service)
             self.can.stream(mono - self._last_service)
             self.can.expire(mono)
+            self.logs.service()
             self._last_service = mono
         except Exception as exc:
             self._handler_failed("send", exc)
+
+
+def _ftp_nak(msg: Any) -> Any:
+    """No MAVLink FTP here: the answer to any FILE_TRANSFER_PROTOCOL is a NAK (opcode 129)
+    with "unknown command" (9), so a ground station falls back to the parameter protocol
+    at once."""
+    req = bytes(msg.payload)
+    nak = bytearray(251)
+    nak[0:2] = req[0:2] if len(req) >= 2 else b"\x00\x00"
+    nak[2] = req[2] if len(req) > 2 else 0
+    nak[3], nak[4], nak[5], nak[12] = 129, 1, req[3] if len(req) > 3 else 0, 9
+    return mavlink.MAVLink_file_transfer_protocol_message(
+        0, msg.get_srcSystem(), msg.get_srcComponent(), list(nak)
+    )
 
 
 def _text(raw: Any) -> str:

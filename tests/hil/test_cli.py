@@ -32,7 +32,18 @@ BAD_ARGS: list[tuple[list[str], str]] = [
     (["gcs", "--url", "udpin:127.0.0.1:99999", "status"], "--url"),
     (["gcs", "--key-file", "/nonexistent", "status"], "--key-file"),
     (["gcs", "--timeout-s", "0", "status"], "--timeout-s"),
-    (["demo", "--duration-s", "100"], "--switch-at-s"),
+    (["gcs", "logs"], "logs list"),
+    (["gcs", "logs", "frob"], "logs get ID"),
+    (["gcs", "logs", "get"], "logs get ID"),
+    (["gcs", "logs", "get", "x", "--out", "/tmp/x"], "'x'"),
+    (["gcs", "logs", "get", "0", "--out", "/tmp/x"], "1..65535"),
+    (["gcs", "logs", "get", "70000", "--out", "/tmp/x"], "1..65535"),
+    (["gcs", "logs", "get", "1"], "--out"),
+    (["gcs", "logs", "get", "1", "--out", "/"], "exists already"),
+    (["gcs", "logs", "get", "1", "--out", "/etc/hostname/dir/x"], "/etc/hostname"),
+    (["gcs", "logs", "list", "3"], "logs list"),
+    (["demo", "--duration-s", "100", "--switch-at-s", "150"], "--switch-at-s"),
+    (["demo", "--switch-at-s", "37.5"], "whole number of periods"),
     (["demo", "--switch-at-s", "99999"], "--switch-at-s"),
     (["demo", "--duration-s", "0"], "--duration-s"),
     (["demo", "--duration-s", "-5"], "--duration-s"),
@@ -45,7 +56,7 @@ BAD_ARGS: list[tuple[list[str], str]] = [
     (["bench", "link", "--sources", "0"], "--sources"),
     (["bench", "link", "--sources", "64525"], "--sources"),
     (["bench", "link", "--sources", "x"], "--sources"),
-    (["bench", "link", "--json", "/nonexistent/dir/l.json"], "/nonexistent/dir"),
+    (["bench", "link", "--json", "/etc/hostname/dir/l.json"], "/etc/hostname"),
     (["lockstep", "--period-s", "0"], "--period-s"),
     (["lockstep", "--samples", "-1"], "--samples"),
     (["lockstep", "--controller", "rs"], "--freq-hz"),
@@ -55,13 +66,13 @@ BAD_ARGS: list[tuple[list[str], str]] = [
     (["run", "--out", "/proc/nope"], "/proc/nope"),
     (["replay", "/nonexistent/run"], "/nonexistent/run"),
     (["replay", "/proc/self"], "missing config.toml"),
-    (["replay", "/proc/self", "--json", "/nonexistent/dir/r.json"], "/nonexistent/dir"),
+    (["replay", "/proc/self", "--json", "/etc/hostname/dir/r.json"], "/etc/hostname"),
     (["design", "--disturbance-hz", "0.6", "--ts", "1"], "Nyquist frequency 0.5 Hz"),
     (["design", "--disturbance-hz", "0.5", "--ts", "1"], "Nyquist frequency 0.5 Hz"),
     (["design", "--ts", "0"], "--ts"),
     (["design", "--ts", "20"], "Nyquist"),
-    (["design", "--json", "/nonexistent/dir/d.json"], "/nonexistent/dir"),
-    (["paper", "--json", "/nonexistent/dir/p.json"], "/nonexistent/dir"),
+    (["design", "--json", "/etc/hostname/dir/d.json"], "/etc/hostname"),
+    (["paper", "--json", "/etc/hostname/dir/p.json"], "/etc/hostname"),
     (["paper", "--jobs", "0"], "--jobs"),
     (["plant", "--fault", "pitch_sideways"], "pitch_sideways"),
     (["plant", "--fault", "slider_slow=nan"], "slider_slow"),
@@ -96,10 +107,10 @@ def test_bad_arguments_are_one_line_and_exit_2(
 
 def test_no_partial_outputs_are_left_by_a_refusal(tmp_path: Path) -> None:
     out = tmp_path / "demo-out"
-    assert main(["demo", "--out", str(out), "--duration-s", "100"]) == 2
+    assert main(["demo", "--out", str(out), "--duration-s", "100", "--switch-at-s", "150"]) == 2
     assert not out.exists()
-    j = tmp_path / "missing" / "d.json"
-    assert main(["design", "--json", str(j)]) == 2
+    j = tmp_path / "missing" / "d.json"  # a folder that can be made, for a refused command
+    assert main(["design", "--ts", "20", "--json", str(j)]) == 2
     assert not j.parent.exists()  # refused, not created
 
 
@@ -176,7 +187,7 @@ _FIELDS = {
     "glider.slider": ["travel_min_m", "travel_max_m", "speed_max_m_s", "safe_position_m"],
     "loop": ["period_s"],
     "supervisor": ["stale_periods", "rs_disturbance_hz"],
-    "mavlink": ["attitude_rate_hz", "system_id"],
+    "mavlink": ["attitude_rate_hz", "system_id", "log_rate_bytes_s"],
 }
 _wrong = st.one_of(
     # control characters (DEL, U+0085...) are not allowed raw in a TOML string: the file
