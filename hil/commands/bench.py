@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import scipy.signal
 
-from controller.adaptive import AdaptiveGuards, RobustAdaptive
+from controller.adaptive import AdaptiveGuards
 from hil import netns
 from hil.commands.common import check_output_file, console, write_json
 from hil.commands.lockstep import lockstep_virtual
@@ -307,87 +307,25 @@ def bench_can(
 def _loop_run(
     rate_hz: float, seconds: float, *, sea_solve_every_s: float | None = None
 ) -> dict[str, Any]:
-    """The onboard loop in real time against the board simulator (a thread, virtual bus).
+    """One row of the loop bench (:func:`hil.commands.benchloop.loop_row`), run in a
+    fresh process of its own so that its CPU time and memory are the loop's alone."""
+    from hil.commands.benchloop import check_row
 
-    ``sea_solve_every_s``: the board adds a 12 s sea, and the adaptive controller's spectrum
-    monitor is shortened (64 s, 32 s segments) so that its broadband shaping is solved in
-    the worker thread every ``sea_solve_every_s`` while the loop runs: the solve's share of
-    the interpreter against the loop's deadlines."""
-    import dataclasses
-    import threading
-
-    import can
-
-    from hil.bus import unique_virtual_channel
-    from hil.config import load
-    from hil.onboard.build import build_loop
-    from hil.onboard.loop import try_realtime
-    from hil.onboard.supervisor import Mode
-    from plant_sim.board import BoardCore, BoardNode
-
-    period = 1.0 / rate_hz
-    cfg = load(None)
-    cfg = dataclasses.replace(
-        cfg, loop=dataclasses.replace(cfg.loop, clock="realtime", period_s=period)
+    argv = [sys.executable, "-m", "hil.commands.benchloop", repr(rate_hz), repr(seconds)]
+    if sea_solve_every_s is not None:
+        argv.append(repr(sea_solve_every_s))
+    done = subprocess.run(
+        argv, capture_output=True, text=True, check=False, timeout=seconds + 300.0
     )
-    ch = unique_virtual_channel("bench-loop")
-    bb = can.Bus(interface="virtual", channel=ch)
-    cb = can.Bus(interface="virtual", channel=ch)
-    core = BoardCore(cfg.glider, BoardConfig(period_s=period, watchdog_s=max(0.5, 3 * period)))
-    if sea_solve_every_s is not None:
-        from hil.study.scenarios import WaveSpectrum
-
-        sea = WaveSpectrum(peak_period_s=12.0, hs_deg=2.0)
-        core.disturbance = lambda t: float(sea.at(np.array([t]))[0])
-    node = BoardNode(bb, core, clock="realtime")
-    stop = threading.Event()
-    board = threading.Thread(target=lambda: node.run(duration_s=1e9, stop=stop.is_set), daemon=True)
-    loop = build_loop(cfg, cb, mav_url="udpout:127.0.0.1:9")  # discard port on loopback
-    loop.sup.auto_mode = Mode.ADAPTIVE_RS
-    ctrl = None
-    if sea_solve_every_s is not None:
-        from controller.broadband import SpectrumMonitor
-
-        ctrl = loop.sup.adaptive()
-        assert isinstance(ctrl, RobustAdaptive), "the sea row needs the robust scheme"
-        ctrl.sea.monitor = SpectrumMonitor(period, window_s=64.0, segment_s=32.0)
-        ctrl.set_guards(
-            dataclasses.replace(
-                ctrl.guards, broadband_min_s=40.0, broadband_every_s=sea_solve_every_s
-            )
-        )
-    rt = try_realtime(10)
-    board.start()
+    lines = done.stdout.strip().splitlines()
+    if done.returncode != 0 or not lines:
+        tail = " ".join(done.stderr.strip().splitlines()[-3:])
+        raise RuntimeError(f"the loop row at {rate_hz:g} Hz failed ({done.returncode}): {tail}")
     try:
-        stats = loop.run(duration_s=seconds)
-    finally:
-        stop.set()
-        board.join(timeout=5)
-        loop.shutdown()
-        if loop.ground is not None:
-            loop.ground.link.close()
-        bb.shutdown()
-        cb.shutdown()
-    transit = np.asarray(loop.link.stats.transit_us or [0.0])
-    lat = np.asarray(stats.latency_us or [0.0])
-    return {
-        "rate_hz": rate_hz,
-        "seconds": seconds,
-        "ticks": stats.ticks,
-        "samples": stats.samples,
-        "lateness_us": {
-            "median": float(np.median(transit)),
-            "p99": float(np.percentile(transit, 99)),
-            "max": float(np.max(transit)),
-        },
-        "missed_deadlines": stats.missed_ticks + (stats.ticks - stats.samples),
-        "overruns": stats.overruns,
-        "latency_us": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
-        "realtime": rt,
-        "sea": sea_solve_every_s is not None,
-        "broadband_solves": ctrl.status.broadband_solves if ctrl is not None else 0,
-        "background_design": (not ctrl.background.inline) if ctrl is not None else None,
-    }
+        row = json.loads(lines[-1])
+    except json.JSONDecodeError as exc:
+        raise RuntimeError(f"the loop row at {rate_hz:g} Hz printed no JSON: {exc}") from exc
+    return check_row(row)
 
 
 #: the sea row's shortest run (s): its first solve comes at 40 s, then one every 5 s
@@ -499,7 +437,9 @@ def main(args: argparse.Namespace) -> int:
         with _phases() as phase:
             rows = bench_loop(seconds=args.seconds, phase=phase)
         tab = Table(title=f"onboard loop in real time, {args.seconds:g} s a rate (sea: longer)")
-        for col in ("rate", "lateness med/p99/max (us)", "missed", "latency med/p99 (us)"):
+        cols = ("rate", "lateness med/p99/max (us)", "missed", "latency med/p99 (us)",
+                "CPU % / us a tick", "RSS peak/end (MB)", "worker RSS (MB)")  # fmt: skip
+        for col in cols:
             tab.add_column(col, justify="right")
         for r in rows:
             la, lt = r["lateness_us"], r["latency_us"]
@@ -513,6 +453,9 @@ def main(args: argparse.Namespace) -> int:
                 f"{la['median']:.0f} / {la['p99']:.0f} / {la['max']:.0f}",
                 str(r["missed_deadlines"]),
                 f"{lt['median']:.0f} / {lt['p99']:.0f}",
+                f"{r['cpu_percent']:.2f} / {r['cpu_us_per_tick']:.0f}",
+                f"{r['rss_mb']:.0f} / {r['rss_end_mb']:.0f}",
+                f"{r['worker_rss_mb']:.0f}",
             )
         console.print(tab)
         console.print(

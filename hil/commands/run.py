@@ -17,7 +17,7 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,9 +31,11 @@ from hil.commands.common import (
 )
 from hil.config import Config, load
 from hil.onboard.build import build_loop, require_signing
-from hil.onboard.loop import ControlLoop, try_realtime
+from hil.onboard.loop import ControlLoop, release_memory, try_realtime
 from hil.onboard.sdnotify import Notifier
-from hil.record import Recorder
+
+if TYPE_CHECKING:
+    from hil.record import Recorder
 
 
 def _summary_path(args: argparse.Namespace, cfg: Config) -> Path | None:
@@ -211,6 +213,8 @@ def main(args: argparse.Namespace) -> int:
     recorder = None
     try:
         if cfg.record.sink != "none":
+            from hil.record import Recorder  # Rerun: imported only when a recording is made
+
             recorder = Recorder(
                 cfg.record.sink,
                 cfg.record.path,
@@ -233,6 +237,8 @@ def main(args: argparse.Namespace) -> int:
         raise
     if cfg.loop.realtime_priority is not None:
         loop.stats.realtime = try_realtime(cfg.loop.realtime_priority)
+    else:
+        release_memory()  # the start-up's free heap pages (try_realtime does it too)
     print(
         f"hil run: {cfg.loop.clock} loop at {1 / cfg.loop.period_s:g} Hz on {channel};"
         f" real time: {loop.stats.realtime};"

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -31,7 +31,9 @@ from hil.onboard.persist import Persister
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import MODE_BY_NAME, Event, Mode, Supervisor
 from hil.onboard.tickrecord import TickRecorder
-from hil.record import Recorder
+
+if TYPE_CHECKING:  # the recording's imports (Rerun) only where one is made: hil run's caller
+    from hil.record import Recorder
 
 #: Outgoing MAVLink messages the recording does not keep as text (they are plotted, and
 #: every one of them is in the tlog).

@@ -203,6 +203,11 @@ COUNT_CATEGORIES = (
 #: lockstep ticks waiting for the ground link's thread at most (a loop far ahead of it);
 #: an overflow is counted in ``counts["ticks_dropped"]``
 DUE_MAX = 100_000
+#: the link's thread's wait for input while something is queued or streaming (s)
+POLL_S = 0.02
+#: its longest wait when nothing is (s): a text or a landed PARAM_SET from the loop's
+#: thread goes out at most this late
+IDLE_WAIT_S = 0.1
 
 
 class TokenBucket:
@@ -338,6 +343,17 @@ class GroundLink:
         self._text_id = 0  # the last chunked STATUSTEXT's id
         self._last_service = now
         self.last_rx = now
+
+    def wait_s(self, now: float) -> float:
+        """How long the link's thread may wait for input (which wakes it at once) at
+        ``now``: :data:`POLL_S` while anything is queued or streaming, else until the next
+        periodic message, at most :data:`IDLE_WAIT_S` (an idle link at 10 Hz wakes 10 times
+        a second, not 50)."""
+        if self.driven or self.queued() or self._texts_held or self._landed or self.can.clients:
+            return POLL_S
+        warn = self._next_warning if self.unsigned_warning is not None else math.inf
+        due = min(self._next_hb, self._next_att, self._next_nv, warn)
+        return min(IDLE_WAIT_S, max(0.0, due - now))
 
     def due(self, now: float, telemetry: Telemetry) -> None:
         """A lockstep tick at loop time ``now`` with its telemetry (from the loop's
@@ -478,23 +494,10 @@ class GroundLink:
 
     def _available_modes(self, index: int) -> bool:
         """AVAILABLE_MODES for mode ``index`` (1-based), or all of them for 0."""
-        modes = self.modes()
-        if not 0 <= index <= len(modes):
-            return False
-        for i, (number, name, selectable) in enumerate(modes, start=1):
-            if index in (0, i):
-                props = 0 if selectable else mavlink.MAV_MODE_PROPERTY_NOT_USER_SELECTABLE
-                self.link.send(
-                    mavlink.MAVLink_available_modes_message(
-                        len(modes),
-                        i,
-                        mavlink.MAV_STANDARD_MODE_NON_STANDARD,
-                        number,
-                        props,
-                        name.encode(),
-                    )
-                )
-        return True
+        msgs = available_modes_messages(self.modes(), index)
+        for m in msgs or []:
+            self.link.send(m)
+        return msgs is not None
 
     def _request_message(self, msg: Any) -> None:
         """MAV_CMD_REQUEST_MESSAGE: the standard-mode messages; anything else unsupported."""
@@ -745,6 +748,28 @@ class GroundLink:
             self._last_service = mono
         except Exception as exc:
             self._handler_failed("send", exc)
+
+
+def available_modes_messages(modes: list[ModeInfo], index: int) -> list[Any] | None:
+    """The AVAILABLE_MODES messages for mode ``index`` (1-based) of ``modes``, or of all of
+    them for 0; None for an index past them."""
+    if not 0 <= index <= len(modes):
+        return None
+    out = []
+    for i, (number, name, selectable) in enumerate(modes, start=1):
+        if index in (0, i):
+            props = 0 if selectable else mavlink.MAV_MODE_PROPERTY_NOT_USER_SELECTABLE
+            out.append(
+                mavlink.MAVLink_available_modes_message(
+                    len(modes),
+                    i,
+                    mavlink.MAV_STANDARD_MODE_NON_STANDARD,
+                    number,
+                    props,
+                    name.encode(),
+                )
+            )
+    return out
 
 
 def _text(raw: Any) -> str:

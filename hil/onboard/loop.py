@@ -17,6 +17,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import dataclasses
+import errno
 import gc
 import math
 import multiprocessing
@@ -40,7 +41,43 @@ from hil.onboard.supervisor import Event, Mode, Supervisor
 from hil.onboard.tickrecord import TickRecorder
 from protocols.codec import FAULTS, ControllerHeartbeat, FaultInject, Sender
 
-MCL_CURRENT, MCL_FUTURE = 1, 2
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    return ctypes.CDLL(name, use_errno=True) if name else None
+
+
+def release_memory() -> bool:
+    """After start-up: collect, then hand the C heap's free pages back to the system
+    (glibc's malloc_trim; the central design's convex solve leaves about 10 MB of them).
+    Returns whether anything could be trimmed (False on a C library without it)."""
+    gc.collect()
+    libc = _libc()
+    trim = getattr(libc, "malloc_trim", None) if libc is not None else None
+    if trim is None:
+        return False
+    return bool(trim(0))
+
+
+def lock_memory() -> str:
+    """mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): every page the process has and
+    will have stays in RAM, but a page is locked when it is first touched, not when it is
+    mapped. Without MCL_ONFAULT the call populates every mapping at once: the reserved,
+    never-touched address space of the thread stacks (8 MB each), malloc's per-thread
+    arenas (64 MB each) and Rerun's allocator (1 GB regions) became resident, 2.9 GB of a
+    vehicle's RAM. VmLck counts the locked address ranges still; the resident locked pages
+    are smaps' ``Locked`` (near VmRSS). A kernel older than 4.4 (no MCL_ONFAULT) gets the
+    plain call, and says so."""
+    libc = _libc()
+    if libc is None:
+        return "no mlockall (no C library found)"
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+        return "memory locked (on fault)"
+    if ctypes.get_errno() == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        return "memory locked (whole mappings: no MCL_ONFAULT)"
+    return f"no mlockall (errno {ctypes.get_errno()})"
 
 
 def design_worker_init() -> None:
@@ -86,8 +123,8 @@ class LoopStats:
 
 
 def try_realtime(priority: int) -> str:
-    """SCHED_FIFO for the calling thread alone, locked memory, frozen GC where permitted;
-    says what it got.
+    """SCHED_FIFO for the calling thread alone, locked memory (:func:`lock_memory`), frozen
+    GC where permitted; says what it got.
 
     The policy is set with SCHED_RESET_ON_FORK: every thread and process started from this
     thread afterwards (the ground link's thread, the background design's thread, the
@@ -97,20 +134,12 @@ def try_realtime(priority: int) -> str:
     SCHED_FIFO thread does not preempt one of its own priority)."""
     got = []
     try:
-        os.sched_setscheduler(
-            0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority)
-        )
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
         got.append(f"SCHED_FIFO {priority}")
     except (PermissionError, OSError, AttributeError) as exc:
         got.append(f"no SCHED_FIFO ({exc.__class__.__name__})")
-    libc_name = ctypes.util.find_library("c")
-    if libc_name:
-        libc = ctypes.CDLL(libc_name, use_errno=True)
-        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-            got.append("memory locked")
-        else:
-            got.append(f"no mlockall (errno {ctypes.get_errno()})")
-    gc.collect()
+    release_memory()  # the start-up's garbage and free heap pages are neither kept nor locked
+    got.append(lock_memory())
     gc.freeze()
     got.append("gc frozen")
     return ", ".join(got)
@@ -520,7 +549,7 @@ class ControlLoop:
         while not self.stop_requested:
             try:
                 self.ground.service(time.monotonic())
-                self.ground.link.readable(0.02)
+                self.ground.link.readable(self.ground.wait_s(time.monotonic()))
             except Exception as exc:
                 self.ground_errors += 1
                 if self.ground_errors == 1:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -61,3 +62,42 @@ def test_the_loop_benchs_sea_row_runs_long_enough_for_its_solves(
     asked.clear()
     bench.bench_loop(seconds=120.0)
     assert asked[-1] == (10.0, 120.0, 5.0)
+
+
+@pytest.mark.wallclock
+def test_a_loop_row_says_what_the_loop_cost_in_cpu_and_memory() -> None:
+    """Each row of hil bench loop runs in a process of its own and reports the loop's CPU
+    (the board simulator's thread left out), its CPU per tick, its resident set at its
+    peak over the run and at the end, what it locked, and the design worker apart."""
+    from hil.commands import bench
+    from hil.commands.benchloop import RESOURCE_KEYS
+
+    row = bench._loop_run(10.0, 2.0)
+    assert set(RESOURCE_KEYS) <= set(row)
+    assert row["ticks"] >= 15 and row["samples"] >= 15
+    assert 0.0 < row["cpu_percent"] < 100.0
+    assert row["cpu_s"] == pytest.approx(row["cpu_percent"] / 100.0 * row["wall_s"])
+    assert row["cpu_us_per_tick"] == pytest.approx(1e6 * row["cpu_s"] / row["ticks"])
+    assert row["board_cpu_s"] > 0.0  # measured, and left out of cpu_percent
+    assert row["wall_s"] >= 2.0
+    assert 30.0 < row["rss_end_mb"] < 1000.0  # a Python with numpy; not a filled 2.9 GB
+    if row["rss_peak_scope"] == "run":
+        assert row["rss_end_mb"] <= row["rss_mb"] + 0.01
+    # the design worker (started at the loop's start in real time) is counted apart
+    assert row["worker_processes"] >= 1 and row["worker_rss_mb"] > 10.0
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("cpu_percent", math.nan), ("rss_mb", math.inf), ("rss_mb", -1.0),
+     ("cpu_us_per_tick", "12"), ("worker_rss_mb", True), ("wall_s", None)],
+)  # fmt: skip
+def test_a_loop_row_from_its_process_is_checked_before_it_is_used(key: str, value: object) -> None:
+    from hil.commands.benchloop import RESOURCE_KEYS, check_row
+
+    good = dict.fromkeys(RESOURCE_KEYS, 1.0)
+    assert check_row(good) is good
+    with pytest.raises(ValueError, match=key):
+        check_row({**good, key: value})
+    with pytest.raises(ValueError, match="JSON object"):
+        check_row([good])

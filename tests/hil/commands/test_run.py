@@ -138,3 +138,45 @@ def test_unsigned_runs_only_when_the_configuration_says_so_and_warns(
     both = _run_config(tmp_path, 'signing = "off"\nkey_file = "/k"\n')
     assert main(["run", "--config", both, "--duration-s", "0.2", "--quiet"]) == 2
     assert "remove one of the two" in capsys.readouterr().err
+
+
+#: in a fresh interpreter: what ``hil run`` imports and builds with the recorder off
+#: (the default configuration), then which of the heavy packages it pulled in
+IMPORT_PROBE = """
+import json, sys
+import can
+from hil.cli import main  # noqa: F401  (the entry point's own imports)
+import hil.commands.run  # noqa: F401
+from hil.bus import unique_virtual_channel
+from hil.config import load
+from hil.onboard.build import build_loop
+
+cfg = load(None)
+assert cfg.record.sink == "none"
+bus = can.Bus(interface="virtual", channel=unique_virtual_channel("imports"))
+loop = build_loop(cfg, bus, mav_url="udpout:127.0.0.1:9")
+loop.sup.adaptive()  # the design the loop runs on, as at the first ADAPTIVE_RS tick
+loaded = {name: name in sys.modules for name in ("rerun", "pyarrow", "matplotlib", "joblib")}
+loop.shutdown()
+loop.ground.link.close()
+bus.shutdown()
+print(json.dumps(loaded))
+"""
+
+
+def test_hil_run_with_the_recorder_off_imports_no_recording_or_study_package() -> None:
+    """Rerun (with pyarrow, 59 MB resident and a 1 GB reserved region) came in with
+    hil.record whether or not anything was recorded. With ``record.sink = "none"`` hil
+    run imports neither, nor the study's plotting and process pools."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    done = subprocess.run(
+        [sys.executable, "-c", IMPORT_PROBE],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    loaded = json.loads(done.stdout.strip().splitlines()[-1])
+    assert loaded == dict.fromkeys(loaded, False), loaded

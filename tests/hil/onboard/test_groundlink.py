@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil.ground.mav import MAV_DROP_CATEGORIES, MavLink
-from hil.onboard.groundlink import COUNT_CATEGORIES, GroundLink, Param
+from hil.onboard.groundlink import COUNT_CATEGORIES, IDLE_WAIT_S, POLL_S, GroundLink, Param
 from tests.helpers.mav import (
     CUSTOM,
     SimClock,
@@ -528,3 +528,25 @@ def test_an_unsigned_vehicle_says_so_in_a_statustext_every_period() -> None:
     finally:
         veh.link.close()
         gcs.close()
+
+
+def test_an_idle_link_waits_until_its_next_message_and_polls_only_while_one_is_queued() -> None:
+    """The link's thread woke every 20 ms whatever was due: 50 wake-ups a second at 10 Hz,
+    most of a percent of a core for nothing. It waits until the next periodic message (at
+    most IDLE_WAIT_S), and polls at POLL_S only while something is queued."""
+    clock = SimClock()
+    veh, _ = offline(clock)
+    try:
+        veh.gl.service(clock())  # heartbeat, attitude and the named values go out
+        idle = veh.gl.wait_s(clock())
+        assert POLL_S < idle <= IDLE_WAIT_S
+        veh.gl.statustext("notice", "from the loop's thread")
+        assert veh.gl.wait_s(clock()) == POLL_S
+        veh.gl.service(clock())
+        assert veh.gl.wait_s(clock()) == idle
+        clock.t_s += 0.5 * veh.gl.attitude_period_s  # halfway to the next attitude
+        assert veh.gl.wait_s(clock()) == pytest.approx(0.5 * idle)
+        clock.t_s += 5.0  # everything overdue: no wait at all
+        assert veh.gl.wait_s(clock()) == 0.0
+    finally:
+        veh.link.close()
