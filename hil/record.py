@@ -102,6 +102,12 @@ FLUSH_LOOP_S = 10.0
 #: 10 Hz, measured; RSS that grows for as long as the file stays open). A file without
 #: it is the plain streamed format, read from the start by the viewer and RrdReader.
 WRITE_FOOTER = False
+#: Records the writer takes from the queue at a time. The queue's room frees as they are
+#: taken, and none while they are logged (0.3-0.5 ms each): with 256 a full queue stayed
+#: full for 0.1 s and more, longer than a lockstep put may wait (the soak's 0.05 s), and
+#: the soak dropped a third of its events (0.25 h, seed 7, measured); 32 frees room
+#: every 10-20 ms.
+WRITER_BATCH = 32
 #: The longest a flush may wait for the writer (a disk that stalls): then it is counted.
 FLUSH_TIMEOUT_S = 5.0
 
@@ -451,7 +457,7 @@ class Recorder:
                 return
             batch = [item]
             end = False
-            while len(batch) < 256:
+            while len(batch) < WRITER_BATCH:
                 try:
                     nxt = self.q.get_nowait()
                 except queue.Empty:

@@ -58,6 +58,9 @@ SILENT_FAULTS = frozenset({"pitch_off", "pitch_garbage", "pitch_intermittent", "
 #: (loop's wait for a sample, board's wait for a setpoint), wall s: normally, and while
 #: the board is silent.
 WAITS_S = {False: (0.05, 0.2), True: (0.01, 0.01)}
+#: How long a recording put waits for the writer's room on the soak's simulated time (s):
+#: below the board's lockstep timeout (WAITS_S), above a writer's batch (hil.record)
+RECORD_BLOCK_S = 0.15
 #: The stated time (s, at Ts = 0.1 s) from a silent sensor fault's start to FAILSAFE
 #: (docs/operations.md, "Silent sensor faults"); for a frozen value the soak, as an
 #: operator would, asks for a manoeuvre (the reference 3 deg on) when it begins, since a
@@ -153,9 +156,10 @@ class Soak:
             node = BoardNode(board_bus, core, clock="lockstep", lockstep_timeout_s=0.2)
             recorder = None
             if self.record:
-                # lockstep: a put may wait a little for the writer (well inside the
-                # board's 0.2 s), so the file holds the whole run
-                recorder = Recorder("rrd", self.record, block_s=0.05)
+                # lockstep: a put may wait for the writer (inside the board's 0.2 s, so
+                # the board never takes the wait for a silent controller), so the file
+                # holds the whole run; a writer stuck past it costs drops, counted
+                recorder = Recorder("rrd", self.record, block_s=RECORD_BLOCK_S)
                 stack.callback(recorder.close)
             self._recorder = recorder
             loop = build_loop(cfg, ctrl_bus, recorder=recorder, mav_url="udpout:127.0.0.1:9")

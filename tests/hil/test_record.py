@@ -183,3 +183,37 @@ def test_block_s_is_checked() -> None:
     for bad in (-1.0, float("nan"), float("inf"), 61.0):
         with pytest.raises(ValueError, match="block_s"):
             Recorder("rrd", "/nonexistent/never.rrd", block_s=bad)
+
+
+def test_the_writer_takes_a_few_records_at_a_time_so_room_comes_back_while_it_logs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The writer took up to 256 records from the queue before logging them (0.3-0.5 ms
+    each): a full queue stayed full for 0.1 s and more, longer than the soak's put waits,
+    and the soak dropped a third of its events. It takes WRITER_BATCH at a time."""
+    import threading
+
+    from hil import record
+
+    sizes: list[int] = []
+    held = threading.Event()
+    first = threading.Event()
+    log_batch = Recorder._log_batch
+
+    def counting(self: Recorder, batch: list[record.Record]) -> None:
+        sizes.append(len(batch))
+        if len(sizes) == 1:
+            first.set()
+            held.wait(timeout=30.0)  # hold the writer while the queue fills behind it
+        log_batch(self, batch)
+
+    monkeypatch.setattr(Recorder, "_log_batch", counting)
+    rec = Recorder("rrd", str(tmp_path / "batches.rrd"), maxsize=4096)
+    rec.tick(0.0, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
+    assert first.wait(timeout=30.0)
+    for k in range(1, 301):
+        rec.tick(k * 0.1, -0.3, -0.3, 0.001, 3, 0.05, 0.5)
+    held.set()
+    rec.close()
+    assert sum(sizes) == 301 and rec.stats.dropped == 0
+    assert max(sizes) <= record.WRITER_BATCH < 64, sizes
