@@ -72,7 +72,7 @@ def test_a_loop_row_says_what_the_loop_cost_in_cpu_and_memory() -> None:
     from hil.commands import bench
     from hil.commands.benchloop import RESOURCE_KEYS
 
-    row = bench._loop_run(10.0, 2.0)
+    (row,) = bench.bench_loop(seconds=2.0, rates=(10.0,), sea=False)
     assert set(RESOURCE_KEYS) <= set(row)
     assert row["ticks"] >= 15 and row["samples"] >= 15
     assert 0.0 < row["cpu_percent"] < 100.0
