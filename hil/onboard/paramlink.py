@@ -313,6 +313,10 @@ class ParamLink:
         is ever pending."""
         self._landed.append((name, value, ok, f"{name}: {why}"))
 
+    def has_landed(self) -> bool:
+        """An outcome is waiting to be answered."""
+        return bool(self._landed)
+
     def answer_landed(self) -> None:
         """Answer every outcome that landed (on disk first, if accepted)."""
         while self._landed:
