@@ -425,8 +425,16 @@ class TickRecorder:
             self._events = []
 
     def end(self) -> None:
-        """The tick's learning is done: its state hash, and the record is queued."""
+        """The tick's learning is done: its state hash, and the record is queued. A
+        change applied between the decision and the learning (the loop sends the
+        setpoint off its lock, and the ground link's thread may apply a value then) is
+        this tick's ``mid``: the replay applies it before this tick's learning, as the run
+        did (as the next tick's ``pre`` it came after it: a new RLS_LAMBDA learnt one
+        tick late in the replay, the state hash differed while the commands agreed)."""
         if self._rec is not None:
+            if self._events:
+                self._rec["mid"] = [*self._rec.get("mid", []), *self._events]
+                self._events = []
             self._rec["h"] = state_hash(self.sup)
             t_s = self._rec["t"]
             self._finish()

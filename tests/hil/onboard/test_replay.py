@@ -150,3 +150,39 @@ def test_live_operator_changes_and_a_redesign_replay_exactly(tmp_path: Path) -> 
     assert got.ticks_compared == ticks and got.refused == []
     assert got.max_abs_diff == 0.0 and got.first_difference is None
     assert got.first_state_difference is None and got.identical
+
+
+def test_a_value_applied_while_the_setpoint_goes_out_replays_before_that_ticks_learning(
+    tmp_path: Path,
+) -> None:
+    """The loop sends each setpoint off its lock; a PARAM_SET from the ground link's thread
+    may land then, between the decision and the learning. It was recorded as the next
+    tick's change, so the replay learnt with the new RLS_LAMBDA one tick late: the state
+    hash differed while the commands agreed (seen under load in CI). Here the set is made
+    at exactly that point, in ADAPTIVE_RS, deterministically."""
+    run = tmp_path / "run"
+    run.mkdir()
+    rig = Rig(run_dir=run)
+    try:
+        loop = rig.loop
+        loop.sup.auto_mode = Mode.ADAPTIVE_RS
+        send = loop.link.send_setpoint
+        at = {"tick": 0}
+
+        def send_then_set(cmd_m: float, seq: int, arrival_ns: int) -> bool:
+            sent = send(cmd_m, seq, arrival_ns)
+            at["tick"] += 1
+            if at["tick"] == 40:  # the loop's lock is free here, as in a real run
+                ok, why = loop.params.set("RLS_LAMBDA", 0.95)
+                assert ok, why
+            return sent
+
+        loop.link.send_setpoint = send_then_set  # type: ignore[method-assign]
+        loop.run(ticks=80)
+    finally:
+        rig.close()
+    records = tickrecord.read(run / "ticks").records
+    with_set = [r["k"] for r in records if any(ev[1] == "RLS_LAMBDA" for ev in r.get("mid", []))]
+    assert with_set == [39], with_set  # the tick whose learning came after it
+    got = replay_folder(run)
+    assert got.first_state_difference is None and got.identical, got
