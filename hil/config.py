@@ -21,6 +21,10 @@ from controller.poly import DesignError
 from hil.mavurl import MavError, parse_url
 from plant_sim.glider import GliderParams, ModelError, SliderLimits
 
+#: the largest reference slew rate any setting may ask for (deg/s; the model's check is
+#: stricter: hil.onboard.paramcheck.check_reference_rate)
+REF_RATE_MAX_DPS = 20.0
+
 
 class ConfigError(ValueError):
     """Invalid configuration; the message names the field."""
@@ -67,6 +71,12 @@ class SupervisorConfig:
     gcs_loss_failsafe_s : losing the ground station for this long triggers the
         failsafe. None (default): a glider is out of contact for hours at a time,
         and that is normal.
+    pitch_ref_rate_dps : the slew-rate limit (deg/s) through which the operator's
+        reference (this file's trim at start, PITCH_REF_DEG) reaches the controllers in a
+        controller mode: a step becomes a ramp at this rate (in FAILSAFE the reference
+        is taken at once). The start value of the parameter PITCH_REF_RATE; range
+        (0, 20], and checked on the model when the loop is built (its ramp may ask at
+        most a quarter of the slider's speed limit: :mod:`hil.onboard.paramcheck`).
     health_window_s, health_error_deg, health_error_frac, health_stop_frac,
     health_rate_frac, health_fallback, health_step_tau_s, health_stop_error_deg : the
         controller health monitor, in every controller mode (PID included). Over the
@@ -96,6 +106,7 @@ class SupervisorConfig:
     failsafe_on_board_fault: bool = True
     gcs_loss_failsafe_s: float | None = None
     resume_after_bus_recovery: bool = False
+    pitch_ref_rate_dps: float = 2.0
     health_window_s: float = 60.0
     health_error_deg: float = 10.0
     health_error_frac: float = 0.5
@@ -119,6 +130,10 @@ class SupervisorConfig:
             raise ConfigError("supervisor.health_stop_error_deg must be >= 0")
         if self.health_fallback not in ("PID", "FAILSAFE"):
             raise ConfigError("supervisor.health_fallback must be PID or FAILSAFE")
+        if not 0 < self.pitch_ref_rate_dps <= REF_RATE_MAX_DPS:
+            raise ConfigError(
+                f"supervisor.pitch_ref_rate_dps must lie in (0, {REF_RATE_MAX_DPS:g}] deg/s"
+            )
         if not self.stale_periods >= 1.0:
             raise ConfigError("supervisor.stale_periods must be >= 1")
         if not self.rs_disturbance_hz > 0:

@@ -28,6 +28,7 @@ from hil.ground.mav import MavError, MavLink, check_key_private, load_key
 from hil.onboard import persist
 from hil.onboard.groundlink import GroundLink
 from hil.onboard.loop import ControlLoop
+from hil.onboard.paramcheck import check_reference_rate
 from hil.onboard.persist import Persister
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import MODE_BY_NAME, Event, Mode, Supervisor
@@ -59,6 +60,9 @@ def build_loop(
     run folder the tick record and the state at start go into (docs/replay.md), attached
     before the saved parameters are restored, so their restoring is in the record."""
     sup = Supervisor(loop_setup(cfg), cfg.supervisor)
+    rate = check_reference_rate(sup.setup, math.radians(cfg.supervisor.pitch_ref_rate_dps))
+    if not rate.ok:  # what the operator's PARAM_SET of it would be refused for
+        raise ConfigError(f"supervisor.pitch_ref_rate_dps: {rate.text}")
     mav = _MavlinkSetup.from_config(cfg, url=mav_url, tlog=tlog)
     persister = _make_persister(cfg)
     loop = ControlLoop(

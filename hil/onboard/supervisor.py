@@ -26,7 +26,7 @@ from controller.sensorcheck import PitchCheck, check_config
 from hil.config import SupervisorConfig
 from hil.controllers import LoopSetup, ModeController, PIDMode, ScheduledRS, make_pid, make_rs
 from hil.onboard import redesign
-from hil.onboard.paramcheck import Verdict, check_pid, check_reference
+from hil.onboard.paramcheck import Verdict, check_pid, check_reference, check_reference_rate
 from hil.onboard.redesign import POLE_FIELDS
 from protocols.codec import PitchState, SliderStatus, signal_range
 from protocols.modes import MODE_BY_NAME, Mode
@@ -164,6 +164,30 @@ class Tunables:
 
         return commit
 
+    def reference_rate_dps(self) -> float:
+        """The reference's slew-rate limit (deg/s, PITCH_REF_RATE)."""
+        return self.cfg.pitch_ref_rate_dps
+
+    def set_reference_rate(self, rate_dps: float) -> None:
+        """A new slew-rate limit of the reference (deg/s), in force from the next tick;
+        refused (ValueError, the reason) if its ramp asks too much of the slider on the
+        model (:func:`hil.onboard.paramcheck.check_reference_rate`)."""
+        self.prepare_reference_rate(rate_dps)()
+
+    def prepare_reference_rate(self, rate_dps: float) -> Callable[[], None]:
+        """:meth:`set_reference_rate`'s check off the loop's lock (linearisations over the
+        reference range, kept per set-up), and what applies it (checked again if the
+        model changed since)."""
+        setup = self.setup
+        _refuse(check_reference_rate(setup, math.radians(rate_dps)))
+
+        def commit() -> None:
+            if self.setup != setup:
+                _refuse(check_reference_rate(self.setup, math.radians(rate_dps)))
+            self.cfg = dataclasses.replace(self.cfg, pitch_ref_rate_dps=rate_dps)
+
+        return commit
+
     def check_reference(self, theta_rad: float) -> Verdict:
         """Whether the operator may set the reference ``theta_rad``
         (:func:`hil.onboard.paramcheck.check_reference`). Not on the real-time path."""
@@ -213,6 +237,7 @@ class Supervisor(Tunables):
     _health_last_u: float = 0.0
     _step_rad: float = 0.0  # the last reference step's error allowance (rad)
     _step_t_s: float = math.nan  # when it was made (nan: at the next tick)
+    _ref_now_rad: float = math.nan  # the reference on its way to reference_rad (nan: none yet)
     _health_failsafe_reason: str = ""
     health_trips: int = 0
     _last_bus_notice_t: float = -math.inf
@@ -350,8 +375,31 @@ class Supervisor(Tunables):
             return "refused: no valid RS design"
         return ""
 
+    @property
+    def reference_now_rad(self) -> float:
+        """The reference the controllers were given at the last tick: the operator's
+        (:attr:`reference_rad`) through the slew-rate limit ``cfg.pitch_ref_rate_dps``."""
+        return self.reference_rad if math.isnan(self._ref_now_rad) else self._ref_now_rad
+
+    def _slew_reference(self) -> float:
+        """This tick's reference: the last one moved towards :attr:`reference_rad` by at
+        most the rate limit's step; in FAILSAFE (no loop closed) and at a mode's start the
+        operator's at once (a restart holds its own trim until the pitch arrives:
+        :meth:`hil.controllers.ScheduledRS.reset`; ramped after it, RS entered from FAILSAFE
+        at Ts 0.1 s as the reference moved from -17 to -45 deg ended in a cycle at the
+        slider's rate limit). Real-time path."""
+        target, now = self.reference_rad, self._ref_now_rad
+        if self.mode == Mode.FAILSAFE or not math.isfinite(now):
+            now = target
+        else:
+            most = math.radians(self.cfg.pitch_ref_rate_dps) * self.setup.ts_s
+            now += min(max(target - now, -most), most)
+        self._ref_now_rad = now
+        return now
+
     def set_reference(self, theta_rad: float) -> None:
-        """A new pitch reference; its step widens the health monitor's error envelope."""
+        """A new pitch reference, reached at the slew-rate limit in a controller mode
+        (:meth:`_slew_reference`); its step widens the health monitor's error envelope."""
         if theta_rad != self.reference_rad and math.isfinite(self.reference_rad):
             # a new transient, not ill health: the monitor judges the error against
             # what a step of this size allows (stamped at the next tick, which has a time)
@@ -384,11 +432,14 @@ class Supervisor(Tunables):
         ``health_fallback``; PID, the most conservative law there is, to FAILSAFE.
 
         Over the judged window (the last ``health_window_s``, after as long again since
-        the mode started) a sample counts as *in error* when ``|e|`` exceeds
-        :meth:`health_limit_rad`, as *at a stop* only when the slider is at a travel
+        the mode started) a sample counts as *in error* when ``|e|``, the pitch's error
+        from the reference the loop was given (:attr:`reference_now_rad`, on its ramp),
+        exceeds :meth:`health_limit_rad`, as *at a stop* only when the slider is at a travel
         stop and ``|e|`` is also over ``health_stop_error_deg`` (a large reference may
         need the slider near its stop: that is authority used, not lost), and as *rate
-        limited* when the command moved at the slider's speed limit. Bound: an error
+        limited* when the command moved at the slider's speed limit (whatever the error:
+        the reference's ramp asks at most a quarter of that speed, so a slider at its limit
+        is the loop's own doing, a limit cycle outside its design even on target). Bound: an error
         that stays over the limit trips at most ``health_error_frac * health_window_s``
         plus one period after it started, and no sooner than ``2 * health_window_s``
         after the mode was entered."""
@@ -400,7 +451,7 @@ class Supervisor(Tunables):
         if self._health.maxlen != 2 * n:
             self._health = deque(self._health, maxlen=2 * n)
         lim = self.setup.params.slider
-        e = abs(y - self.reference_rad)
+        e = abs(y - self.reference_now_rad)  # what the loop was asked this tick
         err = e > self.health_limit_rad(t_s)
         at_stop = u <= lim.travel_min_m + 1e-6 or u >= lim.travel_max_m - 1e-6
         stop = at_stop and e > math.radians(cfg.health_stop_error_deg)
@@ -540,6 +591,7 @@ class Supervisor(Tunables):
         self._emit(t_s, "info", f"mode {self.mode.name} -> {target.name}")
         self._health_restart()
         self._health_last_u = u
+        self._ref_now_rad = math.nan  # a restart takes the reference at once (its own hold)
         self.mode = target
         if target != Mode.FAILSAFE:
             self.failsafe_reason = ""
@@ -577,12 +629,13 @@ class Supervisor(Tunables):
             self.pending = None
             switched = True
         safe = self.setup.params.slider.safe_position_m
+        ref = self._slew_reference()
         if self.mode == Mode.FAILSAFE:
             u = safe
         else:
             ctrl = self._controllers[self.mode]
             try:
-                u = ctrl.act(self.reference_rad, self.last_pitch_rad)
+                u = ctrl.act(ref, self.last_pitch_rad)
                 self._learner = ctrl
             except (ValueError, DesignError) as exc:
                 self._enter_failsafe(t_s, f"controller: {exc}")

@@ -97,9 +97,10 @@ def software() -> dict[str, str]:
 def state_hash(sup: Any) -> str:
     """A cheap, deterministic hash (16 hex digits) of the supervisor's state that
     decides the next commands: the mode, the pending and automatic modes, the last
-    command, pitch and sample time, the reference, the tick count, the health and
-    sensor trips, every RS controller's law memories (:meth:`YoulaRST.memory`), trim and
-    estimate. Tens of microseconds; taken after each tick's learning."""
+    command, pitch and sample time, the reference (the operator's and on its ramp), the
+    tick count, the health and sensor trips, every RS controller's law memories
+    (:meth:`YoulaRST.memory`), trim and estimate. Tens of microseconds; taken after each
+    tick's learning."""
     vals: list[float] = [
         float(int(sup.mode)),
         -1.0 if sup.pending is None else float(int(sup.pending)),
@@ -108,6 +109,7 @@ def state_hash(sup: Any) -> str:
         sup.last_pitch_rad,
         sup.last_sample_t_s,
         sup.reference_rad,
+        sup.reference_now_rad,
         float(sup.ticks),
         float(sup.health_trips),
         float(sup.sensor_trips),

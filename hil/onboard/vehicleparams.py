@@ -10,6 +10,7 @@ import math
 import threading
 from collections.abc import Callable
 
+from hil.config import REF_RATE_MAX_DPS
 from hil.onboard.paramlink import Param, ParamStore
 from hil.onboard.supervisor import Supervisor
 from protocols.codec import FAULTS
@@ -48,6 +49,18 @@ def vehicle_params(
             lambda v: sup.set_operator_reference(math.radians(v)),
             "pitch reference (refused where no trim is or the PID fails a margin)",
             prepare=lambda v: sup.prepare_reference(math.radians(v)),
+        )
+    )
+    store.add(
+        Param(
+            "PITCH_REF_RATE",
+            sup.reference_rate_dps(),
+            0.1,
+            REF_RATE_MAX_DPS,
+            lambda v: sup.set_reference_rate(v),
+            "the reference's slew-rate limit, deg/s (refused where its ramp asks more"
+            " than a quarter of the slider's speed limit on the model)",
+            prepare=lambda v: sup.prepare_reference_rate(v),
         )
     )
     store.add(

@@ -104,21 +104,13 @@ def test_an_rs_mode_entered_far_from_its_reference_settles_on_it(ts_s: float, mo
             assert abs(rig.error_deg()) < 1.0, (*where, rig.error_deg())
 
 
-_LIMIT_CYCLE = pytest.mark.xfail(
-    strict=True,
-    reason="a running step into -45 deg at Ts 0.1 s: the reference's design takes the whole "
-    "transient and the slider ends in a small cycle at its rate limit about the reference "
-    "(the health monitor hands RS to PID, 'at rate limit 50%'); not fixed on this branch",
-)
-
-
 @pytest.mark.parametrize(
     ("ts_s", "step_deg"),
     [
         (0.1, (-45.0, 45.0)),
-        pytest.param(0.1, (45.0, -45.0), marks=_LIMIT_CYCLE),
+        (0.1, (45.0, -45.0)),
         (0.1, (-17.0, 45.0)),
-        pytest.param(0.1, (0.0, -45.0), marks=_LIMIT_CYCLE),
+        (0.1, (0.0, -45.0)),
         (1.0, (-45.0, 45.0)),
         (1.0, (45.0, -45.0)),
         (1.0, (-17.0, 45.0)),

@@ -19,6 +19,7 @@ import pytest
 from hil.bus import unique_virtual_channel
 from hil.config import load
 from hil.onboard.build import build_loop
+from hil.onboard.paramcheck import check_reference_rate
 from hil.onboard.sdnotify import Notifier
 from hil.onboard.supervisor import Mode
 from tests.helpers.control import THETA0
@@ -545,9 +546,18 @@ _LIMITS = [
     ("PITCH_REF_DEG", 45.0),
     ("RS_TONE_HZ", 1e-4),
     ("RS_TONE_HZ", 0.4),
+    ("PITCH_REF_RATE", 0.1),
+    ("PITCH_REF_RATE", 20.0),
 ]
 
-_MARGIN_WORDS = ("unstable", "modulus margin", "delay margin", "no trim", "no valid design")
+_MARGIN_WORDS = (
+    "unstable",
+    "modulus margin",
+    "delay margin",
+    "no trim",
+    "no valid design",
+    "slider's rate limit",
+)
 
 
 def _model_margins(loop: object, name: str) -> tuple[float, float, float]:
@@ -585,6 +595,9 @@ def test_each_controller_parameter_at_its_limits_is_refused_or_keeps_the_margins
             if ok and name == "PITCH_REF_DEG":  # the PID stays stable at the new trim
                 assert _model_margins(loop, name)[0] < 1.0
                 assert loop.params.set(name, before[name])[0]
+            elif ok and name == "PITCH_REF_RATE":  # its ramp within the slider's share
+                assert check_reference_rate(loop.sup.setup, math.radians(value)).ok
+                assert loop.params.set(name, before[name])[0]
             elif ok:
                 rho, mm, dm = _model_margins(loop, name)
                 assert rho < 1.0 - 1e-6 and mm >= 0.499 and dm >= 0.999, (name, value, rho, mm, dm)
@@ -596,6 +609,7 @@ def test_each_controller_parameter_at_its_limits_is_refused_or_keeps_the_margins
         assert ("PID_KD", -1.0) in [(n, v) for n, v, _ in refused]
         assert ("PID_KD", -0.67) in [(n, v) for n, v, _ in refused]
         assert ("PID_KI", 0.0) in [(n, v) for n, v, _ in refused]  # no integral action
+        assert ("PITCH_REF_RATE", 20.0) in [(n, v) for n, v, _ in refused]
     finally:
         loop.shutdown()
         bus.shutdown()
@@ -620,6 +634,45 @@ def test_a_refused_gain_is_answered_with_the_value_in_force_and_the_margin() -> 
         assert not ok and math.isclose(got, kd, rel_tol=1e-6, abs_tol=1e-9)
         assert "refused PID_KD" in why and any(w in why for w in _MARGIN_WORDS), why
         assert rig.loop.sup.pid_gain("PID_KD") == kd
+    finally:
+        rig.close()
+
+
+def test_a_reference_rate_too_fast_for_the_slider_is_refused_over_mavlink_else_applied() -> None:
+    """PITCH_REF_RATE from the ground station: 5 deg/s is answered with the rate in force
+    and the reason (the share of the slider's rate limit its ramp asks at -45 deg); 1.5
+    deg/s applies, is in the parameter list, and a step of the reference then reaches the
+    controllers as a ramp at that rate."""
+    rig = Rig()
+    try:
+        rig.loop.run(ticks=4)
+        sup = rig.loop.sup
+        before = rig.loop.params.values()["PITCH_REF_RATE"]
+        result: dict[str, object] = {}
+
+        def operator() -> None:
+            result["fast"] = rig.gcs.param_set("PITCH_REF_RATE", 5.0)
+            result["ok"] = rig.gcs.param_set("PITCH_REF_RATE", 1.5)
+
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=2)
+            op.join(timeout=PACE_S)  # see PACE_S
+        ok, got, why = result["fast"]  # type: ignore[misc]
+        assert not ok and before == 2.0 and math.isclose(got, before, rel_tol=1e-6), (got, why)
+        assert "refused PITCH_REF_RATE" in why and "slider's rate limit at -45 deg" in why, why
+        ok, got, _ = result["ok"]  # type: ignore[misc]
+        assert ok and math.isclose(got, 1.5, rel_tol=1e-6)
+        assert sup.reference_rate_dps() == pytest.approx(1.5, rel=1e-6)
+        assert rig.loop.params.values()["PITCH_REF_RATE"] == pytest.approx(1.5, rel=1e-6)
+        sup.request_mode(int(Mode.PID), rig.loop.t_s)
+        rig.loop.run(ticks=5)
+        start = sup.reference_now_rad
+        sup.set_operator_reference(start + math.radians(3.0))
+        rig.loop.run(ticks=10)  # 1 s at Ts 0.1 s: 1.5 deg of the 3
+        assert sup.mode == Mode.PID
+        assert math.degrees(sup.reference_now_rad - start) == pytest.approx(1.5, abs=1e-3)
     finally:
         rig.close()
 

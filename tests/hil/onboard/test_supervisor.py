@@ -429,3 +429,58 @@ def test_a_sample_lost_between_two_that_arrive_is_a_gap_not_a_silent_fault() -> 
         t += ts
     assert sup.mode == Mode.PID, sup.failsafe_reason
     assert sup.sensor_trips == 0
+
+
+# --- the reference's slew-rate limit (PITCH_REF_RATE) ----------------------------------
+
+
+@pytest.mark.parametrize("mode", [Mode.PID, Mode.RS], ids=lambda m: m.name)
+def test_a_reference_step_is_followed_at_the_limited_rate(mode: Mode) -> None:
+    """A 20 deg step of the operator's reference, settled in ``mode``: the controllers are
+    given a ramp at PITCH_REF_RATE (2 deg/s by default, set here to 1.5), exact to the
+    tick; the pitch moves at the ramp's pace (never 1.5 ramp steps in a tick, never ahead
+    of it), lags it by less than half the step, and settles on the target with no
+    health trip (on main the step went to the controllers whole and the pitch ran
+    ahead at the slider's full speed)."""
+    rig = Rig()
+    rig.run(2)
+    rig.sup.request_mode(int(mode), rig.t)
+    rig.run(200)
+    sup = rig.sup
+    sup.set_reference_rate(1.5)
+    assert sup.reference_rate_dps() == 1.5
+    start, target = sup.reference_rad, sup.reference_rad + math.radians(20.0)
+    sup.set_reference(target)
+    step = math.radians(1.5) * TS
+    ramp, pitch, lag = [], [], []
+    for _ in range(40):
+        rig.run(1)
+        ramp.append(sup.reference_now_rad)
+        pitch.append(rig.core.true_pitch())
+        lag.append(abs(pitch[-1] - ramp[-1]))
+    k_end = math.ceil(math.radians(20.0) / step)  # the tick the ramp arrives
+    expected = [min(start + step * (k + 1), target) for k in range(40)]
+    np.testing.assert_allclose(ramp, expected, rtol=0, atol=1e-12)
+    assert ramp[k_end - 1] == target and sup.reference_rad == target
+    assert max(p - r for p, r in zip(pitch, ramp, strict=True)) < step + math.radians(0.5)
+    moves = np.abs(np.diff([start, *pitch]))
+    assert max(moves) < 1.5 * step, math.degrees(max(moves))  # at the ramp's pace
+    assert math.degrees(max(lag)) < 10.0, math.degrees(max(lag))  # PID 7.8, RS 3.9
+    rig.run(100)
+    assert sup.mode == mode and sup.health_trips == 0
+    assert abs(math.degrees(rig.core.true_pitch() - target)) < 1.0
+
+
+def test_a_reference_rate_that_asks_too_much_of_the_slider_is_refused_with_the_reason() -> None:
+    """PITCH_REF_RATE on the supervisor: 5 deg/s would hold the slider at 46 % of its speed
+    limit at -45 deg (the least static gain of the reference range): refused, the rate in
+    force kept; in FAILSAFE the operator's reference is taken at once (no loop closed)."""
+    rig = Rig()
+    rig.run(2)
+    sup = rig.sup
+    with pytest.raises(ValueError, match=r"slider's rate limit at -45 deg"):
+        sup.set_reference_rate(5.0)
+    assert sup.reference_rate_dps() == 2.0
+    sup.set_reference(math.radians(30.0))
+    rig.run(1)
+    assert sup.mode == Mode.FAILSAFE and sup.reference_now_rad == math.radians(30.0)
