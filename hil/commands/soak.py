@@ -43,7 +43,8 @@ TS_S = 0.1
 #: A clean stretch: one mode, no fault, for at least this long (s of loop time).
 CLEAN_MIN_S = 120.0
 #: ...and settled: a row is clean only this long after any event (a fault set or
-#: cleared, an accepted mode request or PARAM_SET such as a reference change).
+#: cleared, an accepted mode request or PARAM_SET such as a reference change, the
+#: reference's ramp until it arrives).
 SETTLE_S = 60.0
 #: The soak fails when any mode but FAILSAFE has a clean stretch above this (deg).
 ES_BOUND_DEG = 3.0
@@ -227,6 +228,8 @@ class Soak:
                 half = (t, rss_mb())
             self._judge_silent(loop, t)
             self._count_false_trips(loop, t - chunk * TS_S, bool(core.faults))
+            # an operator's step is an event until its ramp (PITCH_REF_RATE) arrives
+            self._last_event_s = max(self._last_event_s, loop.sup.reference_moved_t_s)
             clean = not core.faults and t - self._last_event_s >= SETTLE_S - 1e-6
             tm = loop.snapshot()
             self._rows.append((t, tm.mode, clean, abs(core.true_pitch() - loop.sup.reference_rad)))
@@ -348,10 +351,13 @@ class Soak:
         rows = self._rows
         i = 0
         while i < len(rows):
+            if not rows[i][2]:  # a stretch starts at a clean row (not at the event before it)
+                i += 1
+                continue
             j = i
             while j + 1 < len(rows) and rows[j + 1][1] == rows[i][1] and rows[j + 1][2]:
                 j += 1
-            if rows[i][2] and rows[j][0] - rows[i][0] >= CLEAN_MIN_S:
+            if rows[j][0] - rows[i][0] >= CLEAN_MIN_S:
                 half = rows[i][0] + 0.5 * (rows[j][0] - rows[i][0])
                 errs = [r[3] for r in rows[i : j + 1] if r[0] >= half]
                 out.setdefault(Mode(rows[i][1]).name, []).append(math.degrees(max(errs)))

@@ -238,6 +238,8 @@ class Supervisor(Tunables):
     _step_rad: float = 0.0  # the last reference step's error allowance (rad)
     _step_t_s: float = math.nan  # when it was made (nan: at the next tick)
     _ref_now_rad: float = math.nan  # the reference on its way to reference_rad (nan: none yet)
+    #: the last tick's time at which the controllers' reference was still on its ramp
+    reference_moved_t_s: float = -math.inf
     _health_failsafe_reason: str = ""
     health_trips: int = 0
     _last_bus_notice_t: float = -math.inf
@@ -381,7 +383,7 @@ class Supervisor(Tunables):
         (:attr:`reference_rad`) through the slew-rate limit ``cfg.pitch_ref_rate_dps``."""
         return self.reference_rad if math.isnan(self._ref_now_rad) else self._ref_now_rad
 
-    def _slew_reference(self) -> float:
+    def _slew_reference(self, t_s: float) -> float:
         """This tick's reference: the last one moved towards :attr:`reference_rad` by at
         most the rate limit's step; in FAILSAFE (no loop closed) and at a mode's start the
         operator's at once (a restart holds its own trim until the pitch arrives:
@@ -393,6 +395,8 @@ class Supervisor(Tunables):
             now = target
         else:
             most = math.radians(self.cfg.pitch_ref_rate_dps) * self.setup.ts_s
+            if abs(target - now) > most:
+                self.reference_moved_t_s = t_s
             now += min(max(target - now, -most), most)
         self._ref_now_rad = now
         return now
@@ -629,7 +633,7 @@ class Supervisor(Tunables):
             self.pending = None
             switched = True
         safe = self.setup.params.slider.safe_position_m
-        ref = self._slew_reference()
+        ref = self._slew_reference(t_s)
         if self.mode == Mode.FAILSAFE:
             u = safe
         else:

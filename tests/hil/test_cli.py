@@ -186,7 +186,7 @@ _FIELDS = {
     "glider": ["j2_kg_m2", "r_m", "m_s_kg", "k_q_kg_s"],
     "glider.slider": ["travel_min_m", "travel_max_m", "speed_max_m_s", "safe_position_m"],
     "loop": ["period_s"],
-    "supervisor": ["stale_periods", "rs_disturbance_hz"],
+    "supervisor": ["stale_periods", "rs_disturbance_hz", "pitch_ref_rate_dps"],
     "mavlink": ["attitude_rate_hz", "system_id", "log_rate_bytes_s"],
 }
 _wrong = st.one_of(

@@ -54,3 +54,15 @@ def test_persist_section_is_validated(tmp_path: Path) -> None:
     cfg.write_text('[persist]\npath = "x.json"\nkeep = 1\n')
     with pytest.raises(ConfigError, match=r"persist\.keep"):
         load(cfg)
+
+
+@pytest.mark.parametrize("text", ["0", "-1.0", "20.5", "nan", "inf", "true", '"2"'])
+def test_the_reference_rate_is_range_checked_naming_the_field(tmp_path: Path, text: str) -> None:
+    """supervisor.pitch_ref_rate_dps: a number in (0, 20] deg/s (the model's check, which
+    is stricter, is made when the loop is built)."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[supervisor]\npitch_ref_rate_dps = {text}\n")
+    with pytest.raises(ConfigError, match=r"supervisor\.pitch_ref_rate_dps"):
+        load(cfg)
+    cfg.write_text("[supervisor]\npitch_ref_rate_dps = 2.5\n")
+    assert load(cfg).supervisor.pitch_ref_rate_dps == 2.5

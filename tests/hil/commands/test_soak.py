@@ -76,3 +76,25 @@ def test_only_a_failsafe_the_sensor_check_entered_counts_as_its_trip() -> None:
     assert sensor_failsafes(events, -1.0) == [10.0, 20.0]
     assert sensor_failsafes(events, 10.0) == [20.0]
     assert sensor_failsafes(events, 20.0) == []
+
+
+def test_a_reference_still_on_its_ramp_is_not_a_settled_stretch() -> None:
+    """PITCH_REF_RATE 0.1 deg/s and a 60 deg step in PID, nothing else scheduled: the ramp
+    takes 600 s, and the soak judges PID only once it has arrived and settled. Without
+    the ramp as an event the stretch's second half held a row on the ramp, 5.8 deg from the
+    operator's target; and a clean stretch after an unclean row was not judged at all (no
+    PID stretch)."""
+    import math
+
+    def tamper(loop: Any) -> None:
+        sup = loop.sup
+        assert loop.request_mode(int(Mode.PID))[0]
+        loop.run(ticks=2)
+        sup.set_reference_rate(0.1)
+        sup.set_operator_reference(sup.reference_rad + math.radians(60.0))
+
+    never = {"fault_every_s": 1e9, "mode_every_s": 1e9, "param_every_s": 1e9}
+    doc = Soak(hours=0.25, seed=4, record=None, tamper=tamper, schedule=never).run()
+    pid = doc["es_deg_by_mode"].get("PID")
+    assert pid is not None and pid["stretches"] == 1 and pid["max"] < 1.0, pid
+    assert doc["es_over_bound"] == [] and verdict_code(doc) == 0

@@ -677,6 +677,23 @@ def test_a_reference_rate_too_fast_for_the_slider_is_refused_over_mavlink_else_a
         rig.close()
 
 
+def test_a_configured_reference_rate_too_fast_for_the_slider_stops_the_build() -> None:
+    """``[supervisor] pitch_ref_rate_dps = 5`` is within its range but fails the model's
+    check: the loop is not built (ConfigError naming the field and the reason)."""
+    from hil.config import ConfigError
+
+    cfg = load(None)
+    cfg = dataclasses.replace(
+        cfg, supervisor=dataclasses.replace(cfg.supervisor, pitch_ref_rate_dps=5.0)
+    )
+    bus = can.Bus(interface="virtual", channel=unique_virtual_channel("rate"))
+    try:
+        with pytest.raises(ConfigError, match=r"pitch_ref_rate_dps: 5 deg/s asks 46%"):
+            build_loop(cfg, bus)
+    finally:
+        bus.shutdown()
+
+
 # --- the real-time schedule on simulated time: a board behind a bus whose clock the
 # loop shares (tests/helpers/simboard.py); every run is reproducible to the bit
 
