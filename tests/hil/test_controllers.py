@@ -122,7 +122,10 @@ def test_a_reference_step_in_rs_settles_across_the_range(
 ) -> None:
     """RS entered at the first reference, settled, then the reference stepped across the
     operator's range: the mode kept and the pitch within 1 deg 200 s after the step (on
-    main the steps from +-45 deg at Ts 0.1 s start from an entry that never settled)."""
+    main the steps from +-45 deg at Ts 0.1 s start from an entry that never settled). The
+    step reaches RS as a ramp at PITCH_REF_RATE (2 deg/s); handed over whole, +45 -> -45
+    and 0 -> -45 deg at Ts 0.1 s gave the -45 deg design the whole transient and ended in
+    a cycle at the slider's rate limit ('RS unhealthy: at rate limit 50%; -> PID')."""
     rig = copy.deepcopy(_fresh(ts_s))
     rig.run(0.5)
     rig.sup.set_reference(math.radians(step_deg[0]))

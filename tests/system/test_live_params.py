@@ -50,6 +50,8 @@ PLAN: tuple[tuple[str, str, float], ...] = (
     ("PID", "PID_KD", 0.0),
     ("PID", "PITCH_REF_DEG", -45.0),
     ("PID", "PITCH_REF_DEG", 45.0),
+    ("PID", "PITCH_REF_RATE", 0.1),
+    ("PID", "PITCH_REF_RATE", 20.0),
     ("RS", "POLE_ZETA", 2.0),
     ("RS", "RS_TONE_HZ", 1e-4),
     ("RS", "RS_TONE_HZ", 100.0),
@@ -63,7 +65,7 @@ PLAN: tuple[tuple[str, str, float], ...] = (
 )
 #: put back at once after an accepted limit (a quick change; the poles are not: each is a
 #: redesign of seconds, and the next limit replaces it anyway)
-RESTORED = ("PID_KP", "PID_KI", "PID_KD", "PITCH_REF_DEG", "RLS_LAMBDA")
+RESTORED = ("PID_KP", "PID_KI", "PID_KD", "PITCH_REF_DEG", "PITCH_REF_RATE", "RLS_LAMBDA")
 
 
 @dataclass
