@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -202,6 +202,10 @@ class ScheduledRS:
     the law runs on the old linearisation until then. Inline (offline) it is made at
     once, as the reference moves.
     """
+
+    #: what a digest of its state leaves out: where a new trim is designed, and the
+    #: scheme's status (a second reference: the scheme's own)
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"scheduler", "status"})
 
     def __init__(self, setup: LoopSetup, ctrl: AdaptiveRS, *, schedule_tol_rad: float) -> None:
         self.setup = setup

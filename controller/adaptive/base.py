@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -118,6 +118,9 @@ class AdaptiveBase:
 
     method = ""
     shaped_central = False  # the central loop is shaped and checked on a grid
+    #: what a digest of its state leaves out: where its slow designs run (a job's result
+    #: lands at the tick it is due wherever it ran)
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"background"})
 
     def __init__(
         self,

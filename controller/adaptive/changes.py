@@ -8,6 +8,7 @@ every change always lands.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from controller.rst import YoulaRST
 
@@ -56,6 +57,8 @@ class Staged:
     sample's :meth:`apply_all`."""
 
     __slots__ = ("_rst", "_staged", "staging")
+    #: what a digest of its state leaves out: the law, which its owner holds and is hashed
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"_rst"})
 
     def __init__(self, rst: YoulaRST) -> None:
         self._rst = rst

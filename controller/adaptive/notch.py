@@ -9,7 +9,7 @@ changes. Nothing here runs on the real-time path: the scheme calls it from ``lea
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 from controller.adaptive.central import CentralLoop
 from controller.adaptive.changes import SetResonators, Staged
@@ -77,6 +77,10 @@ class RecentPass:
 
 class NotchDesigner:
     """Designs and installs a tone set's model for its scheme (``host``)."""
+
+    #: what a digest of its state leaves out: its scheme, a reference back to the owner
+    #: whose state it is part of
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"host"})
 
     def __init__(self, host: NotchHost) -> None:
         self.host = host

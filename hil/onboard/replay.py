@@ -167,9 +167,10 @@ class Replayer:
         )
         self.status: SliderStatus | None = None
         self.result = Result(what_if=what_if, torn=run.torn)
-        self.result.initial_state_hash_equal = tickrecord.state_hash(self.sup) == run.initial.get(
-            "state_hash"
-        )
+        self.digest = tickrecord.StateDigest()
+        self.result.initial_state_hash_equal = tickrecord.state_hash(
+            self.sup, self.digest
+        ) == run.initial.get("state_hash")
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -217,7 +218,7 @@ class Replayer:
         out = sup.tick(t_s, sample, learn_later=True)
         self._apply(rec.get("mid", []))
         sup.after_command(t_s)
-        self._compare(rec, out.command_m, int(out.mode), tickrecord.state_hash(sup))
+        self._compare(rec, out.command_m, int(out.mode), tickrecord.state_hash(sup, self.digest))
 
     def _apply(self, events: list[Any]) -> None:
         for ev in tickrecord.iter_events(events):

@@ -17,6 +17,7 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from controller.adaptive import AdaptiveRS, Background
 from controller.design import tone_w
@@ -188,6 +189,15 @@ class Tunables:
 @dataclass(slots=True)
 class Supervisor(Tunables):
     """Owns the controllers and the mode; one :meth:`tick` per control period."""
+
+    #: what the tick record's state hash leaves out (:mod:`hil.onboard.statehash`): the
+    #: operator's messages, which decide nothing and which the loop adds to, the
+    #: callbacks, where the background jobs run (a run's threads, its replay's none),
+    #: and the second references to two of its controllers (hashed in ``_controllers``)
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset(
+        {"events", "on_event", "on_param", "background", "redesign_background"}
+        | {"_pid_mode", "_adaptive_mode"}
+    )
 
     setup: LoopSetup
     cfg: SupervisorConfig = field(default_factory=SupervisorConfig)

@@ -40,9 +40,8 @@ import msgpack
 from controller.adaptive import Background
 from controller.adaptive.jobs import Job, Outcome
 from hil.config import Config, to_toml
-from hil.controllers import ScheduledRS
+from hil.onboard.statehash import StateDigest, state_hash
 from protocols.codec import PitchState, SliderStatus, frame_id
-from protocols.modes import Mode
 
 #: the tick record's format (``initial.json``'s ``format``; a reader refuses another)
 FORMAT = "petrel-ticks/1"
@@ -92,39 +91,6 @@ def software() -> dict[str, str]:
     except metadata.PackageNotFoundError:
         version = "unknown"
     return {"version": version, "decision_sources": digest.hexdigest()[:16]}
-
-
-def state_hash(sup: Any) -> str:
-    """A cheap, deterministic hash (16 hex digits) of the supervisor's state that
-    decides the next commands: the mode, the pending and automatic modes, the last
-    command, pitch and sample time, the reference, the tick count, the health and
-    sensor trips, every RS controller's law memories (:meth:`YoulaRST.memory`), trim and
-    estimate. Tens of microseconds; taken after each tick's learning."""
-    vals: list[float] = [
-        float(int(sup.mode)),
-        -1.0 if sup.pending is None else float(int(sup.pending)),
-        -1.0 if sup.auto_mode is None else float(int(sup.auto_mode)),
-        sup.last_command_m,
-        sup.last_pitch_rad,
-        sup.last_sample_t_s,
-        sup.reference_rad,
-        float(sup.ticks),
-        float(sup.health_trips),
-        float(sup.sensor_trips),
-    ]
-    for mode in Mode:
-        ctrl = sup.controller(mode)
-        if ctrl is None:
-            continue
-        vals.append(float(int(mode)))
-        if isinstance(ctrl, ScheduledRS):
-            vals.extend(ctrl.ctrl.rst.memory())
-            vals.append(ctrl.theta_rad)
-            est = ctrl.estimate()
-            if est is not None:
-                vals.extend(est)
-    packed = struct.pack(f"<{len(vals)}d", *vals)
-    return hashlib.blake2b(packed, digest_size=8).hexdigest()
 
 
 def frame(record: dict[str, Any]) -> bytes:
@@ -337,7 +303,9 @@ class TickRecorder:
         self.sup = sup
         self.delay_ticks = delay_ticks
         (self.folder / "config.toml").write_text(to_toml(cfg))
-        self.initial_hash = state_hash(sup)
+        #: the record's digest of the supervisor's state (its table of snapshots)
+        self.digest = StateDigest()
+        self.initial_hash = state_hash(sup, self.digest)
         self.writer = TickWriter(self.folder / "ticks", max_bytes=max_bytes)
         self._events: list[list[Any]] = []
         self._rec: dict[str, Any] | None = None
@@ -427,7 +395,7 @@ class TickRecorder:
     def end(self) -> None:
         """The tick's learning is done: its state hash, and the record is queued."""
         if self._rec is not None:
-            self._rec["h"] = state_hash(self.sup)
+            self._rec["h"] = state_hash(self.sup, self.digest)
             t_s = self._rec["t"]
             self._finish()
             if self.writer.trouble and not self._trouble_said:
