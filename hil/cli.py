@@ -429,7 +429,23 @@ def _add_replay(sub: Any) -> None:
         help="a what-if: this configuration's tables laid over the folder's (e.g."
         ' [adaptive] method = "paper"); exact only up to the first differing command',
     )
-    _json_flag(p, "ticks_compared, max_abs_diff, first_difference")
+    p.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="with --config: from the first differing command on, re-simulate the plant"
+        " on the configured hull model, seeded from the logged state there (default: open"
+        " loop, the logged samples)",
+    )
+    p.add_argument(
+        "--record",
+        metavar="FILE",
+        default=None,
+        help="a Rerun recording (.rrd) of the logged and replayed pitch, command and mode"
+        " side by side (default: none)",
+    )
+    _json_flag(
+        p, "ticks_compared, max_abs_diff, first_difference, open_loop_exact_until, closed_loop"
+    )
     p.set_defaults(command_module="replay")
 
 

@@ -30,13 +30,18 @@ from hil.onboard import tickrecord
 from hil.onboard.build import loop_setup
 from hil.onboard.loop import ControlLoop
 from hil.onboard.supervisor import Mode, Supervisor
+from hil.onboard.whatif import (
+    CLOSED_LOOP_NOTE,
+    OPEN_LOOP_NOTE,
+    ClosedLoop,
+    Signals,
+    rms_error_deg,
+    write_recording,
+)
 from protocols.codec import PitchState, SliderStatus
 
 #: said with every what-if (``--config``), in the output and the JSON
-WHAT_IF_NOTE = (
-    "an open-loop what-if is exact only up to the first differing command: after it the"
-    " logged samples answer commands the changed controller did not send"
-)
+WHAT_IF_NOTE = OPEN_LOOP_NOTE
 
 
 class ReplayRefused(ValueError):
@@ -131,6 +136,13 @@ class Result:
     torn: str = ""
     #: logged changes the rebuilt supervisor refused (a what-if may refuse some)
     refused: list[str] = field(default_factory=list)
+    #: the last tick whose replayed command an open-loop replay gets exactly (``tick``,
+    #: ``t_s``): the first whose command differs; None when none differs (all exact)
+    open_loop_exact_until: dict[str, Any] | None = None
+    #: the closed-loop what-if (``--closed-loop``): where it took over and how it went
+    closed_loop: dict[str, Any] | None = None
+    #: the Rerun recording written (``--record``), or None
+    recording: str | None = None
     wall_s: float = 0.0
 
     @property
@@ -144,13 +156,36 @@ class Result:
             out["note"] = WHAT_IF_NOTE
         return out
 
+    def notes(self) -> list[str]:
+        """What a reader of the what-if must know, in words (the output, the recording)."""
+        out = [OPEN_LOOP_NOTE] if self.what_if else []
+        ex = self.open_loop_exact_until
+        if ex is None:
+            out.append("no command differs: the replay is exact over every tick compared")
+        else:
+            out.append(
+                f"open loop exact up to tick {ex['tick']} (t {ex['t_s']:g} s), the first"
+                " differing command; the replayed signals after it are not what the changed"
+                " controller would have met"
+            )
+        cl = self.closed_loop
+        if cl is not None:
+            out.append(cl["note"])
+        return out
+
 
 class Replayer:
     """A supervisor rebuilt from a run folder, fed its record (single-threaded)."""
 
-    def __init__(self, run: RunFolder, *, what_if: bool = False) -> None:
+    def __init__(self, run: RunFolder, *, what_if: bool = False, closed_loop: bool = False) -> None:
         self.run = run
         self.what_if = what_if
+        self.closed_loop = closed_loop
+        self.signals = Signals()  #: logged and replayed, tick by tick
+        self.plant: ClosedLoop | None = None  #: the re-simulated plant, once it took over
+        self._last_u = (math.nan, math.nan)  # the last tick's logged and replayed commands
+        self._last_sample: PitchState | None = None  # the last logged sample
+        self._closed_from = 0  # the index in the signals where the closed loop began
         cfg = run.cfg
         self.bus = can.Bus(interface="virtual", channel=unique_virtual_channel("replay"))
         self.sup = Supervisor(loop_setup(cfg), cfg.supervisor)
@@ -159,10 +194,10 @@ class Replayer:
         delay = int(run.initial["background_delay_ticks"])
         self.sup.use_background(
             tickrecord.ReplayBackground(
-                tickrecord.landings(run.records, "design"), delay_ticks=delay
+                tickrecord.landings(run.records, "design"), delay_ticks=delay, what_if=what_if
             ),
             redesign=tickrecord.ReplayBackground(
-                tickrecord.landings(run.records, "redesign"), delay_ticks=delay
+                tickrecord.landings(run.records, "redesign"), delay_ticks=delay, what_if=what_if
             ),
         )
         self.status: SliderStatus | None = None
@@ -194,8 +229,35 @@ class Replayer:
                 break
             self._tick(rec)
             expected = rec["k"] + 1
+        fd = res.first_difference
+        res.open_loop_exact_until = None if fd is None else {"tick": fd["tick"], "t_s": fd["t_s"]}
+        if self.closed_loop:
+            self._closed_summary()
         res.wall_s = time.perf_counter() - t0
         return res
+
+    def _closed_summary(self) -> None:
+        res, cl = self.result, self.plant
+        if cl is None:
+            if res.closed_loop is None:
+                res.closed_loop = {
+                    "from_tick": None,
+                    "note": "closed loop: no command differs, nothing to re-simulate",
+                }
+            return
+        i = self._closed_from
+        res.closed_loop = {
+            "from_tick": res.first_difference["tick"] if res.first_difference else None,
+            "from_t_s": cl.start_t_s,
+            "ticks": cl.ticks,
+            "model": "the configured hull ([glider]), RK4",
+            "seed_state": dict(
+                zip(("pitch_rad", "rate_rad_s", "slider_m", "slider_m_s"), cl.seed, strict=True)
+            ),
+            "rms_error_logged_deg": rms_error_deg(self.signals, replayed=False, from_index=i),
+            "rms_error_replayed_deg": rms_error_deg(self.signals, replayed=True, from_index=i),
+            "note": CLOSED_LOOP_NOTE,
+        }
 
     def _tick(self, rec: dict[str, Any]) -> None:
         sup, t_s = self.sup, float(rec["t"])
@@ -208,17 +270,69 @@ class Replayer:
             sup.set_reference(float(rec["ref"]))
         if rec.get("st") is not None:
             self.status = SliderStatus(*rec["st"][1:])
-        if self.status is not None:
-            sup.on_status(self.status)
+        ps = rec.get("ps")
+        logged = None if ps is None else PitchState(float(ps[2]), float(ps[3]), ps[4], ps[5])
+        sample, status = logged, self.status
+        if self.plant is not None:  # the closed-loop what-if: the re-simulated plant's
+            self.plant.advance(t_s, logged_m=self._last_u[0], whatif_m=self._last_u[1])
+            sample = None if logged is None else self.plant.sample(logged)
+            status = None if status is None else self.plant.status(status)
+        if status is not None:
+            sup.on_status(status)
         sup.on_bus_state(t_s, str(rec["bus"]))
         if rec.get("gs") is not None:
             sup.ground_station_lost(t_s, float(rec["gs"]))
-        ps = rec.get("ps")
-        sample = None if ps is None else PitchState(float(ps[2]), float(ps[3]), ps[4], ps[5])
         out = sup.tick(t_s, sample, learn_later=True)
         self._apply(rec.get("mid", []))
         sup.after_command(t_s)
         self._compare(rec, out.command_m, int(out.mode), tickrecord.state_hash(sup, self.digest))
+        self._keep(rec, logged, sample, out.command_m, int(out.mode))
+
+    def _keep(
+        self,
+        rec: dict[str, Any],
+        logged: PitchState | None,
+        sample: PitchState | None,
+        command_m: float,
+        mode: int,
+    ) -> None:
+        """The tick's signals, and the closed loop started at the first differing command."""
+        t_s, u_logged = float(rec["t"]), float(rec["u"])
+        if logged is not None:
+            self._last_sample = logged
+        nan = math.nan
+        self.signals.add(
+            t_s=t_s,
+            ref=float(rec["ref"]),
+            pitch=(
+                nan if logged is None else logged.pitch_rad,
+                nan if sample is None else sample.pitch_rad,
+            ),
+            u=(u_logged, command_m),
+            mode=(int(rec["mode"]), mode),
+        )
+        self._last_u = (u_logged, command_m)
+        fd = self.result.first_difference
+        if self.closed_loop and self.plant is None and fd is not None and fd["tick"] == rec["k"]:
+            if self._last_sample is None:
+                self.result.closed_loop = {
+                    "from_tick": None,
+                    "note": "closed loop: no logged"
+                    " sample before the first difference to start from",
+                }
+                return
+            try:
+                self.plant = ClosedLoop(
+                    self.run.cfg.glider,
+                    t_s=t_s,
+                    sample=self._last_sample,
+                    status=self.status,
+                    command_m=u_logged,
+                )
+            except ValueError as exc:
+                self.result.closed_loop = {"from_tick": None, "note": f"closed loop: {exc}"}
+                return
+            self._closed_from = len(self.signals.t_s) - 1
 
     def _apply(self, events: list[Any]) -> None:
         for ev in tickrecord.iter_events(events):
@@ -328,14 +442,26 @@ def _event_ok(ev: Any) -> bool:
     return False
 
 
-def replay_folder(path: str | Path, *, config: str | Path | None = None) -> Result:
-    """Open ``path`` and replay it (``config``: a what-if); see :class:`Replayer`."""
+def replay_folder(
+    path: str | Path,
+    *,
+    config: str | Path | None = None,
+    record: str | Path | None = None,
+    closed_loop: bool = False,
+) -> Result:
+    """Open ``path`` and replay it (``config``: a what-if; ``closed_loop``: the plant
+    re-simulated from the first differing command); ``record``: an .rrd of the logged and
+    replayed signals side by side. See :class:`Replayer`."""
     run = open_run(path, config=config)
-    rp = Replayer(run, what_if=config is not None)
+    rp = Replayer(run, what_if=config is not None, closed_loop=closed_loop)
     try:
-        return rp.replay()
+        res = rp.replay()
     finally:
         rp.close()
+    if record is not None:
+        write_recording(record, rp.signals, res.notes())
+        res.recording = str(record)
+    return res
 
 
 __all__ = [

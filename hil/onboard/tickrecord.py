@@ -446,14 +446,23 @@ class SyncExecutor(Executor):
 
 class ReplayBackground(Background):
     """A background whose jobs run synchronously when started and are installed at the
-    clock the record says for their number (``landings``: number -> clock); a job the
-    record never installed is never installed."""
+    clock the record says for their number (``landings``: number -> (what, started,
+    clock)); a job the record never installed is never installed. ``what_if``: a job the
+    record does not hold as it started here (a changed controller's own) lands when due,
+    ``delay_ticks`` after it started, as in a lockstep run."""
 
-    __slots__ = ("_numbers", "landings", "started_jobs")
+    __slots__ = ("_numbers", "landings", "started_jobs", "what_if")
 
-    def __init__(self, landings: dict[int, int], *, delay_ticks: int) -> None:
+    def __init__(
+        self,
+        landings: dict[int, tuple[str, int, int]],
+        *,
+        delay_ticks: int,
+        what_if: bool = False,
+    ) -> None:
         super().__init__(SyncExecutor(), wait=True, delay_ticks=delay_ticks)
         self.landings = landings
+        self.what_if = what_if
         self.started_jobs = 0
         self._numbers: dict[Job, int] = {}
 
@@ -464,21 +473,40 @@ class ReplayBackground(Background):
         return job
 
     def take(self, job: Job, clock: int) -> Outcome | None:
-        land = self.landings.get(self._numbers.get(job, -1))
+        logged = self.landings.get(self._numbers.get(job, -1))
+        if self.what_if and (logged is None or logged[:2] != (job.what, job.started)):
+            land: int | None = job.due
+        else:
+            land = None if logged is None else logged[2]
         if land is None or clock < land:
             return None
         self._numbers.pop(job, None)
         return super().take(job, clock)
 
 
-def landings(records: Iterable[dict[str, Any]], name: str) -> dict[int, int]:
-    """Job number -> the clock it was installed at, for background ``name``."""
-    out: dict[int, int] = {}
+def landings(records: Iterable[dict[str, Any]], name: str) -> dict[int, tuple[str, int, int]]:
+    """Job number -> (what, started, the clock it was installed at), for background
+    ``name``."""
+    out: dict[int, tuple[str, int, int]] = {}
     for rec in records:
-        for bg, number, _what, _started, clock in rec.get("jobs", ()):
+        jobs = rec.get("jobs", ())
+        for job in jobs if isinstance(jobs, list) else ():
+            if not _job_ok(job):  # a record from a file is not trusted
+                continue
+            bg, number, what, started, clock = job
             if bg == name and number >= 0:
-                out[number] = clock
+                out[number] = (what, started, clock)
     return out
+
+
+def _job_ok(job: Any) -> bool:
+    return (
+        isinstance(job, list)
+        and len(job) == 5
+        and isinstance(job[0], str)
+        and isinstance(job[2], str)
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in (job[1], job[3], job[4]))
+    )
 
 
 def iter_events(events: Iterable[list[Any]]) -> Iterator[list[Any]]:
