@@ -61,10 +61,15 @@ class RunFolder:
     torn: str = ""
 
 
-def open_run(path: str | Path, *, config: str | Path | None = None) -> RunFolder:
+def open_run(
+    path: str | Path, *, config: str | Path | None = None, check_software: bool = True
+) -> RunFolder:
     """Read a run folder; ``config`` is laid over its configuration (a what-if).
-    ReplayRefused for an incomplete folder, another format or another software version;
-    ConfigError for a configuration that does not load."""
+    ReplayRefused for an incomplete folder, another format or another software version
+    (the digest of the code that decides a command, not the package's version string;
+    ``check_software=False``: read it whatever code recorded it, as the golden run's
+    test does, which judges the commands instead); ConfigError for a configuration that
+    does not load."""
     folder = Path(path)
     if not folder.is_dir():
         raise ReplayRefused(f"{folder} is not a run folder (no such folder)")
@@ -83,7 +88,9 @@ def open_run(path: str | Path, *, config: str | Path | None = None) -> RunFolder
         )
     here = tickrecord.software()
     theirs = _get(initial, "software") or {}
-    if not isinstance(theirs, dict) or theirs.get("decision_sources") != here["decision_sources"]:
+    if check_software and (
+        not isinstance(theirs, dict) or theirs.get("decision_sources") != here["decision_sources"]
+    ):
         raise ReplayRefused(
             f"{folder} was recorded by another software version"
             f" ({_get(theirs, 'version')} sources {_get(theirs, 'decision_sources')});"

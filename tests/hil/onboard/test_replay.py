@@ -16,7 +16,7 @@ import pytest
 
 from hil.cli import main
 from hil.onboard import tickrecord
-from hil.onboard.replay import replay_folder
+from hil.onboard.replay import Replayer, open_run, replay_folder
 from hil.onboard.supervisor import Mode
 from tests.helpers.loop import Rig
 
@@ -150,3 +150,44 @@ def test_live_operator_changes_and_a_redesign_replay_exactly(tmp_path: Path) -> 
     assert got.ticks_compared == ticks and got.refused == []
     assert got.max_abs_diff == 0.0 and got.first_difference is None
     assert got.first_state_difference is None and got.identical
+
+
+GOLDEN = Path(__file__).resolve().parents[2] / "golden" / "run-demo"
+REGENERATE = (
+    "if the controller's commands are meant to change, regenerate the golden run with"
+    " `bash scripts/regen-golden` and commit it with the change (docs/replay.md, 'The golden"
+    " run')"
+)
+
+
+def test_the_golden_run_replays_exactly() -> None:
+    """The committed run folder (a 600 s demo: PID, then ADAPTIVE_RS at 300 s) gives the
+    same command and mode at every tick: judged on the commands, whatever the digest of
+    the sources that recorded it (a comment or a refactor does not make it stale)."""
+    run = open_run(GOLDEN, check_software=False)
+    assert len(run.records) == 600 and run.torn == ""
+    rp = Replayer(run)
+    try:
+        got = rp.replay()
+    finally:
+        rp.close()
+    fd = got.first_difference
+    assert got.ticks_compared == 600 and got.stopped == "", got.stopped
+    assert fd is None and got.max_abs_diff == 0.0, (
+        f"the golden run's command first differs at tick {fd and fd['tick']}"
+        f" (logged {fd and fd['logged']!r}, replayed {fd and fd['replayed']!r},"
+        f" max |difference| {got.max_abs_diff:g} m; state first differs at"
+        f" {got.first_state_difference}): {REGENERATE}"
+    )
+    assert {r["mode"] for r in run.records[300:]} == {int(Mode.ADAPTIVE_RS)}  # it engaged
+
+
+def test_a_folder_differing_only_in_the_package_version_string_replays(
+    demo: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = _copy(demo, tmp_path)
+    initial = json.loads((run / "initial.json").read_text())
+    initial["software"]["version"] = "0.0.0-another-release"
+    (run / "initial.json").write_text(json.dumps(initial))
+    assert main(["replay", str(run)]) == 0
+    assert "identical" in capsys.readouterr().out
