@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import cmath
 import math
+from typing import ClassVar
 
 import numpy as np
 import scipy.linalg
@@ -53,6 +54,9 @@ class Intersample:
     ``sensor``: ``"none"`` (the instant) or ``"mean"`` (the period's mean, the board's
     averaging pitch filter). ``points``: the quadrature over the period (midpoints).
     """
+
+    #: what a digest of its state leaves out: the kappas kept by tone (a cache)
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"_kappas"})
 
     def __init__(
         self,

@@ -210,7 +210,9 @@ def _add_design(sub: Any) -> None:
 
 
 def _add_bench(sub: Any) -> None:
-    b = _cmd(sub, "bench", help="benchmarks that print numbers (controller, can, loop, link)")
+    b = _cmd(
+        sub, "bench", help="benchmarks that print numbers (controller, can, loop, link, replay)"
+    )
     bs = b.add_subparsers(dest="what", required=True, metavar="BENCH")
     c = _cmd(
         bs,
@@ -270,6 +272,19 @@ def _add_bench(sub: Any) -> None:
         help="spoofed (system id, component id) pairs, 1-64524",
     )
     _json_flag(li, "rss_growth_mb, queued_max, queued_end, counts, ...")
+    rp = _cmd(
+        bs,
+        "replay",
+        help="hil replay's speed on an hour at 10 Hz",
+        description="Makes an hour at 10 Hz with hil soak --out (or takes --run-dir) and"
+        " replays it REPEATS times: ticks per second and the seconds an hour takes, medians.",
+    )
+    rp.add_argument("--repeats", type=count(1), default=3, help="replays timed")
+    rp.add_argument(
+        "--hours", type=positive, default=1.0, help="simulated hours to make (no --run-dir)"
+    )
+    rp.add_argument("--run-dir", metavar="DIR", default=None, help="replay this run folder instead")
+    _json_flag(rp, "ticks, ticks_per_s, hour_10hz_s, repeats, identical")
     b.set_defaults(command_module="bench")
 
 
@@ -443,6 +458,15 @@ def _add_replay(sub: Any) -> None:
         help="a Rerun recording (.rrd) of the logged and replayed pitch, command and mode"
         " side by side (default: none)",
     )
+    p.add_argument(
+        "--hash-every",
+        type=count(1),
+        default=10,
+        metavar="N",
+        help="compare the state hash every N ticks, at every differing command and at the"
+        " last tick; a difference found so is located exactly by a second replay (1: every"
+        " tick, some 4 times slower)",
+    )
     _json_flag(
         p, "ticks_compared, max_abs_diff, first_difference, open_loop_exact_until, closed_loop"
     )
@@ -614,6 +638,13 @@ def _add_soak(sub: Any) -> None:
     k.add_argument("--hours", type=positive, default=1.0, help="simulated hours")
     k.add_argument("--seed", type=count(0), default=1, help="the schedule's seed")
     k.add_argument("--record", metavar="FILE", default=None, help="record it to this .rrd")
+    k.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="run folder: the configuration and parameters at start, the tick record"
+        " (hil replay reads it) and the summary (default: none)",
+    )
     _json_flag(k, "the soak's numbers")
     k.set_defaults(command_module="soak")
 

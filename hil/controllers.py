@@ -203,9 +203,9 @@ class ScheduledRS:
     once, as the reference moves.
     """
 
-    #: what a digest of its state leaves out: where a new trim is designed, and the
-    #: scheme's status (a second reference: the scheme's own)
-    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"scheduler", "status"})
+    #: what a digest of its state leaves out: where a new trim is designed, the scheme's
+    #: status (a second reference: the scheme's own), and the models kept by trim (a cache)
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"scheduler", "status", "_cache"})
 
     def __init__(self, setup: LoopSetup, ctrl: AdaptiveRS, *, schedule_tol_rad: float) -> None:
         self.setup = setup

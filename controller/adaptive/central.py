@@ -21,7 +21,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -72,6 +72,9 @@ class CentralLoop:
     grid: SensitivityGrid = field(init=False)
     #: the caches (pure functions of the snapshot; bounded)
     _cache: dict[str, Any] = field(init=False, repr=False)
+    #: what a digest of its state leaves out: the caches, filled as it is asked (a
+    #: snapshot's own content is the rest), and the check grid made from that content
+    NOT_STATE: ClassVar[frozenset[str]] = frozenset({"_cache", "grid"})
 
     def __post_init__(self) -> None:
         put = functools.partial(object.__setattr__, self)

@@ -540,6 +540,10 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if args.what == "link":
         return _main_link(args)
+    if args.what == "replay":
+        from hil.commands.benchreplay import main as main_replay
+
+        return main_replay(args)
     if args.what == "can":
         with _phases() as phase:
             res = bench_can(cycles=args.cycles, phase=phase)

@@ -28,7 +28,11 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError("--closed-loop needs --config: a what-if to re-simulate")
     try:
         res = replay_folder(
-            args.run_dir, config=args.config, record=args.record, closed_loop=args.closed_loop
+            args.run_dir,
+            config=args.config,
+            record=args.record,
+            closed_loop=args.closed_loop,
+            hash_every=args.hash_every,
         )
     except ReplayRefused as exc:
         raise ConfigError(str(exc)) from exc

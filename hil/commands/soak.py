@@ -31,7 +31,13 @@ import numpy as np
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from hil.bus import unique_virtual_channel
-from hil.commands.common import check_output_file, console, jsonable, write_json
+from hil.commands.common import (
+    check_output_file,
+    console,
+    jsonable,
+    make_output_dir,
+    write_json,
+)
 from hil.config import load
 from hil.onboard.build import build_loop
 from hil.onboard.supervisor import Mode
@@ -102,8 +108,11 @@ class Soak:
         record: str | None,
         tamper: Any = None,
         schedule: dict[str, float] | None = None,
+        out: Path | None = None,
     ) -> None:
         self.hours = hours
+        #: the run folder (config, parameters, state at start, tick record, summary), or None
+        self.out = out
         self.seed = seed
         self.rng = random.Random(seed)
         self.sched = Schedule(self.rng, **(schedule or {}))
@@ -158,7 +167,9 @@ class Soak:
                 recorder = Recorder("rrd", self.record, block_s=0.05)
                 stack.callback(recorder.close)
             self._recorder = recorder
-            loop = build_loop(cfg, ctrl_bus, recorder=recorder, mav_url="udpout:127.0.0.1:9")
+            loop = build_loop(
+                cfg, ctrl_bus, recorder=recorder, mav_url="udpout:127.0.0.1:9", run_dir=self.out
+            )
             if loop.ground is not None:
                 stack.callback(loop.ground.link.close)
             stack.callback(loop.shutdown)
@@ -422,7 +433,8 @@ class Soak:
 def main(args: argparse.Namespace) -> int:
     check_output_file(args.json, "--json")
     check_output_file(args.record, "--record")
-    soak = Soak(hours=args.hours, seed=args.seed, record=args.record)
+    out = None if args.out is None else make_output_dir(args.out, "--out")
+    soak = Soak(hours=args.hours, seed=args.seed, record=args.record, out=out)
     with Progress(
         TextColumn("soak (simulated h)"), BarColumn(), TimeElapsedColumn(),
         console=console, transient=True,
@@ -463,6 +475,9 @@ def main(args: argparse.Namespace) -> int:
         )
     if args.json:
         write_json(args.json, doc)
+    if out is not None:
+        write_json(str(out / "summary.json"), doc)
+        c.print(f"run folder {out} (hil replay {out})")
     return verdict_code(doc)
 
 

@@ -150,6 +150,9 @@ class Result:
     closed_loop: dict[str, Any] | None = None
     #: the Rerun recording written (``--record``), or None
     recording: str | None = None
+    #: the state hash was compared every this many ticks, at every differing command and
+    #: at the last tick; a difference found so is located exactly by a second replay
+    state_hash_every: int = 1
     wall_s: float = 0.0
 
     @property
@@ -184,10 +187,24 @@ class Result:
 class Replayer:
     """A supervisor rebuilt from a run folder, fed its record (single-threaded)."""
 
-    def __init__(self, run: RunFolder, *, what_if: bool = False, closed_loop: bool = False) -> None:
+    def __init__(
+        self,
+        run: RunFolder,
+        *,
+        what_if: bool = False,
+        closed_loop: bool = False,
+        hash_every: int = 1,
+        stop_after: int | None = None,
+    ) -> None:
         self.run = run
         self.what_if = what_if
         self.closed_loop = closed_loop
+        #: the state hash is compared every this many ticks (:attr:`Result.state_hash_every`)
+        self.hash_every = max(1, int(hash_every))
+        #: the last tick replayed (None: the whole record); the replay also ends at the
+        #: first state difference then (it is locating one)
+        self.stop_after = stop_after
+        self._last: tuple[dict[str, Any], bool] | None = None  # the last tick, and if hashed
         self.signals = Signals()  #: logged and replayed, tick by tick
         self.plant: ClosedLoop | None = None  #: the re-simulated plant, once it took over
         self._last_u = (math.nan, math.nan)  # the last tick's logged and replayed commands
@@ -208,7 +225,7 @@ class Replayer:
             ),
         )
         self.status: SliderStatus | None = None
-        self.result = Result(what_if=what_if, torn=run.torn)
+        self.result = Result(what_if=what_if, torn=run.torn, state_hash_every=self.hash_every)
         self.digest = tickrecord.StateDigest()
         self.result.initial_state_hash_equal = tickrecord.state_hash(
             self.sup, self.digest
@@ -234,14 +251,44 @@ class Replayer:
             if rec.get("broken"):
                 res.stopped = f"tick {rec['k']} raised on the vehicle: not compared from there"
                 break
+            if self.stop_after is not None and (
+                rec["k"] > self.stop_after or res.first_state_difference is not None
+            ):
+                break
             self._tick(rec)
             expected = rec["k"] + 1
+        if self._last is not None and not self._last[1]:  # the state after the last tick
+            self._state(self._last[0], tickrecord.state_hash(self.sup, self.digest))
+        if self.hash_every > 1 and res.first_state_difference is not None:
+            self._locate()
         fd = res.first_difference
         res.open_loop_exact_until = None if fd is None else {"tick": fd["tick"], "t_s": fd["t_s"]}
         if self.closed_loop:
             self._closed_summary()
         res.wall_s = time.perf_counter() - t0
         return res
+
+    def _locate(self) -> None:
+        """The first state difference exactly: a sampled hash found one at or before the
+        tick it names; the same replay again, hashing every tick, up to it."""
+        res = self.result
+        assert res.first_state_difference is not None
+        again = Replayer(
+            self.run,
+            what_if=self.what_if,
+            closed_loop=self.closed_loop,
+            stop_after=res.first_state_difference["tick"],
+        )
+        try:
+            exact = again.replay().first_state_difference
+        finally:
+            again.close()
+        if exact is not None:
+            res.first_state_difference = exact
+        fd = res.first_difference
+        if fd is not None:
+            fsd = res.first_state_difference
+            fd["state_hash"] = fsd if fsd is not None and fsd["tick"] <= fd["tick"] else None
 
     def _closed_summary(self) -> None:
         res, cl = self.result, self.plant
@@ -292,7 +339,11 @@ class Replayer:
         out = sup.tick(t_s, sample, learn_later=True)
         self._apply(rec.get("mid", []))
         sup.after_command(t_s)
-        self._compare(rec, out.command_m, int(out.mode), tickrecord.state_hash(sup, self.digest))
+        same = _same(float(rec["u"]), out.command_m) and int(out.mode) == rec["mode"]
+        due = self.hash_every == 1 or rec["k"] % self.hash_every == 0 or not same
+        digest = tickrecord.state_hash(sup, self.digest) if due else None
+        self._last = (rec, due)
+        self._compare(rec, out.command_m, int(out.mode), digest)
         self._keep(rec, logged, sample, out.command_m, int(out.mode))
 
     def _keep(
@@ -364,7 +415,9 @@ class Replayer:
                 if not ok:
                     self.result.refused.append(f"{name} {value:g}: {why}")
 
-    def _compare(self, rec: dict[str, Any], command_m: float, mode: int, digest: str) -> None:
+    def _compare(
+        self, rec: dict[str, Any], command_m: float, mode: int, digest: str | None
+    ) -> None:
         res = self.result
         logged = float(rec["u"])
         diff = 0.0 if _same(logged, command_m) else abs(logged - command_m)
@@ -372,13 +425,8 @@ class Replayer:
             diff = math.inf
         res.ticks_compared += 1
         res.max_abs_diff = max(res.max_abs_diff, diff)
-        if res.first_state_difference is None and digest != rec.get("h"):
-            res.first_state_difference = {
-                "tick": rec["k"],
-                "t_s": rec["t"],
-                "logged": rec.get("h"),
-                "replayed": digest,
-            }
+        if digest is not None:
+            self._state(rec, digest)
         if res.first_difference is None and (diff > 0 or mode != rec["mode"]):
             res.first_difference = {
                 "tick": rec["k"],
@@ -388,6 +436,16 @@ class Replayer:
                 "logged_mode": Mode(rec["mode"]).name,
                 "replayed_mode": Mode(mode).name,
                 "state_hash": res.first_state_difference,
+            }
+
+    def _state(self, rec: dict[str, Any], digest: str) -> None:
+        res = self.result
+        if res.first_state_difference is None and digest != rec.get("h"):
+            res.first_state_difference = {
+                "tick": rec["k"],
+                "t_s": rec["t"],
+                "logged": rec.get("h"),
+                "replayed": digest,
             }
 
 
@@ -455,12 +513,15 @@ def replay_folder(
     config: str | Path | None = None,
     record: str | Path | None = None,
     closed_loop: bool = False,
+    hash_every: int = 10,
 ) -> Result:
     """Open ``path`` and replay it (``config``: a what-if; ``closed_loop``: the plant
     re-simulated from the first differing command); ``record``: an .rrd of the logged and
-    replayed signals side by side. See :class:`Replayer`."""
+    replayed signals side by side; ``hash_every``: the state hash compared every this many
+    ticks (and at each differing command and the last tick), a difference then located
+    exactly. See :class:`Replayer`."""
     run = open_run(path, config=config)
-    rp = Replayer(run, what_if=config is not None, closed_loop=closed_loop)
+    rp = Replayer(run, what_if=config is not None, closed_loop=closed_loop, hash_every=hash_every)
     try:
         res = rp.replay()
     finally:

@@ -27,6 +27,8 @@ none is in it, and a golden run replayed in another process would show one.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import io
 import pickle
@@ -61,7 +63,7 @@ def _kind(t: type) -> int:
     params = getattr(t, "__dataclass_params__", None)
     if params is not None and params.frozen:
         return _FROZEN
-    if getattr(t, "NOT_STATE", None):
+    if _skipped(t):
         return _FILTERED
     if t.__reduce_ex__ is object.__reduce_ex__ and t.__reduce__ is object.__reduce__:
         return _PLAIN
@@ -113,12 +115,30 @@ class _Pickler(pickle.Pickler):
 _KINDS: dict[type, int] = {}
 
 
+def _skipped(t: type) -> frozenset[str]:
+    """The names a class's digest leaves out: its ``NOT_STATE`` and its cached properties
+    (computed from the rest when first asked for: in the state or not by when)."""
+    got = _SKIPS.get(t)
+    if got is None:
+        cached = {
+            name
+            for c in t.__mro__
+            for name, v in vars(c).items()
+            if isinstance(v, functools.cached_property)
+        }
+        got = _SKIPS[t] = frozenset(getattr(t, "NOT_STATE", ())) | cached
+    return got
+
+
+_SKIPS: dict[type, frozenset[str]] = {}
+
+
 def _filtered(obj: Any) -> dict[str, Any]:
-    """``obj``'s state without the names its class lists in ``NOT_STATE``."""
-    skip = type(obj).NOT_STATE
+    """``obj``'s state without the names :func:`_skipped` gives for its class."""
+    skip = _skipped(type(obj))
     state = obj.__getstate__()
     if isinstance(state, list):  # a slotted dataclass: its fields' values
-        names = [f for f in type(obj).__dataclass_fields__]
+        names = [f.name for f in dataclasses.fields(obj)]
         state = dict(zip(names, state, strict=True))
     elif isinstance(state, tuple):  # (dict, slots)
         state = {**(state[0] or {}), **(state[1] or {})}
@@ -129,11 +149,12 @@ class StateDigest:
     """Digests object graphs (see the module's docstring); one per tick record, as its
     table of frozen snapshots is what makes it cheap."""
 
-    __slots__ = ("_memo",)
+    __slots__ = ("_memo", "memo_max")
 
-    def __init__(self) -> None:
+    def __init__(self, *, memo_max: int = MEMO_MAX) -> None:
         # id -> (the object, kept alive so its id is not reused, and its digest)
         self._memo: dict[int, tuple[Any, bytes]] = {}
+        self.memo_max = memo_max  #: snapshots remembered at most (the oldest forgotten)
 
     def _dump(self, obj: Any) -> bytes:
         buf = io.BytesIO()
@@ -145,12 +166,15 @@ class StateDigest:
         return hashlib.blake2b(self._dump(obj), digest_size=8).hexdigest()
 
     def frozen(self, obj: Any) -> bytes:
-        """The digest of a frozen snapshot, made once while it lives."""
+        """The digest of a frozen snapshot, made once while it lives: a pure function of
+        its fields but those its class lists in ``NOT_STATE`` (a snapshot's caches, which
+        fill as it is asked), so it is the same whenever it is made (when the table
+        forgets it, or in a run that made the snapshot afresh rather than from a cache)."""
         got = self._memo.get(id(obj))
         if got is None or got[0] is not obj:
-            reduced = obj.__reduce_ex__(_PROTOCOL)  # its class and fields, not itself again
-            got = (obj, hashlib.blake2b(self._dump(reduced[1:]), digest_size=16).digest())
-            if len(self._memo) >= MEMO_MAX:
+            state = (type(obj).__qualname__, _filtered(obj))  # its fields, not itself again
+            got = (obj, hashlib.blake2b(self._dump(state), digest_size=16).digest())
+            if len(self._memo) >= self.memo_max:
                 self._memo.pop(next(iter(self._memo)))
             self._memo[id(obj)] = got
         return got[1]

@@ -76,3 +76,16 @@ def test_only_a_failsafe_the_sensor_check_entered_counts_as_its_trip() -> None:
     assert sensor_failsafes(events, -1.0) == [10.0, 20.0]
     assert sensor_failsafes(events, 10.0) == [20.0]
     assert sensor_failsafes(events, 20.0) == []
+
+
+def test_a_soak_writes_a_run_folder_that_replays_exactly(tmp_path: Path) -> None:
+    """Faults, mode requests, PARAM_SETs and junk, all in the tick record where they
+    entered the supervisor: hil replay gives the same command, mode and state at every tick."""
+    run = tmp_path / "run"
+    assert main(["soak", "--hours", "0.05", "--seed", "4", "--out", str(run)]) == 0
+    doc = json.loads((run / "summary.json").read_text())
+    assert doc["cycles"] >= 1800 and doc["requests"]["mode"] + doc["requests"]["param"] >= 1
+    out = tmp_path / "replay.json"
+    assert main(["replay", str(run), "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert got["ticks_compared"] == doc["cycles"] and got["identical"], got

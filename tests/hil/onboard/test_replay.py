@@ -191,3 +191,21 @@ def test_a_folder_differing_only_in_the_package_version_string_replays(
     (run / "initial.json").write_text(json.dumps(initial))
     assert main(["replay", str(run)]) == 0
     assert "identical" in capsys.readouterr().out
+
+
+def test_a_state_difference_between_sampled_hashes_is_located_exactly(
+    demo: Path, tmp_path: Path
+) -> None:
+    """The hash compared every 10th tick finds a divergence at the next sample after it;
+    a second replay, hashing every tick, names the tick it began at."""
+    run = _copy(demo, tmp_path)
+    records = tickrecord.read(run / "ticks").records
+    for rec in records[137:]:  # the logged state diverges from tick 137 on
+        rec["h"] = "0" * 16
+    (run / "ticks").write_bytes(tickrecord.MAGIC + b"".join(map(tickrecord.frame, records)))
+    got = replay_folder(run, hash_every=10)
+    assert got.state_hash_every == 10 and got.first_difference is None
+    assert got.first_state_difference is not None
+    assert got.first_state_difference["tick"] == 137
+    assert got.first_state_difference["logged"] == "0" * 16
+    assert not got.identical and got.ticks_compared == DEMO_S

@@ -187,3 +187,20 @@ def test_the_hash_does_not_depend_on_the_process_or_its_hash_seed() -> None:
         for seed in ("1", "2")
     }
     assert len(got) == 1 and len(next(iter(got))) == 16
+
+
+def test_a_snapshots_caches_and_the_tables_size_leave_the_hash_alone() -> None:
+    """A frozen snapshot's digest is remembered; its caches fill as it is asked, and a
+    table that forgets it (a long run) makes it again: the hash must not see either (a
+    soak hour's replay differed at tick 4000, where the table began to forget)."""
+    sup = _run(ticks=0)  # its central loop not yet asked for anything
+    small, big = StateDigest(memo_max=1), StateDigest()
+    before = state_hash(sup, big)
+    assert state_hash(sup, small) == before
+    central = _adaptive(sup).ctrl.central
+    assert central.check is not None  # a cached property, made now
+    central.dense_grid()
+    central.local(0.3, 0.05)
+    assert central.intersample is not None
+    central.intersample.kappa(0.3)  # its caches filled, and its inter-sample model's
+    assert state_hash(sup, big) == before == state_hash(sup, small) == state_hash(sup)
