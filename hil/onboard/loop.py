@@ -97,9 +97,7 @@ def try_realtime(priority: int) -> str:
     SCHED_FIFO thread does not preempt one of its own priority)."""
     got = []
     try:
-        os.sched_setscheduler(
-            0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority)
-        )
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
         got.append(f"SCHED_FIFO {priority}")
     except (PermissionError, OSError, AttributeError) as exc:
         got.append(f"no SCHED_FIFO ({exc.__class__.__name__})")
