@@ -40,9 +40,8 @@ import msgpack
 from controller.adaptive import Background
 from controller.adaptive.jobs import Job, Outcome
 from hil.config import Config, to_toml
-from hil.controllers import ScheduledRS
+from hil.onboard.statehash import StateDigest, state_hash
 from protocols.codec import PitchState, SliderStatus, frame_id
-from protocols.modes import Mode
 
 #: the tick record's format (``initial.json``'s ``format``; a reader refuses another)
 FORMAT = "petrel-ticks/1"
@@ -92,41 +91,6 @@ def software() -> dict[str, str]:
     except metadata.PackageNotFoundError:
         version = "unknown"
     return {"version": version, "decision_sources": digest.hexdigest()[:16]}
-
-
-def state_hash(sup: Any) -> str:
-    """A cheap, deterministic hash (16 hex digits) of the supervisor's state that
-    decides the next commands: the mode, the pending and automatic modes, the last
-    command, pitch and sample time, the reference (the operator's and on its ramp), the
-    tick count, the health and sensor trips, every RS controller's law memories
-    (:meth:`YoulaRST.memory`), trim and estimate. Tens of microseconds; taken after each
-    tick's learning."""
-    vals: list[float] = [
-        float(int(sup.mode)),
-        -1.0 if sup.pending is None else float(int(sup.pending)),
-        -1.0 if sup.auto_mode is None else float(int(sup.auto_mode)),
-        sup.last_command_m,
-        sup.last_pitch_rad,
-        sup.last_sample_t_s,
-        sup.reference_rad,
-        sup.reference_now_rad,
-        float(sup.ticks),
-        float(sup.health_trips),
-        float(sup.sensor_trips),
-    ]
-    for mode in Mode:
-        ctrl = sup.controller(mode)
-        if ctrl is None:
-            continue
-        vals.append(float(int(mode)))
-        if isinstance(ctrl, ScheduledRS):
-            vals.extend(ctrl.ctrl.rst.memory())
-            vals.append(ctrl.theta_rad)
-            est = ctrl.estimate()
-            if est is not None:
-                vals.extend(est)
-    packed = struct.pack(f"<{len(vals)}d", *vals)
-    return hashlib.blake2b(packed, digest_size=8).hexdigest()
 
 
 def frame(record: dict[str, Any]) -> bytes:
@@ -339,7 +303,9 @@ class TickRecorder:
         self.sup = sup
         self.delay_ticks = delay_ticks
         (self.folder / "config.toml").write_text(to_toml(cfg))
-        self.initial_hash = state_hash(sup)
+        #: the record's digest of the supervisor's state (its table of snapshots)
+        self.digest = StateDigest()
+        self.initial_hash = state_hash(sup, self.digest)
         self.writer = TickWriter(self.folder / "ticks", max_bytes=max_bytes)
         self._events: list[list[Any]] = []
         self._rec: dict[str, Any] | None = None
@@ -437,7 +403,7 @@ class TickRecorder:
             if self._events:
                 self._rec["mid"] = [*self._rec.get("mid", []), *self._events]
                 self._events = []
-            self._rec["h"] = state_hash(self.sup)
+            self._rec["h"] = state_hash(self.sup, self.digest)
             t_s = self._rec["t"]
             self._finish()
             if self.writer.trouble and not self._trouble_said:
@@ -488,14 +454,23 @@ class SyncExecutor(Executor):
 
 class ReplayBackground(Background):
     """A background whose jobs run synchronously when started and are installed at the
-    clock the record says for their number (``landings``: number -> clock); a job the
-    record never installed is never installed."""
+    clock the record says for their number (``landings``: number -> (what, started,
+    clock)); a job the record never installed is never installed. ``what_if``: a job the
+    record does not hold as it started here (a changed controller's own) lands when due,
+    ``delay_ticks`` after it started, as in a lockstep run."""
 
-    __slots__ = ("_numbers", "landings", "started_jobs")
+    __slots__ = ("_numbers", "landings", "started_jobs", "what_if")
 
-    def __init__(self, landings: dict[int, int], *, delay_ticks: int) -> None:
+    def __init__(
+        self,
+        landings: dict[int, tuple[str, int, int]],
+        *,
+        delay_ticks: int,
+        what_if: bool = False,
+    ) -> None:
         super().__init__(SyncExecutor(), wait=True, delay_ticks=delay_ticks)
         self.landings = landings
+        self.what_if = what_if
         self.started_jobs = 0
         self._numbers: dict[Job, int] = {}
 
@@ -506,21 +481,40 @@ class ReplayBackground(Background):
         return job
 
     def take(self, job: Job, clock: int) -> Outcome | None:
-        land = self.landings.get(self._numbers.get(job, -1))
+        logged = self.landings.get(self._numbers.get(job, -1))
+        if self.what_if and (logged is None or logged[:2] != (job.what, job.started)):
+            land: int | None = job.due
+        else:
+            land = None if logged is None else logged[2]
         if land is None or clock < land:
             return None
         self._numbers.pop(job, None)
         return super().take(job, clock)
 
 
-def landings(records: Iterable[dict[str, Any]], name: str) -> dict[int, int]:
-    """Job number -> the clock it was installed at, for background ``name``."""
-    out: dict[int, int] = {}
+def landings(records: Iterable[dict[str, Any]], name: str) -> dict[int, tuple[str, int, int]]:
+    """Job number -> (what, started, the clock it was installed at), for background
+    ``name``."""
+    out: dict[int, tuple[str, int, int]] = {}
     for rec in records:
-        for bg, number, _what, _started, clock in rec.get("jobs", ()):
+        jobs = rec.get("jobs", ())
+        for job in jobs if isinstance(jobs, list) else ():
+            if not _job_ok(job):  # a record from a file is not trusted
+                continue
+            bg, number, what, started, clock = job
             if bg == name and number >= 0:
-                out[number] = clock
+                out[number] = (what, started, clock)
     return out
+
+
+def _job_ok(job: Any) -> bool:
+    return (
+        isinstance(job, list)
+        and len(job) == 5
+        and isinstance(job[0], str)
+        and isinstance(job[2], str)
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in (job[1], job[3], job[4]))
+    )
 
 
 def iter_events(events: Iterable[list[Any]]) -> Iterator[list[Any]]:
