@@ -527,6 +527,7 @@ def _add_gcs(sub: Any) -> None:
         description="A small ground station for the vehicle's MAVLink link.\n\n"
         "  hil gcs status              mode, failsafe, pitch, named values\n"
         "  hil gcs mode NAME           " + MODE_HELP + "\n"
+        "  hil gcs params              every parameter and its value; says what is not saved\n"
         "  hil gcs param get NAME\n"
         "  hil gcs param set NAME VALUE\n"
         "  hil gcs watch               print what the vehicle says\n"
@@ -561,7 +562,7 @@ def _add_gcs(sub: Any) -> None:
     )
     g.add_argument(
         "action",
-        choices=["status", "mode", "param", "watch", "can-monitor", "logs"],
+        choices=["status", "mode", "params", "param", "watch", "can-monitor", "logs"],
         help="what to do",
     )
     g.add_argument(

@@ -19,15 +19,15 @@ from hil.ground.mav import MavError, check_key_private
 from protocols.modes import parse_mode
 
 USAGE = (
-    "hil gcs status | mode NAME | param get NAME | param set NAME VALUE | watch | can-monitor"
-    " | logs list | logs get ID --out DIR"
+    "hil gcs status | mode NAME | params | param get NAME | param set NAME VALUE | watch"
+    " | can-monitor | logs list | logs get ID --out DIR"
 )
 
 
 def _check_usage(args: argparse.Namespace) -> None:
     """Refuse malformed actions before any socket is opened."""
     a = args.args
-    if args.action in ("status", "watch", "can-monitor") and a:
+    if args.action in ("status", "params", "watch", "can-monitor") and a:
         raise ConfigError(f"{args.action} takes no arguments ({USAGE})")
     if args.action == "mode":
         if len(a) != 1:
@@ -78,6 +78,20 @@ def _log_id(text: str) -> int:
     return n
 
 
+def params_lines(values: list[tuple[str, float]]) -> list[str]:
+    """``hil gcs params``: one ``NAME = value`` line each, in the vehicle's order, then
+    what is not on the vehicle's disk (PARAM_UNSAVED > 0: a failed save, retried)."""
+    width = max((len(n) for n, _ in values), default=0)
+    lines = [f"{n:<{width}} = {v:g}" for n, v in values]
+    unsaved = dict(values).get("PARAM_UNSAVED", 0.0)
+    if unsaved > 0:
+        lines.append(
+            f"warning: {unsaved:g} settings applied but not yet saved on the vehicle (its disk"
+            " refused the write; it retries, and a restart would lose them)"
+        )
+    return lines
+
+
 def _param_value(text: str) -> float:
     try:
         v = float(text)
@@ -112,6 +126,10 @@ def _act(gs: GroundStation, args: argparse.Namespace) -> int:
     a = args.args
     if args.action == "status":
         print(json.dumps(gs.status(args.timeout_s), indent=2, allow_nan=False))  # strict JSON
+        return 0
+    if args.action == "params":
+        for line in params_lines(gs.param_list(max(args.timeout_s, 10.0))):
+            print(line)
         return 0
     if args.action == "mode":
         mode = parse_mode(a[0])

@@ -174,6 +174,41 @@ class GroundStation:
             raise GcsError(f"{name}: {_param_error(pv)}")
         return float(pv.param_value)
 
+    def param_list(self, timeout_s: float = 10.0) -> list[tuple[str, float]]:
+        """Every parameter the vehicle has, in its order (PARAM_REQUEST_LIST; an index
+        still missing when the stream goes quiet is asked for by PARAM_REQUEST_READ).
+        GcsError if the list is not whole within ``timeout_s``."""
+        if self.heartbeat is None:
+            self.connect(timeout_s)
+        self.link.send(
+            mavlink.MAVLink_param_request_list_message(self.target_system, self.target_component)
+        )
+        got: dict[int, tuple[str, float]] = {}
+        count: int | None = None
+        end = time.monotonic() + timeout_s
+        asked_missing = False
+        while time.monotonic() < end and (count is None or len(got) < count):
+            pv = self.pump(min(1.0, max(0.0, end - time.monotonic())), _is_param_value)
+            if pv is None:
+                if count is not None and not asked_missing:  # the stream went quiet
+                    asked_missing = True
+                    for i in sorted(set(range(count)) - set(got)):
+                        self.link.send(
+                            mavlink.MAVLink_param_request_read_message(
+                                self.target_system, self.target_component, b"", i
+                            )
+                        )
+                continue
+            n, i = int(pv.param_count), int(pv.param_index)
+            if not 0 < n <= 65535 or not 0 <= i < n or not math.isfinite(float(pv.param_value)):
+                continue  # not a value of the vehicle's list
+            count = n
+            got[i] = (_pid(pv), float(pv.param_value))
+        if count is None or len(got) < count:
+            have = "none" if count is None else f"{len(got)} of {count}"
+            raise GcsError(f"the parameter list is not whole after {timeout_s:g} s ({have})")
+        return [got[i] for i in range(count)]
+
     #: how long a PARAM_SET the vehicle says is pending (a redesign: checked and designed
     #: off its loop, seconds of CPU) is waited for
     PENDING_TIMEOUT_S = 60.0
@@ -271,6 +306,10 @@ _RESULTS = {
 def _pid(msg: Any) -> str:
     pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
     return pid.rstrip("\x00")
+
+
+def _is_param_value(msg: Any) -> bool:
+    return bool(msg.get_type() == "PARAM_VALUE")
 
 
 def _answers(msg: Any, name: str) -> bool:

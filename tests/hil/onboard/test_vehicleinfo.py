@@ -16,6 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil.cli import can_id
+from hil.commands.gcs import params_lines
 from hil.ground.gcs import GcsError
 from hil.onboard import vehicleinfo
 from hil.onboard.groundlink import Telemetry
@@ -269,3 +270,35 @@ def test_can_ids_are_taken_in_hex_or_decimal_and_checked() -> None:
     for bad in ("0x20000000", "-1", "seven", "0x"):
         with pytest.raises(argparse.ArgumentTypeError):
             can_id(bad)
+
+
+def test_hil_gcs_params_lists_every_parameter_and_says_what_is_not_saved() -> None:
+    """``hil gcs params`` (issue 22: a failed save is shown there): the whole list in the
+    vehicle's order with the values in force, and PARAM_UNSAVED > 0 said in words."""
+    rig = LoopRig()
+    result: dict[str, object] = {}
+
+    def operator() -> None:
+        result["list"] = rig.gcs.param_list(30.0)
+
+    try:
+        rig.loop.run(ticks=20)
+        op = threading.Thread(target=operator)
+        op.start()
+        while op.is_alive():
+            rig.loop.run(ticks=5)
+            op.join(timeout=0.002)
+        got = result["list"]
+        assert isinstance(got, list)
+        want = [(p.name, p.value) for p in rig.loop.params.params]
+        assert [n for n, _ in got] == [n for n, _ in want]
+        assert all(
+            math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
+            for (_, a), (_, b) in zip(got, want, strict=True)
+        )
+    finally:
+        rig.close()
+    lines = params_lines([("PITCH_REF_DEG", -17.0), ("PARAM_UNSAVED", 0.0)])
+    assert lines == ["PITCH_REF_DEG = -17", "PARAM_UNSAVED = 0"]
+    lines = params_lines([("PITCH_REF_DEG", -12.0), ("PARAM_UNSAVED", 2.0)])
+    assert lines[-1].startswith("warning: 2 settings applied but not yet saved")
